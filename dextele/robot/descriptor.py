@@ -134,6 +134,45 @@ class CollisionSpec(_Strict):
     )
 
 
+#: [rad/s] velocity limit of a joint whose URDF gives none (or 0) and robot.yaml sets none
+DEFAULT_MAX_VELOCITY = 1.0
+#: [1/s] acceleration limit per unit of velocity limit where robot.yaml sets none (full speed in 0.2 s)
+DEFAULT_ACCELERATION_PER_VELOCITY = 5.0
+
+
+class RateLimits(_Strict):
+    """Joint rate limits of ``max_velocity`` [rad/s or m/s] or ``max_acceleration`` [rad/s² or m/s²].
+
+    ``joints`` maps actuated joint names, or ``fnmatch`` patterns (``"R_*_proximal_joint"``), to a value
+    (an exact name wins over a pattern; among patterns the first listed). ``default`` applies to joints no
+    key matches (for velocity: instead of the URDF's ``<limit velocity>``). ``scale`` multiplies the result.
+    """
+
+    joints: dict[str, float] = Field(default_factory=dict)
+    default: Optional[float] = None
+    scale: float = 1.0
+
+    @model_validator(mode="after")
+    def _positive(self) -> "RateLimits":
+        values = {**{f"joints.{k}": v for k, v in self.joints.items()}, "default": self.default, "scale": self.scale}
+        for field, value in values.items():
+            if value is not None and not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{field}: {value}; expected a finite value > 0")
+        return self
+
+    def value_for(self, joint: str, fallback: float) -> float:
+        """The limit of one joint: its own entry, else the first matching pattern, else ``default``, else
+        ``fallback``; times ``scale``."""
+        import fnmatch
+
+        if joint in self.joints:
+            return self.joints[joint] * self.scale
+        for pattern, value in self.joints.items():
+            if fnmatch.fnmatchcase(joint, pattern):
+                return value * self.scale
+        return (self.default if self.default is not None else fallback) * self.scale
+
+
 class RobotDescriptor(_Strict):
     """A robot: a URDF plus what DexTele needs to know to retarget onto it."""
 
@@ -145,6 +184,8 @@ class RobotDescriptor(_Strict):
     limits: dict[str, tuple[float, float]] = Field(default_factory=dict)
     neutral: dict[str, float] = Field(default_factory=dict)
     collision: CollisionSpec = Field(default_factory=CollisionSpec)
+    max_velocity: RateLimits = Field(default_factory=RateLimits)
+    max_acceleration: RateLimits = Field(default_factory=RateLimits)
 
     @model_validator(mode="after")
     def _both_sides(self) -> "RobotDescriptor":
@@ -234,6 +275,36 @@ class Robot:
                 lo, hi = self.descriptor.limits[joint]
             out.append((lo, hi))
         return np.asarray(out, dtype=float)
+
+    @cached_property
+    def max_velocity(self) -> np.ndarray:
+        """[N] velocity limits [rad/s or m/s] of the actuated joints.
+
+        Per joint: ``robot.yaml``'s ``max_velocity`` (a joint's entry or pattern, else its ``default``), else
+        the URDF's ``<limit velocity>`` (:data:`DEFAULT_MAX_VELOCITY` where that is missing or 0); times
+        ``max_velocity.scale``. A mimic joint ``m = k q_s + c`` tightens its source to ``v_m / |k|``.
+        """
+        d, info = self.descriptor, self.urdf_info
+
+        def limit(joint: str) -> float:
+            urdf = info.velocity.get(joint)
+            return d.max_velocity.value_for(joint, urdf if urdf else DEFAULT_MAX_VELOCITY)
+
+        index = {j: i for i, j in enumerate(d.actuated_joints)}
+        v = np.array([limit(j) for j in d.actuated_joints], dtype=float)
+        for m in self.mimic:
+            if m.source in index and m.multiplier != 0:
+                v[index[m.source]] = min(v[index[m.source]], limit(m.joint) / abs(m.multiplier))
+        return v
+
+    @cached_property
+    def max_acceleration(self) -> np.ndarray:
+        """[N] acceleration limits [rad/s² or m/s²] of the actuated joints: ``robot.yaml``'s
+        ``max_acceleration``, else :data:`DEFAULT_ACCELERATION_PER_VELOCITY` × :attr:`max_velocity` (full
+        speed reached in 0.2 s)."""
+        d = self.descriptor
+        return np.array([d.max_acceleration.value_for(j, DEFAULT_ACCELERATION_PER_VELOCITY * v)
+                         for j, v in zip(d.actuated_joints, self.max_velocity)], dtype=float)
 
     @cached_property
     def neutral(self) -> np.ndarray:
@@ -329,6 +400,9 @@ class UrdfInfo:
                 self.limits[j.name] = (-np.pi, np.pi) if j.type in ("continuous", "revolute") else (-1.0, 1.0)
             else:
                 self.limits[j.name] = (float(j.limit.lower), float(j.limit.upper))
+        self.velocity: dict[str, float | None] = {
+            j.name: (float(j.limit.velocity) if j.limit is not None and j.limit.velocity else None)
+            for j in urdf.robot.joints}
         self.urdf_mimic = {
             j.name: MimicSpec(joint=j.name, source=j.mimic.joint,
                               multiplier=float(j.mimic.multiplier if j.mimic.multiplier is not None else 1.0),
@@ -574,6 +648,20 @@ def _validate_against_urdf(file: Path, d: RobotDescriptor, info: UrdfInfo) -> No
             fail(field, f"{joint!r} is not an actuated joint; available: {', '.join(d.actuated_joints)}")
     for i, cap in enumerate(d.collision.capsules):
         check_link(f"collision.capsules[{i}].link", cap.link)
+    _check_rate_limits(fail, d, info)
+
+
+def _check_rate_limits(fail, d: RobotDescriptor, info: "UrdfInfo") -> None:
+    """``max_velocity`` / ``max_acceleration`` keys name actuated or mimic joints, or patterns matching one."""
+    import fnmatch
+
+    movable = d.actuated_joints + [m.joint for m in info.effective_mimic(d)]
+    for key in ("max_velocity", "max_acceleration"):
+        for name in getattr(d, key).joints:
+            if name in movable or any(fnmatch.fnmatchcase(j, name) for j in movable):
+                continue
+            fail(f"{key}.joints.{name}", f"{name!r} matches no actuated or mimic joint; available: "
+                                         f"{_choices(name, movable)}")
 
 
 def rpy_to_matrix(rpy) -> np.ndarray:

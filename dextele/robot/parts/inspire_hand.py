@@ -147,6 +147,10 @@ _ROD_RADIUS = {"thumb_proximal": 0.009, "thumb_intermediate": 0.0085, "thumb_dis
                **{f"{f}_intermediate": 0.008 for f in LONG_FINGERS}}
 PALM_SIZE = (0.03, 0.118, 0.078)        # thickness (x), length (y), width (z) [m]
 PALM_CENTER_Y = -0.069                  # [m] palm from the wrist face (y = 0) to y = -0.128
+#: [s] time of a full finger stroke at the hand's top speed setting (1000), unloaded, from Inspire's RH56
+#: user manual; every joint's URDF velocity limit is its range over this time (a placeholder before)
+FULL_STROKE_S = 0.8
+
 _MASS = {"hand_base_link": 0.42, "thumb_proximal_base": 0.004, "thumb_proximal": 0.012,
          "thumb_intermediate": 0.008, "thumb_distal": 0.007,
          **{f"{f}_proximal": 0.009 for f in LONG_FINGERS}, **{f"{f}_intermediate": 0.008 for f in LONG_FINGERS}}
@@ -257,7 +261,7 @@ def add_inspire_hand(builder: UrdfBuilder, side: str, parent: str | None = None,
             src, mult, off = MIMIC[joint]
             mimic = Mimic(p + src, mult, off)
         builder.joint(Joint(p + joint, "revolute", p + parent_link, p + child, origin, orient,
-                            axis=tuple(float(a) for a in axis), limit=Limit(lo, hi, effort=1.0, velocity=0.5),
+                            axis=tuple(float(a) for a in axis), limit=Limit(lo, hi, effort=1.0, velocity=round((hi - lo) / FULL_STROKE_S, 4)),
                             mimic=mimic))
     return base
 

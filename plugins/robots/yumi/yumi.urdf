@@ -419,21 +419,21 @@
     <child link="L_thumb_proximal_base"/>
     <origin xyz="-0.01696 -0.0691 0.02045" rpy="1.5708 -1.5708 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-0.1" upper="1.3" effort="1" velocity="0.5"/>
+    <limit lower="-0.1" upper="1.3" effort="1" velocity="1.75"/>
   </joint>
   <joint name="L_thumb_proximal_pitch_joint" type="revolute">
     <parent link="L_thumb_proximal_base"/>
     <child link="L_thumb_proximal"/>
     <origin xyz="0.0099867 0.0098242 -0.0089" rpy="-1.5708 0 0.16939"/>
     <axis xyz="0 0 -1"/>
-    <limit lower="0" upper="0.5" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="0.5" effort="1" velocity="0.625"/>
   </joint>
   <joint name="L_thumb_intermediate_joint" type="revolute">
     <parent link="L_thumb_proximal"/>
     <child link="L_thumb_intermediate"/>
     <origin xyz="0.04407 -0.034553 -0.0008" rpy="0 0 0"/>
     <axis xyz="0 0 -1"/>
-    <limit lower="0" upper="0.8" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="0.8" effort="1" velocity="1"/>
     <mimic joint="L_thumb_proximal_pitch_joint" multiplier="1.6" offset="0"/>
   </joint>
   <joint name="L_thumb_distal_joint" type="revolute">
@@ -441,7 +441,7 @@
     <child link="L_thumb_distal"/>
     <origin xyz="0.020248 -0.010156 -0.0012" rpy="0 0 0"/>
     <axis xyz="0 0 -1"/>
-    <limit lower="0" upper="1.2" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.2" effort="1" velocity="1.5"/>
     <mimic joint="L_thumb_proximal_pitch_joint" multiplier="2.4" offset="0"/>
   </joint>
   <joint name="L_thumb_tip_joint" type="fixed">
@@ -454,14 +454,14 @@
     <child link="L_index_proximal"/>
     <origin xyz="0.00028533 -0.13653 0.032268" rpy="-0.034907 0 0"/>
     <axis xyz="0 0 -1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
   </joint>
   <joint name="L_index_intermediate_joint" type="revolute">
     <parent link="L_index_proximal"/>
     <child link="L_index_intermediate"/>
     <origin xyz="-0.0024229 -0.032041 -0.001" rpy="0 0 0"/>
     <axis xyz="0 0 -1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
     <mimic joint="L_index_proximal_joint" multiplier="1" offset="0"/>
   </joint>
   <joint name="L_index_tip_joint" type="fixed">
@@ -474,14 +474,14 @@
     <child link="L_middle_proximal"/>
     <origin xyz="0.00028533 -0.1371 0.01295" rpy="0 0 0"/>
     <axis xyz="0 0 -1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
   </joint>
   <joint name="L_middle_intermediate_joint" type="revolute">
     <parent link="L_middle_proximal"/>
     <child link="L_middle_intermediate"/>
     <origin xyz="-0.0024229 -0.032041 -0.001" rpy="0 0 0"/>
     <axis xyz="0 0 -1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
     <mimic joint="L_middle_proximal_joint" multiplier="1" offset="0"/>
   </joint>
   <joint name="L_middle_tip_joint" type="fixed">
@@ -494,14 +494,14 @@
     <child link="L_ring_proximal"/>
     <origin xyz="0.00028533 -0.13691 -0.0062872" rpy="0.05236 0 0"/>
     <axis xyz="0 0 -1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
   </joint>
   <joint name="L_ring_intermediate_joint" type="revolute">
     <parent link="L_ring_proximal"/>
     <child link="L_ring_intermediate"/>
     <origin xyz="-0.0024229 -0.032041 -0.001" rpy="0 0 0"/>
     <axis xyz="0 0 -1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
     <mimic joint="L_ring_proximal_joint" multiplier="1" offset="0"/>
   </joint>
   <joint name="L_ring_tip_joint" type="fixed">
@@ -514,14 +514,14 @@
     <child link="L_pinky_proximal"/>
     <origin xyz="0.00028533 -0.13571 -0.025488" rpy="0.10472 0 0"/>
     <axis xyz="0 0 -1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
   </joint>
   <joint name="L_pinky_intermediate_joint" type="revolute">
     <parent link="L_pinky_proximal"/>
     <child link="L_pinky_intermediate"/>
     <origin xyz="-0.0024229 -0.032041 -0.001" rpy="0 0 0"/>
     <axis xyz="0 0 -1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
     <mimic joint="L_pinky_proximal_joint" multiplier="1" offset="0"/>
   </joint>
   <joint name="L_pinky_tip_joint" type="fixed">
@@ -588,21 +588,21 @@
     <child link="R_thumb_proximal_base"/>
     <origin xyz="-0.01696 -0.0691 -0.02045" rpy="1.5708 -1.5708 0"/>
     <axis xyz="0 0 -1"/>
-    <limit lower="-0.1" upper="1.3" effort="1" velocity="0.5"/>
+    <limit lower="-0.1" upper="1.3" effort="1" velocity="1.75"/>
   </joint>
   <joint name="R_thumb_proximal_pitch_joint" type="revolute">
     <parent link="R_thumb_proximal_base"/>
     <child link="R_thumb_proximal"/>
     <origin xyz="-0.0088099 0.010892 -0.00925" rpy="1.5708 0 2.8587"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="0.5" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="0.5" effort="1" velocity="0.625"/>
   </joint>
   <joint name="R_thumb_intermediate_joint" type="revolute">
     <parent link="R_thumb_proximal"/>
     <child link="R_thumb_intermediate"/>
     <origin xyz="0.04407 0.034553 -0.0008" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="0.8" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="0.8" effort="1" velocity="1"/>
     <mimic joint="R_thumb_proximal_pitch_joint" multiplier="1.6" offset="0"/>
   </joint>
   <joint name="R_thumb_distal_joint" type="revolute">
@@ -610,7 +610,7 @@
     <child link="R_thumb_distal"/>
     <origin xyz="0.020248 0.010156 -0.0012" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.2" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.2" effort="1" velocity="1.5"/>
     <mimic joint="R_thumb_proximal_pitch_joint" multiplier="2.4" offset="0"/>
   </joint>
   <joint name="R_thumb_tip_joint" type="fixed">
@@ -623,14 +623,14 @@
     <child link="R_index_proximal"/>
     <origin xyz="0.00028533 -0.13653 -0.032268" rpy="-3.1067 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
   </joint>
   <joint name="R_index_intermediate_joint" type="revolute">
     <parent link="R_index_proximal"/>
     <child link="R_index_intermediate"/>
     <origin xyz="-0.0026138 0.032026 -0.001" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
     <mimic joint="R_index_proximal_joint" multiplier="1" offset="0"/>
   </joint>
   <joint name="R_index_tip_joint" type="fixed">
@@ -643,14 +643,14 @@
     <child link="R_middle_proximal"/>
     <origin xyz="0.00028533 -0.1371 -0.01295" rpy="-3.1416 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
   </joint>
   <joint name="R_middle_intermediate_joint" type="revolute">
     <parent link="R_middle_proximal"/>
     <child link="R_middle_intermediate"/>
     <origin xyz="-0.0024229 0.032041 -0.001" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
     <mimic joint="R_middle_proximal_joint" multiplier="1" offset="0"/>
   </joint>
   <joint name="R_middle_tip_joint" type="fixed">
@@ -663,14 +663,14 @@
     <child link="R_ring_proximal"/>
     <origin xyz="0.00028533 -0.13691 0.0062872" rpy="3.0892 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
   </joint>
   <joint name="R_ring_intermediate_joint" type="revolute">
     <parent link="R_ring_proximal"/>
     <child link="R_ring_intermediate"/>
     <origin xyz="-0.0024229 0.032041 -0.001" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
     <mimic joint="R_ring_proximal_joint" multiplier="1" offset="0"/>
   </joint>
   <joint name="R_ring_tip_joint" type="fixed">
@@ -683,14 +683,14 @@
     <child link="R_pinky_proximal"/>
     <origin xyz="0.00028533 -0.13571 0.025488" rpy="3.0369 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
   </joint>
   <joint name="R_pinky_intermediate_joint" type="revolute">
     <parent link="R_pinky_proximal"/>
     <child link="R_pinky_intermediate"/>
     <origin xyz="-0.0024229 0.032041 -0.001" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.7" effort="1" velocity="0.5"/>
+    <limit lower="0" upper="1.7" effort="1" velocity="2.125"/>
     <mimic joint="R_pinky_proximal_joint" multiplier="1" offset="0"/>
   </joint>
   <joint name="R_pinky_tip_joint" type="fixed">
