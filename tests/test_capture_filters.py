@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from dextele.capture.filters import OneEuroFilter, smoothing_factor
+from dextele.motion.filters import OneEuroFilter, smoothing_factor
 
 
 def test_smoothing_factor_matches_definition():

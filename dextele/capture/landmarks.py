@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dextele.capture.filters import OneEuroFilter
+from dextele.motion.filters import OneEuroFilter
 from dextele.io import atomic_savez
 
 POSE_LEFT_WRIST = 15
