@@ -23,7 +23,8 @@ def vlm_group() -> None:
 @click.option("--base-url", help="API root, e.g. https://ark.cn-beijing.volces.com/api/v3 (openai, ollama).")
 @click.option("--model", help="Model name, e.g. doubao-seed-1-6-vision-250815 (openai, ollama).")
 @click.option("--api-key-env", help="NAME of the environment variable holding the API key (openai).")
-@click.option("--timeout", "timeout_s", type=float, help="Timeout per attempt [s] (openai, ollama).")
+@click.option("--timeout", "timeout_s", type=float,
+              help="Deadline of the whole request, retries included [s] (openai, ollama).")
 @click.option("--retries", type=int, help="Retries on 429/5xx/timeouts (openai, ollama).")
 @click.option("--catalog", type=click.Path(dir_okay=False), help="Catalog YAML instead of the built-in one (catalog).")
 @click.option("--force-range", nargs=2, type=float, default=None, metavar="MIN MAX",
@@ -39,6 +40,7 @@ def vlm_ask(image, backend, object_hint, base_url, model, api_key_env, timeout_s
     """Ask a backend what IMAGE shows and what grip force it needs; print the latency of each call."""
     from dextele.errors import VLMError
     from dextele.vlm.base import GraspContext
+    from dextele.vlm.errors import VLMInputError
     from dextele.vlm.config import make_backend
     from dextele.vlm.fallback import ask_with_fallback
     from dextele.vlm.image import load_image
@@ -46,6 +48,9 @@ def vlm_ask(image, backend, object_hint, base_url, model, api_key_env, timeout_s
     rgb = load_image(image)
     vlm = make_backend(backend, base_url=base_url, model=model, api_key_env=api_key_env, timeout_s=timeout_s,
                        retries=retries, catalog=catalog)
+    if not vlm.does_vision and not object_hint:
+        raise VLMInputError(f"--object: backend {vlm.name!r} does no vision and needs the object's label, "
+                            "e.g. --object 'paper cup'")
     defaults = GraspContext()
     context = GraspContext(
         object_hint=object_hint,
@@ -58,7 +63,7 @@ def vlm_ask(image, backend, object_hint, base_url, model, api_key_env, timeout_s
         try:
             estimate = ask_with_fallback(vlm, rgb, context) if use_fallback else vlm.ask(rgb, context)
         except VLMError as exc:
-            raise VLMError(f"{exc} (failed after {time.perf_counter() - start:.3f} s)") from None
+            raise type(exc)(f"{exc} (failed after {time.perf_counter() - start:.3f} s)") from None
         results.append(estimate)
         if not as_json:
             tag = " FALLBACK" if estimate.fallback else ""

@@ -4,6 +4,10 @@ Models wrap JSON in code fences or prose despite being told not to, so :func:`fi
 the object in three ways (the whole text, a fenced block, the first ``{...}`` that decodes). What it finds
 must then meet the contract (:func:`parse_reply`): a non-empty ``category``, a finite positive ``force_g``
 and a ``confidence`` in [0, 1]; otherwise a :class:`~dextele.errors.VLMError` says what is wrong.
+
+Replies are bounded before any JSON is decoded: at most :data:`MAX_REPLY_CHARS` characters and
+:data:`MAX_JSON_DEPTH` levels of nesting (:func:`loads_bounded`, also used for the HTTP body), so a hostile
+or broken server cannot exhaust the stack or the CPU.
 """
 
 from __future__ import annotations
@@ -11,7 +15,9 @@ from __future__ import annotations
 import json
 import math
 import re
-from typing import Any
+from typing import Any, Optional
+
+import numpy as np
 
 from dextele.errors import VLMError
 from dextele.vlm.base import ForceEstimate, GraspContext
@@ -20,10 +26,88 @@ from dextele.vlm.prompt import REPLY_FIELDS
 _FENCE = re.compile(r"```[ \t]*(?:json|JSON)?[ \t]*\n?(.*?)```", re.DOTALL)
 _EXPECTED = '{"category": str, "force_g": number, "confidence": number}'
 
+MAX_REPLY_CHARS = 65536
+"""Longest reply text parsed [characters] (a grip-force answer is well under 1 kB)."""
+MAX_JSON_DEPTH = 32
+"""Deepest nesting of ``[`` / ``{`` accepted in a reply or an HTTP body (the reply object is 1 deep, the
+OpenAI envelope 4)."""
+
+_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"?', re.DOTALL)  # an unterminated string runs to the end
+_BRACKET_STEP = np.zeros(256, dtype=np.int8)
+_BRACKET_STEP[[ord("["), ord("{")]] = 1
+_BRACKET_STEP[[ord("]"), ord("}")]] = -1
+
 
 def _excerpt(text: str, n: int = 120) -> str:
     flat = " ".join(text.split())
     return repr(flat if len(flat) <= n else flat[: n - 3] + "...")
+
+
+def json_depth(text: str) -> int:
+    """How deep ``[`` and ``{`` nest in ``text``, outside JSON strings, from its shallowest point.
+
+    Strings are skipped as JSON reads them from the start of ``text``; the depth counts from the lowest
+    running level, so stray closing brackets in prose before an object cannot hide the object's depth.
+    Linear in ``len(text)``.
+
+    Args:
+        text: JSON, or prose holding JSON.
+
+    Returns:
+        The largest nesting depth (0 without brackets).
+    """
+    skeleton = _STRING.sub("", text).encode("utf-8", "surrogatepass")
+    level = np.cumsum(_BRACKET_STEP[np.frombuffer(skeleton, dtype=np.uint8)], dtype=np.int64)
+    if level.size == 0:
+        return 0
+    floor = np.minimum.accumulate(np.minimum(level, 0))
+    return int((level - floor).max())
+
+
+def check_json_bounds(text: str, what: str, max_chars: Optional[int] = MAX_REPLY_CHARS) -> None:
+    """Refuse ``text`` before decoding when it is longer than ``max_chars`` or nests deeper than
+    :data:`MAX_JSON_DEPTH`.
+
+    Args:
+        text: What is about to be decoded.
+        what: Names it in the message (e.g. ``"reply"``).
+        max_chars: Length limit [characters]; None for none (the caller bounded the size already).
+
+    Raises:
+        VLMError: too long or too deep, saying which and the limit.
+    """
+    if max_chars is not None and len(text) > max_chars:
+        raise VLMError(f"{what} is {len(text)} characters long, more than the {max_chars} accepted: "
+                       f"{_excerpt(text)}")
+    depth = json_depth(text)
+    if depth > MAX_JSON_DEPTH:
+        raise VLMError(f"{what} nests brackets {depth} deep, more than the {MAX_JSON_DEPTH} accepted")
+
+
+def loads_bounded(text: str, what: str, max_chars: Optional[int] = MAX_REPLY_CHARS) -> Any:
+    """``json.loads(text)`` after :func:`check_json_bounds`.
+
+    Args:
+        text: The JSON text.
+        what: Names it in messages.
+        max_chars: Length limit [characters]; None for none.
+
+    Returns:
+        The decoded value.
+
+    Raises:
+        VLMError: too long or too deep.
+        ValueError: not JSON (as from :func:`json.loads`).
+    """
+    check_json_bounds(text, what, max_chars)
+    return _decoded(json.loads, text)
+
+
+def _decoded(decode, *args):
+    try:
+        return decode(*args)
+    except RecursionError:  # nesting the depth scan could not see (a stray quote in prose before it)
+        raise VLMError(f"JSON nested too deep to decode; at most {MAX_JSON_DEPTH} levels are accepted") from None
 
 
 def find_json_object(text: str) -> dict[str, Any]:
@@ -39,19 +123,21 @@ def find_json_object(text: str) -> dict[str, Any]:
         The decoded object.
 
     Raises:
-        VLMError: no JSON object in the text.
+        VLMError: no JSON object in the text, or the text is longer than :data:`MAX_REPLY_CHARS` or nests
+            deeper than :data:`MAX_JSON_DEPTH`.
     """
+    check_json_bounds(text, "reply")
     candidates: list[dict] = []
     stripped = text.strip()
     try:
-        whole = json.loads(stripped)
+        whole = _decoded(json.loads, stripped)
     except ValueError:
         whole = None
     if isinstance(whole, dict):
         return whole
     for block in _FENCE.findall(text):
         try:
-            value = json.loads(block.strip())
+            value = _decoded(json.loads, block.strip())
         except ValueError:
             continue
         if isinstance(value, dict):
@@ -59,7 +145,7 @@ def find_json_object(text: str) -> dict[str, Any]:
     decoder = json.JSONDecoder()
     for match in re.finditer(r"\{", text):
         try:
-            value, _ = decoder.raw_decode(text, match.start())
+            value, _ = _decoded(decoder.raw_decode, text, match.start())
         except ValueError:
             continue
         if isinstance(value, dict):

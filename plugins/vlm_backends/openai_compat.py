@@ -9,9 +9,13 @@ Known servers (``base_url`` / ``model`` / ``api_key_env``):
 * vLLM (``vllm serve MODEL``): ``http://127.0.0.1:8000/v1`` / the served model / any (no key needed).
 * LM Studio: ``http://127.0.0.1:1234/v1`` / the loaded model / any (no key needed).
 
-The API key is read from the environment variable NAMED by ``api_key_env`` at each request and sent as
-``Authorization: Bearer ...``; it is never stored on the backend, logged, or put into errors or ``raw``.
-When the variable is unset no ``Authorization`` header is sent (local servers need none). The image goes as
+The API key is read from the environment variable NAMED by ``api_key_env`` at each request, stripped of
+surrounding whitespace, and sent as ``Authorization: Bearer ...``; it is never stored on the backend, logged,
+or put into errors or ``raw`` (every error of :meth:`OpenAIBackend.ask` passes through
+:func:`~dextele.vlm.http.redact`). A key with non-ASCII or control characters is refused without being shown
+(:func:`~dextele.vlm.http.api_key_from_env`), and so is an ``api_key_env`` that looks like a key rather than a
+variable name (:func:`~dextele.vlm.http.looks_like_env_name`). When the variable is unset no
+``Authorization`` header is sent (local servers need none). The image goes as
 a base64 PNG ``data:`` URL in an ``image_url`` content part.
 """
 
@@ -19,8 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
-import re
 import time
 from typing import Any, ClassVar, Optional
 
@@ -30,7 +32,7 @@ from pydantic import Field, field_validator
 from dextele import hookimpl
 from dextele.errors import VLMError
 from dextele.vlm.base import ForceEstimate, GraspContext, VLMBackend
-from dextele.vlm.http import HTTPOptions, post_json, redact
+from dextele.vlm.http import HTTPOptions, api_key_from_env, looks_like_env_name, post_json, redact
 from dextele.vlm.image import png_data_url
 from dextele.vlm.parse import parse_reply
 from dextele.vlm.prompt import REPLY_SCHEMA, SYSTEM_PROMPT, build_prompt
@@ -65,8 +67,9 @@ class OpenAIOptions(HTTPOptions):
     @field_validator("api_key_env")
     @classmethod
     def _env_name(cls, value: str) -> str:
-        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", value):
-            raise ValueError("expected the NAME of an environment variable (letters, digits, _), not a key")
+        if not looks_like_env_name(value):
+            raise ValueError("looks like a key; pass the NAME of an environment variable that holds the key "
+                             "(letters, digits, _; e.g. OPENAI_API_KEY)")
         return value
 
 
@@ -76,7 +79,8 @@ def _message_text(data: Any, url: str) -> str:
     except (KeyError, IndexError, TypeError):
         raise VLMError(f"openai: {url}: reply has no choices[0].message.content") from None
     if isinstance(content, list):  # some servers return content parts
-        content = "".join(part.get("text", "") for part in content if isinstance(part, dict))
+        content = "".join(part["text"] for part in content
+                          if isinstance(part, dict) and isinstance(part.get("text"), str))
     if not isinstance(content, str) or not content.strip():
         raise VLMError(f"openai: {url}: reply content is empty")
     return content
@@ -124,10 +128,20 @@ class OpenAIBackend(VLMBackend):
 
         Raises:
             VLMError: the server failed (after retries) or its reply is unusable.
+            APIKeyError: the key's variable holds something that cannot be sent as a key.
         """
         start = time.perf_counter()
         body = self.payload(image, context)
-        key: Optional[str] = os.environ.get(self.options.api_key_env) or None
+        key: Optional[str] = api_key_from_env(self.options.api_key_env)
+        try:
+            estimate = self._ask(body, key, context)
+        except VLMError as exc:  # the safety net: whatever built the message, the key leaves as ***
+            raise VLMError(redact(str(exc), key)) from None
+        latency = time.perf_counter() - start
+        log.info("openai: %s -> %s %g g in %.3f s", self.options.model, estimate.category, estimate.force_g, latency)
+        return dataclasses.replace(estimate, latency_s=latency)
+
+    def _ask(self, body: dict[str, Any], key: Optional[str], context: GraspContext) -> ForceEstimate:
         headers = {"Authorization": f"Bearer {key}"} if key else {}
         state = "is set" if key else "is not set"
         data = post_json(
@@ -137,12 +151,9 @@ class OpenAIBackend(VLMBackend):
         )
         text = redact(_message_text(data, self.url), key)
         try:
-            estimate = parse_reply(text, context)
+            return parse_reply(text, context)
         except VLMError as exc:
             raise VLMError(f"openai: {self.url}: model {self.options.model!r}: {exc}") from None
-        latency = time.perf_counter() - start
-        log.info("openai: %s -> %s %g g in %.3f s", self.options.model, estimate.category, estimate.force_g, latency)
-        return dataclasses.replace(estimate, latency_s=latency)
 
 
 @hookimpl
