@@ -254,11 +254,9 @@ def fit_cmd(data_path, output, trees, max_depth, seed, as_json) -> None:
     """Fit the random forest (and the smooth model for mpc-casadi); report held-out R^2 per finger."""
     from dextele.grasp.forcemodel import ForceModelError, fit_force_models
     from dextele.grasp.policy import ACTUATORS
+    from dextele.io import read_npz
 
-    try:
-        data = dict(np.load(data_path))
-    except (OSError, ValueError) as exc:
-        raise ForceModelError(f"{data_path}: cannot read force data: {exc}") from None
+    data = read_npz(data_path, ForceModelError, "force data from `dextele grasp collect` (.npz)")
     command = "dextele grasp fit " + " ".join(shlex.quote(a) for a in sys.argv[3:]) if len(sys.argv) > 3 else ""
     models = fit_force_models(data, seed=seed, n_trees=trees, max_depth=max_depth, command=command)
     models.save(output)

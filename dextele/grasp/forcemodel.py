@@ -10,10 +10,16 @@ Both are fitted to logged ``(theta1 commanded [6], theta2 measured [6], F measur
 * :class:`SmoothForceModel` -- per actuator ``F = a * s * softplus((theta1 - theta2 - b) / s)``, three
   parameters per actuator fitted by least squares; the same formula evaluates on numpy arrays and on
   CasADi symbols.
+
+The file is a pickle of plain containers and numpy arrays, read with a restricted unpickler
+(:func:`load_force_models`): any other class or callable in it -- the way a pickle runs code -- is refused
+before it is called, so a ``--model`` file from anywhere cannot execute anything. The file is at most
+:data:`MAX_MODEL_BYTES` and every array is checked before use.
 """
 
 from __future__ import annotations
 
+import io
 import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +31,16 @@ from dextele.errors import InputError, require
 from dextele.io import atomic_write_bytes
 
 FORMAT = "dextele-force-model-v2"
+MAX_MODEL_BYTES = 256 * 1024 * 1024
+"""Largest force-model file read [bytes] (the built-in one is 1.4 MB)."""
+MAX_TREE_DEPTH = 256
+"""Deepest forest accepted (``predict`` descends this many levels)."""
+
+_ARRAY_GLOBALS = frozenset({
+    ("numpy", "dtype"),
+    ("numpy._core.numeric", "_frombuffer"),  # numpy >= 2: arrays pickled with protocol 5
+    ("numpy.core.numeric", "_frombuffer"),   # numpy 1.x
+})
 
 
 class ForceModelError(InputError):
@@ -196,7 +212,8 @@ class ForceModels:
     meta: dict[str, Any] = field(default_factory=dict)
 
     def save(self, path: Path | str) -> None:
-        """Write to ``path`` atomically (a pickle; load only files you made)."""
+        """Write to ``path`` atomically: a protocol-5 pickle of dicts, lists, numbers, strings and numpy
+        arrays, what :func:`load_force_models` accepts."""
         blob = {"format": FORMAT, "forest": self.rf.arrays(),
                 "smooth": {k: getattr(self.smooth, k).tolist() for k in ("a", "b", "s")}, "meta": self.meta}
         atomic_write_bytes(path, pickle.dumps(blob, protocol=pickle.HIGHEST_PROTOCOL))
@@ -212,30 +229,106 @@ def builtin_model_path() -> Path:
 _CACHE: dict[str, ForceModels] = {}
 
 
+class _ArraysOnlyUnpickler(pickle.Unpickler):
+    """Unpickles dicts, lists, numbers, strings and numpy arrays; refuses every other global."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) not in _ARRAY_GLOBALS:
+            raise pickle.UnpicklingError(f"it refers to {module}.{name}; only numpy arrays and plain values "
+                                         "are accepted")
+        return super().find_class(module, name)
+
+
+def _read_blob(path: Path) -> Any:
+    try:
+        size = path.stat().st_size
+        if size > MAX_MODEL_BYTES:
+            raise ForceModelError(f"{path}: {size} bytes, more than the {MAX_MODEL_BYTES} accepted for a "
+                                  "force-model file")
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ForceModelError(f"{path}: cannot read the force model: {exc.strerror}") from None
+    try:
+        return _ArraysOnlyUnpickler(io.BytesIO(data)).load()
+    except Exception as exc:  # a broken or hostile pickle fails in many ways; every one is this error
+        reason = str(exc).splitlines()[0] if str(exc) else ""
+        raise ForceModelError(f"{path}: not a DexTele force-model file ({type(exc).__name__}: {reason[:200]})"
+                              ) from None
+
+
+def _array(path: Path, field: str, value: Any, kinds: str, ndim: int) -> np.ndarray:
+    if not isinstance(value, np.ndarray) or value.dtype.kind not in kinds or value.ndim != ndim or value.size == 0:
+        got = (f"{value.dtype} array of shape {list(value.shape)}" if isinstance(value, np.ndarray)
+               else type(value).__name__)
+        raise ForceModelError(f"{path}: {field}: {got}; expected a non-empty {ndim}-D "
+                              f"{'integer' if kinds == 'iu' else 'float'} array")
+    return value
+
+
+def _checked_forest(path: Path, forest: Any) -> RFForceModel:
+    """The forest of a model file, its node arrays checked to be consistent (so ``predict`` stays in bounds)."""
+    if not isinstance(forest, dict):
+        raise ForceModelError(f"{path}: forest: {type(forest).__name__}; expected a mapping of node arrays")
+    missing = [k for k in ("feature", "threshold", "left", "right", "value", "roots", "depth") if k not in forest]
+    if missing:
+        raise ForceModelError(f"{path}: forest: missing {', '.join(missing)}")
+    nodes = {k: _array(path, f"forest.{k}", forest[k], "iu" if k in ("feature", "left", "right") else "f", 1)
+             for k in ("feature", "threshold", "left", "right", "value")}
+    roots = _array(path, "forest.roots", forest["roots"], "iu", 2)
+    n = len(nodes["feature"])
+    for k, v in nodes.items():
+        if len(v) != n:
+            raise ForceModelError(f"{path}: forest.{k}: {len(v)} nodes; expected {n} like forest.feature")
+    for k, v, hi in (("feature", nodes["feature"], 3), ("left", nodes["left"], n), ("right", nodes["right"], n),
+                     ("roots", roots, n)):
+        if v.min() < 0 or v.max() >= hi:
+            raise ForceModelError(f"{path}: forest.{k}: values {v.min()}..{v.max()}; expected 0..{hi - 1}")
+    if roots.shape[0] != 6:
+        raise ForceModelError(f"{path}: forest.roots: shape {list(roots.shape)}; expected [6, trees]")
+    if np.isnan(nodes["threshold"]).any() or not np.isfinite(nodes["value"]).all():
+        raise ForceModelError(f"{path}: forest: NaN thresholds or non-finite values; expected finite numbers")
+    depth = forest["depth"]
+    if isinstance(depth, bool) or not isinstance(depth, int) or not 0 <= depth <= MAX_TREE_DEPTH:
+        raise ForceModelError(f"{path}: forest.depth: {depth!r}; expected an integer in 0..{MAX_TREE_DEPTH}")
+    return RFForceModel({**nodes, "roots": roots, "depth": depth})
+
+
+def _checked_smooth(path: Path, smooth: Any) -> SmoothForceModel:
+    if not isinstance(smooth, dict) or any(k not in smooth for k in ("a", "b", "s")):
+        raise ForceModelError(f"{path}: smooth: expected a mapping with a, b, s (6 numbers each)")
+    params = []
+    for k in ("a", "b", "s"):
+        try:
+            value = np.asarray(smooth[k], dtype=float)
+        except (TypeError, ValueError):
+            value = np.empty(0)
+        if value.shape != (6,) or not np.isfinite(value).all() or (k == "s" and (value <= 0).any()):
+            raise ForceModelError(f"{path}: smooth.{k}: expected 6 finite numbers{' > 0' if k == 's' else ''}")
+        params.append(value)
+    return SmoothForceModel(*params)
+
+
 def load_force_models(path: Optional[Path | str] = None) -> ForceModels:
     """Read a force-model file (the built-in one when None); cached per path.
 
+    Only dicts, lists, numbers, strings and numpy arrays are unpickled (a pickle naming any other class or
+    function is refused unexecuted), the file is at most :data:`MAX_MODEL_BYTES`, and the forest's node
+    arrays are checked to index each other in bounds.
+
     Raises:
-        ForceModelError: the file is missing or not a DexTele force-model file.
+        ForceModelError: the file is missing, too large, not a DexTele force-model file, or inconsistent,
+            naming the field.
     """
     path = Path(path) if path is not None else builtin_model_path()
     key = str(path.resolve())
     if key in _CACHE:
         return _CACHE[key]
-    try:
-        blob = pickle.loads(path.read_bytes())
-    except OSError as exc:
-        raise ForceModelError(f"{path}: cannot read the force model: {exc.strerror}") from None
-    except Exception as exc:
-        raise ForceModelError(f"{path}: not a DexTele force-model file ({type(exc).__name__}: {exc})") from None
+    blob = _read_blob(path)
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise ForceModelError(f"{path}: format: expected {FORMAT!r}")
-    smooth = SmoothForceModel(*(np.asarray(blob["smooth"][k], dtype=float) for k in ("a", "b", "s")))
-    try:
-        rf = RFForceModel(blob["forest"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ForceModelError(f"{path}: forest: malformed node arrays ({type(exc).__name__}: {exc})") from None
-    models = ForceModels(rf, smooth, blob.get("meta", {}))
+    meta = blob.get("meta", {})
+    models = ForceModels(_checked_forest(path, blob.get("forest")), _checked_smooth(path, blob.get("smooth")),
+                         meta if isinstance(meta, dict) else {})
     _CACHE[key] = models
     return models
 
