@@ -19,7 +19,8 @@ Steps, per side and frame:
    and filled like a gap.
 2. **Keypoint outliers.** Each bone (parent → child of the hand's 20 bones and the arm's upper arm and
    forearm) is compared with its last accepted vector; a bone whose vector moved by more than
-   ``(outlier_speed + outlier_bone_rate * length) * age / fps`` [m] is violated. A point is an outlier
+   ``(outlier_speed + rate * length) * age / fps`` [m] is violated (``rate``: ``outlier_bone_rate`` for
+   fingers, ``outlier_arm_rate`` for the arm). A point is an outlier
    (``keypoint_outlier``) when every bone at it is violated (a leaf: its one bone, unless its parent is the
    outlier). The shoulder is never one: it defines the torso frame.
 3. **Gap filling.** Rejected points and frames, and missing part-frames of at most ``max_gap`` frames
@@ -59,9 +60,11 @@ _TRUSTED = 2  # consecutive consistent frames before a reference is enforced
 class OneEuroParams:
     """One-Euro filter parameters for positions in metres (see :class:`~dextele.motion.filters.OneEuroFilter`).
 
-    The defaults (1 Hz, 10 Hz per m/s, 1 Hz) at 30 fps: a still hand is smoothed with a 160 ms time
-    constant (jitter of a few millimetres removed); at 0.1 m/s the cutoff is 2 Hz and the lag 2.4 frames
-    (8 mm); at 1 m/s it is 11 Hz and the lag 0.4 frames (14 mm) -- fast motion passes nearly unlagged.
+    The defaults (1 Hz, 40 Hz per m/s, 1 Hz) at 30 fps: a still point is smoothed with a 160 ms time
+    constant; at 0.1 m/s the cutoff is 5 Hz and the lag 1.0 frame (3 mm); at 1 m/s 41 Hz and 0.1 frame.
+    On synthetic clips with 6 / 10 mm of white noise they cut the hand-point error from 6.0 / 10.0 to
+    4.9 / 7.4 mm RMS; beta = 10 (the earlier capture default) lags so much on hand motion that the error
+    grows at low noise (3 mm: 3.0 -> 6.5 mm).
 
     Attributes:
         min_cutoff: Cutoff at rest [Hz].
@@ -70,7 +73,7 @@ class OneEuroParams:
     """
 
     min_cutoff: float = 1.0
-    beta: float = 10.0
+    beta: float = 40.0
     d_cutoff: float = 1.0
 
     def make(self) -> OneEuroFilter:
@@ -89,7 +92,8 @@ class ConditioningParams:
         max_wrist_angle: Largest angle between the forearm and wrist → middle MCP for a flip candidate [rad]
             (wrist flexion/extension is at most about 80 deg; 100 deg leaves margin for estimation error).
         outlier_speed: Speed of a point relative to its parent always allowed [m/s].
-        outlier_bone_rate: Bone angular rate always allowed, times the bone length [rad/s].
+        outlier_bone_rate: Finger bone angular rate always allowed, times the bone length [rad/s].
+        outlier_arm_rate: The same for the upper arm and forearm [rad/s] (fast reaching stays under 10).
         max_gap: Longest run of missing frames that is interpolated [frames]; also the age after which a
             reference expires.
     """
@@ -98,6 +102,7 @@ class ConditioningParams:
     max_wrist_angle: float = np.deg2rad(100.0)
     outlier_speed: float = 0.9
     outlier_bone_rate: float = 30.0
+    outlier_arm_rate: float = 15.0
     max_gap: int = 5
 
 
@@ -214,8 +219,10 @@ class _SideDetector:
                 hand[:] = np.nan
                 have_hand = False
             ref.update(R[None], np.array([not jump]), np.array([consistent]))
-        hand_out = self._outliers(hand, HAND_PARENT, self.hand_bones, have_hand, root_can_fail=True)
-        arm_out = self._outliers(arm, ARM_PARENT, self.arm_bones, have_arm, root_can_fail=False)
+        hand_out = self._outliers(hand, HAND_PARENT, self.hand_bones, have_hand, self.p.outlier_bone_rate,
+                                  root_can_fail=True)
+        arm_out = self._outliers(arm, ARM_PARENT, self.arm_bones, have_arm, self.p.outlier_arm_rate,
+                                 root_can_fail=False)
         hand[hand_out] = np.nan
         arm[arm_out] = np.nan
         return hand, arm, {"hand_flip": flip, "hand_jump": jump, "hand_outliers": hand_out,
@@ -225,7 +232,7 @@ class _SideDetector:
         return forearm is None or float(np.arccos(np.clip(R[:, 0] @ forearm, -1, 1))) <= self.p.max_wrist_angle
 
     def _outliers(self, pts: np.ndarray, parent: tuple[int, ...], ref: _Reference, present: bool,
-                  root_can_fail: bool) -> np.ndarray:
+                  bone_rate: float, root_can_fail: bool) -> np.ndarray:
         """bool [P]: points of a tree that are outliers (module docstring, step 2); updates ``ref``."""
         n = len(parent)
         flagged = np.zeros(n, dtype=bool)
@@ -236,7 +243,7 @@ class _SideDetector:
         par = np.array(parent[1:])
         bones = pts[child] - pts[par]
         length = np.linalg.norm(ref.value, axis=-1)
-        allowed = (self.p.outlier_speed + self.p.outlier_bone_rate * length) * ref.age / self.fps
+        allowed = (self.p.outlier_speed + bone_rate * length) * ref.age / self.fps
         moved = np.linalg.norm(bones - ref.value, axis=-1)
         violated = ref.active(self.p.max_gap + 1) & (moved > allowed)
         incident = [[] for _ in range(n)]  # bone indices at each point

@@ -8,8 +8,10 @@ no hand points exist, from the source's own wrist orientation).
 
 from __future__ import annotations
 
+import io
 import os
 import pickle
+import pickletools
 from pathlib import Path
 
 from typing import Mapping
@@ -17,8 +19,9 @@ from typing import Mapping
 import numpy as np
 
 from dextele.errors import MotionError, require
-from dextele.io import read_npz
-from dextele.motion.format import SIDES, Motion
+from dextele.io import max_input_bytes, over_cap, read_npy, read_npz
+from dextele.motion.conditioning import condition_motion, fill_gaps as _fill_gaps
+from dextele.motion.format import FPS_RANGE, SIDES, Motion, check_coordinates
 from dextele.motion.rotations import quat_to_matrix, rot_x, rot_y, rot_z
 from dextele.motion.skeleton import arm_quats, hand_frames, unit as unit_vector
 
@@ -39,23 +42,11 @@ def _to_torso(points: np.ndarray, origin: np.ndarray, R_src_torso: np.ndarray) -
     return np.einsum("tji,tpj->tpi", R_src_torso, points - origin[:, None])
 
 
-def _fill_gaps(x: np.ndarray, max_gap: int) -> np.ndarray:
-    """Linearly interpolate runs of missing frames (all-NaN [T, ...] frames) of at most ``max_gap`` frames
-    between two valid frames; longer runs and runs at the ends stay NaN."""
-    x = x.copy()
-    ok = np.isfinite(x).reshape(len(x), -1).all(-1)
-    idx = np.flatnonzero(ok)
-    for a, b in zip(idx[:-1], idx[1:]):
-        gap = b - a - 1
-        if 0 < gap <= max_gap:
-            w = (np.arange(1, gap + 1) / (gap + 1)).reshape((-1,) + (1,) * (x.ndim - 1))
-            x[a + 1:b] = x[a] * (1 - w) + x[b] * w
-    x[~np.isfinite(x).reshape(len(x), -1).all(-1)] = np.nan
-    return x
-
-
-def _assemble(fps: float, meta: dict, arm: dict, hand: dict, R_hand: dict | None = None) -> Motion:
-    """Build a Motion: quats from points, whole-frame NaN where anything of a part is missing."""
+def _assemble(fps: float, meta: dict, arm: dict, hand: dict, R_hand: dict | None = None,
+              view_axis: np.ndarray | None = None) -> Motion:
+    """Build a Motion: quats from points, whole-frame NaN where anything of a part is missing, then conditioned
+    (:func:`~dextele.motion.conditioning.condition_motion`; ``view_axis`` [T, 3]: the camera's in the torso
+    frame, where known)."""
     fields = {}
     for side in SIDES:
         a = np.asarray(arm[side], dtype=float).copy()
@@ -71,7 +62,7 @@ def _assemble(fps: float, meta: dict, arm: dict, hand: dict, R_hand: dict | None
         a[lost] = np.nan
         q[lost] = np.nan
         fields[f"{side}_arm_pos"], fields[f"{side}_arm_quat"], fields[f"{side}_hand_pos"] = a, q, h
-    return Motion(fps=float(fps), meta=meta, **fields)
+    return condition_motion(Motion(fps=float(fps), meta=meta, **fields), view_axis=view_axis)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -229,13 +220,23 @@ def mediapipe_to_motion(d: Mapping[str, np.ndarray], source: str, max_gap: int =
     for key in need:
         if key not in d:
             raise MotionError(f"{path}: {key}: missing key; expected {', '.join(need)} (+ fps, pose_world_visibility)")
-    pose = np.asarray(d["pose_world_landmarks"], dtype=float)
-    if pose.ndim != 3 or pose.shape[1:] != (33, 3):
-        raise MotionError(f"{path}: pose_world_landmarks: shape {list(pose.shape)}; expected [T, 33, 3]")
+    pose = _numbers(d["pose_world_landmarks"], path, "pose_world_landmarks")
+    if pose.ndim != 3 or pose.shape[1:] != (33, 3) or len(pose) == 0:
+        raise MotionError(f"{path}: pose_world_landmarks: shape {list(pose.shape)}; expected [T, 33, 3], T >= 1")
+    check_coordinates(pose, path, "pose_world_landmarks")
     T = len(pose)
-    vis = np.asarray(d["pose_world_visibility"], dtype=float) if "pose_world_visibility" in d \
+    vis = _numbers(d["pose_world_visibility"], path, "pose_world_visibility") if "pose_world_visibility" in d \
         else np.ones((T, 33))
-    fps = float(d["fps"]) if "fps" in d else 30.0
+    if vis.shape != (T, 33):
+        raise MotionError(f"{path}: pose_world_visibility: shape {list(vis.shape)}; expected [{T}, 33]")
+    hand_raw = {}
+    for side in SIDES:
+        key = f"{side}_hand_world_landmarks"
+        hand_raw[side] = _numbers(d[key], path, key)
+        if hand_raw[side].shape != (T, 21, 3):
+            raise MotionError(f"{path}: {key}: shape {list(hand_raw[side].shape)}; expected [{T}, 21, 3]")
+        check_coordinates(hand_raw[side], path, key)
+    fps = _fps(d["fps"], path) if "fps" in d else 30.0
     hips_ok = (vis[:, 23] > min_visibility) & (vis[:, 24] > min_visibility)
     up = np.where(hips_ok[:, None], (pose[:, 11] + pose[:, 12]) / 2 - (pose[:, 23] + pose[:, 24]) / 2,
                   np.array([0.0, -1.0, 0.0]))
@@ -254,15 +255,13 @@ def mediapipe_to_motion(d: Mapping[str, np.ndarray], source: str, max_gap: int =
         across = hp[:, 2] - hp[:, 1]
         y = unit_vector(across - np.sum(across * x, -1, keepdims=True) * x)
         R_hand[side] = np.stack([x, y, np.cross(x, y)], axis=-1)
-        raw = np.asarray(d[f"{side}_hand_world_landmarks"], dtype=float)
-        if raw.shape != (T, 21, 3):
-            raise MotionError(f"{path}: {side}_hand_world_landmarks: shape {list(raw.shape)}; expected [{T}, 21, 3]")
+        raw = hand_raw[side]
         local = np.einsum("tji,tpj->tpi", R, raw - raw[:, :1])  # torso axes, wrist at 0
         local = _fill_gaps(local, max_gap)
         arm[side] = a
         hand[side] = a[:, 2:3] + local
     meta = {"source": "mediapipe", "file": str(path), "max_gap": max_gap, "min_visibility": min_visibility}
-    return _assemble(fps, meta, arm, hand, R_hand)
+    return _assemble(fps, meta, arm, hand, R_hand, view_axis=R[:, 2])  # MediaPipe z (depth) in torso axes
 
 
 # --------------------------------------------------------------------------------------------------
@@ -294,8 +293,11 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y") ->
     """
     path = Path(path)
     names, parents, offsets, channels, frame_time, motion = _parse_bvh(path)
-    pos, rot = _bvh_fk(parents, offsets, channels, motion)
-    pos = pos * unit
+    fps = _fps(1.0 / frame_time, path, "MOTION: Frame Time (as fps)")
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd offsets are refused just below
+        pos, rot = _bvh_fk(parents, offsets, channels, motion)
+        pos = pos * unit
+    check_coordinates(np.where(np.isnan(pos), np.inf, pos), str(path), "joint positions")
     idx = {}
     for key, aliases in _BVH_ALIASES.items():
         found = [names.index(a) for a in aliases if a in names]
@@ -322,11 +324,14 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y") ->
         R_hand[side] = np.einsum("tji,tjk->tik", R, R_world_hand)
         hand[side] = np.full((T, 21, 3), np.nan)
     meta = {"source": "bvh", "file": str(path), "unit_m": unit, "joints": {s: list(BVH_ARM_NAMES[s]) for s in SIDES}}
-    return _assemble(1.0 / frame_time, meta, arm, hand, R_hand)
+    return _assemble(fps, meta, arm, hand, R_hand)
 
 
 def _parse_bvh(path: Path):
+    cap = max_input_bytes(MotionError)
     try:
+        if path.stat().st_size > cap:
+            raise MotionError(over_cap(str(path), "BVH text", path.stat().st_size, cap))
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise MotionError(f"{path}: cannot read ({exc}); expected a BVH text file") from None
@@ -369,6 +374,8 @@ def _parse_bvh(path: Path):
                 raise MotionError(f"{path}: unexpected word {tok!r} in HIERARCHY")
         n_frames = int(tokens[i + 2])
         frame_time = float(tokens[i + 5])
+        if not 0 < frame_time < np.inf:
+            raise ValueError(f"Frame Time {tokens[i + 5]!r} is not a positive number of seconds")
         values = np.array(tokens[i + 6:], dtype=float)
     except (IndexError, ValueError) as exc:
         raise MotionError(f"{path}: malformed BVH ({exc}); expected HIERARCHY ... MOTION Frames: N Frame Time: dt") from None
@@ -433,6 +440,7 @@ def motion_from_hand_joints(joints: np.ndarray, fps: float, side: str = "right",
     j = np.asarray(joints, dtype=float)
     if j.ndim != 3 or j.shape[1:] != (21, 3):
         raise MotionError(f"{source}: joints: shape {list(j.shape)}; expected [T, 21, 3]")
+    check_coordinates(j, source, "joints")
     R = CAMERA_TO_TORSO if R_torso_src is None else np.asarray(R_torso_src, dtype=float)
     j = j.copy()
     j[~np.isfinite(j).all(axis=(1, 2))] = np.nan
@@ -448,46 +456,231 @@ def motion_from_hand_joints(joints: np.ndarray, fps: float, side: str = "right",
         fields[f"{s}_arm_pos"] = nan_arm
         fields[f"{s}_arm_quat"] = np.full((T, 3, 4), np.nan)
         fields[f"{s}_hand_pos"] = hand if s == side else np.full((T, 21, 3), np.nan)
-    return Motion(fps=fps, meta={"source": source, "side": side, "R_torso_src": R.tolist()}, **fields)
+    return condition_motion(Motion(fps=fps, meta={"source": source, "side": side, "R_torso_src": R.tolist()},
+                                   **fields), view_axis=R[:, 2])  # the camera's depth axis
 
 
 def read_hand_pickle(path: os.PathLike | str, fps: float = 30.0, side: str = "right") -> Motion:
     """A pickle or ``.npy`` holding 21-joint hand points: an array [T, 21, 3] or a list of [21, 3] arrays
     (e.g. dex-retargeting's MediaPipe ``human_joint_right.pkl``; camera axes, see
-    :func:`motion_from_hand_joints`)."""
+    :func:`motion_from_hand_joints`). Pickles are read by :func:`load_data_pickle`."""
     path = Path(path)
-    data = _load_pickle(path) if path.suffix != ".npy" else np.load(path, allow_pickle=False)
-    try:
-        arr = np.stack([np.asarray(x, dtype=float) for x in data]) if isinstance(data, (list, tuple)) \
-            else np.asarray(data, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise MotionError(f"{path}: cannot read hand joints ({exc}); expected [T, 21, 3] or a list of [21, 3]") from None
-    return motion_from_hand_joints(arr, fps, side, source=str(path))
+    data = read_npy(path, MotionError, "hand joints [T, 21, 3]") if path.suffix.lower() == ".npy" \
+        else load_data_pickle(path)
+    return _hand_joints_motion(path, data, fps, side)
 
 
 def read_dexycb_pickle(path: os.PathLike | str, fps: float = 30.0, side: str = "right") -> Motion:
     """The DexYCB sample pickle (``world_hand_joints`` [T, 21, 3] metres, MANO order).
 
     DexYCB's world frame is its calibrated camera rig's, not a body frame; its axes are taken as camera axes
-    (:data:`CAMERA_TO_TORSO`). The file records no frame rate (DexYCB records at 30 fps).
+    (:data:`CAMERA_TO_TORSO`). The file records no frame rate (DexYCB records at 30 fps). The pickle is read
+    by :func:`load_data_pickle`.
     """
     path = Path(path)
-    data = _load_pickle(path)
+    return _dexycb_motion(path, load_data_pickle(path), fps, side)
+
+
+def _hand_joints_motion(path: Path, data, fps: float, side: str) -> Motion:
+    """:func:`read_hand_pickle` on already loaded ``data`` (an array or a list of [21, 3] arrays)."""
+    expected = "expected [T, 21, 3] numbers or a list of [21, 3] arrays"
+    if isinstance(data, (list, tuple)):
+        if not data:
+            raise MotionError(f"{path}: hand joints: an empty {type(data).__name__}; {expected}")
+        frames = []
+        for i, item in enumerate(data):
+            try:
+                frame = np.asarray(item)
+            except ValueError:  # ragged nested lists
+                frame = None
+            if frame is None or frame.shape != (21, 3):
+                got = f"shape {list(frame.shape)}" if frame is not None else "ragged"
+                raise MotionError(f"{path}: hand joints: item {i} has {got}; {expected}")
+            frames.append(frame)
+        data = np.stack(frames)
+    if not isinstance(data, np.ndarray):
+        raise MotionError(f"{path}: hand joints: a {type(data).__name__}; {expected}")
+    return motion_from_hand_joints(_numbers(data, str(path), "hand joints"), _fps(fps, path), side,
+                                   source=str(path))
+
+
+def _dexycb_motion(path: Path, data, fps: float, side: str) -> Motion:
+    """:func:`read_dexycb_pickle` on already loaded ``data``."""
     if not isinstance(data, dict) or "world_hand_joints" not in data:
         keys = ", ".join(map(str, data.keys())) if isinstance(data, dict) else type(data).__name__
         raise MotionError(f"{path}: world_hand_joints: missing; expected the DexYCB sample layout (got {keys})")
-    m = motion_from_hand_joints(np.asarray(data["world_hand_joints"], dtype=float), fps, side, source=str(path))
+    joints = data["world_hand_joints"]
+    if not isinstance(joints, np.ndarray):
+        raise MotionError(f"{path}: world_hand_joints: a {type(joints).__name__}; expected an array [T, 21, 3]")
+    m = motion_from_hand_joints(_numbers(joints, str(path), "world_hand_joints"), _fps(fps, path), side,
+                                source=str(path))
     return m.replace(meta=m.meta | {"source": "dexycb", "file": str(path), "fps_assumed": fps})
 
 
-def _load_pickle(path: Path):
+def _numbers(value, source: str, key: str) -> np.ndarray:
+    """``value`` as a float array, or a MotionError unless it holds real numbers (ints or floats)."""
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iuf":
+        raise MotionError(f"{source}: {key}: dtype {arr.dtype}; expected real numbers")
+    return arr.astype(float)
+
+
+def _fps(value, path: Path | str, key: str = "fps") -> float:
+    """A frame rate [Hz] within :data:`~dextele.motion.format.FPS_RANGE`, or a MotionError naming ``path``."""
+    arr = np.asarray(value)
+    if arr.ndim != 0 or arr.dtype.kind not in "iuf":
+        raise MotionError(f"{path}: {key}: got {value!r}; expected a real scalar [Hz]")
+    fps = float(arr)
+    if not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
+        raise MotionError(f"{path}: {key}: got {fps:g}; expected {FPS_RANGE[0]:g} <= fps <= {FPS_RANGE[1]:g} [Hz]")
+    return fps
+
+
+# --------------------------------------------------------------------------------------------------
+# Data-only pickles
+# --------------------------------------------------------------------------------------------------
+try:
+    from numpy._core import multiarray as _np_multiarray, numeric as _np_numeric
+except ImportError:  # numpy < 2
+    from numpy.core import multiarray as _np_multiarray, numeric as _np_numeric
+
+#: deepest nesting of containers accepted in a pickle (the datasets hold a dict of lists of arrays)
+MAX_PICKLE_DEPTH = 16
+#: an array's stand-in class: ``numpy.ndarray`` may be named only as the type that ``_reconstruct`` builds
+_NDARRAY = object()
+
+
+def _reconstruct(subtype, shape, dtype):
+    """``numpy``'s array reconstructor, for plain arrays of at most one element (pickles ask for ``(0,)``;
+    the data comes with the state that follows)."""
+    if subtype is not _NDARRAY or not isinstance(shape, tuple) or len(shape) != 1 or shape[0] not in (0, 1):
+        raise pickle.UnpicklingError(f"_reconstruct({shape!r}): expected a plain numpy array of shape (0,)")
+    return _np_multiarray._reconstruct(np.ndarray, shape, dtype)
+
+
+def _latin1(text, encoding):
+    """``_codecs.encode`` as protocol-2 pickles use it for bytes (``latin1`` only)."""
+    if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
+        raise pickle.UnpicklingError(f"_codecs.encode(..., {encoding!r}): expected latin1 text")
+    return text.encode("latin1")
+
+
+#: every global a motion pickle may name, and what it resolves to
+PICKLE_GLOBALS = {
+    ("numpy", "ndarray"): _NDARRAY,
+    ("numpy", "dtype"): np.dtype,
+    ("numpy._core.multiarray", "_reconstruct"): _reconstruct,
+    ("numpy.core.multiarray", "_reconstruct"): _reconstruct,
+    ("numpy._core.multiarray", "scalar"): _np_multiarray.scalar,
+    ("numpy.core.multiarray", "scalar"): _np_multiarray.scalar,
+    ("numpy._core.numeric", "_frombuffer"): _np_numeric._frombuffer,
+    ("numpy.core.numeric", "_frombuffer"): _np_numeric._frombuffer,
+    ("_codecs", "encode"): _latin1,
+    ("builtins", "set"): set,
+    ("builtins", "frozenset"): frozenset,
+    ("collections", "OrderedDict"): dict,
+}
+
+
+class _Disallowed(Exception):
+    """A pickle named a global outside :data:`PICKLE_GLOBALS`."""
+
+
+class _DataUnpickler(pickle.Unpickler):
+    """Resolves only :data:`PICKLE_GLOBALS`; anything else stops the load before it is called."""
+
+    def find_class(self, module: str, name: str):
+        try:
+            return PICKLE_GLOBALS[(module, name)]
+        except KeyError:
+            raise _Disallowed(f"{module}.{name}") from None
+
+
+def load_data_pickle(path: os.PathLike | str):
+    """Unpickle a motion data file, running no code from it.
+
+    Policy (``docs/frames.md``): a pickle may hold only numpy arrays (numeric or text), numpy scalars and
+    dtypes, and built-in containers and scalars (dict, list, tuple, set, str, bytes, int, float, bool,
+    None). Any other global (a class, a function such as ``os.system``) is refused before it is resolved,
+    with its name. Also refused: files over the input cap (:func:`dextele.io.max_input_bytes`), memo
+    indices a pickle of that size cannot have (the C unpickler would allocate for them), nesting deeper than
+    :data:`MAX_PICKLE_DEPTH`, reference cycles, and object arrays.
+
+    Args:
+        path: The pickle.
+
+    Returns:
+        The unpickled data.
+
+    Raises:
+        MotionError: one line naming the file and the reason.
+    """
+    path = Path(path)
+    cap = max_input_bytes(MotionError)
     try:
-        with open(path, "rb") as fh:
-            return pickle.load(fh)  # noqa: S301 - a data file the user names on the command line
+        size = path.stat().st_size
+        if size > cap:
+            raise MotionError(over_cap(str(path), "pickle", size, cap))
+        raw = path.read_bytes()
     except FileNotFoundError:
-        raise MotionError(f"{path}: no such file") from None
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ValueError) as exc:
-        raise MotionError(f"{path}: cannot unpickle ({type(exc).__name__}: {exc})") from None
+        raise MotionError(f"{path}: no such file; expected a pickle") from None
+    except OSError as exc:
+        raise MotionError(f"{path}: cannot read ({exc.strerror or exc}); expected a pickle") from None
+    expected = "expected a pickle of numpy arrays and built-in containers"
+    try:
+        for n_ops, (op, arg, _) in enumerate(pickletools.genops(raw)):
+            if op.name in ("PUT", "BINPUT", "LONG_BINPUT") and int(arg) > n_ops:
+                raise pickle.UnpicklingError(f"memo index {arg} at opcode {n_ops}")
+        data = _DataUnpickler(io.BytesIO(raw)).load()
+    except _Disallowed as exc:
+        raise MotionError(f"{path}: pickle: disallowed global {exc}; expected only numpy arrays, numpy scalars "
+                          f"and built-in containers (see docs/frames.md)") from None
+    except Exception as exc:  # noqa: BLE001 - only allow-listed callables run, so any failure means "not data"
+        reason = str(exc).splitlines()[0] if str(exc) else ""
+        raise MotionError(f"{path}: cannot unpickle ({type(exc).__name__}: {reason}); {expected}") from None
+    _check_pickled(data, path)
+    return data
+
+
+def _check_pickled(root, path: Path) -> None:
+    """Refuse unpickled data that nests too deeply, contains itself, holds object arrays, or would expand
+    past the input cap when turned into arrays (shared references count once per use, as numpy copies
+    them)."""
+    cap = max_input_bytes(MotionError)
+    numbers: dict[int, int] = {}  # id -> how many numbers the object expands to
+    open_ids: set[int] = set()  # containers on the current path
+    stack = [(root, 0)]
+    while stack:
+        obj, depth = stack[-1]
+        if id(obj) in numbers:
+            stack.pop()
+            continue
+        if isinstance(obj, dict):
+            children = list(obj.values())
+        elif isinstance(obj, (list, tuple, set, frozenset)):
+            children = list(obj)
+        else:
+            if isinstance(obj, np.ndarray) and obj.dtype.hasobject:
+                raise MotionError(f"{path}: pickle: an array of Python objects; expected numeric arrays")
+            numbers[id(obj)] = obj.size if isinstance(obj, np.ndarray) else 1
+            stack.pop()
+            continue
+        if id(obj) not in open_ids:
+            if depth >= MAX_PICKLE_DEPTH:
+                raise MotionError(f"{path}: pickle: containers nested deeper than {MAX_PICKLE_DEPTH}; expected "
+                                  f"a dict or list of arrays")
+            open_ids.add(id(obj))
+            for child in children:
+                if id(child) in open_ids:
+                    raise MotionError(f"{path}: pickle: a container holds itself; expected plain data")
+                if id(child) not in numbers:
+                    stack.append((child, depth + 1))
+            continue
+        open_ids.discard(id(obj))
+        numbers[id(obj)] = sum(numbers[id(c)] for c in children)
+        if numbers[id(obj)] * 8 > cap:
+            raise MotionError(over_cap(str(path), "pickle, as float64 arrays,", numbers[id(obj)] * 8, cap))
+        stack.pop()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -503,9 +696,12 @@ def read_any(path: os.PathLike | str, kind: str = "auto", fps: float | None = No
             kind = "bvh"
         elif suffix == ".npz":
             kind = "mediapipe"
-        elif suffix in (".pkl", ".pickle", ".npy"):
-            data = _load_pickle(path) if suffix != ".npy" else None
-            kind = "dexycb" if isinstance(data, dict) else "hand-joints"
+        elif suffix in (".pkl", ".pickle"):
+            data = load_data_pickle(path)  # read once; the layout follows from what it holds
+            reader = _dexycb_motion if isinstance(data, dict) else _hand_joints_motion
+            return {path.stem: reader(path, data, fps or 30.0, side)}
+        elif suffix == ".npy":
+            kind = "hand-joints"
         else:
             raise MotionError(f"{path}: cannot tell the layout from the extension {suffix!r}; pass --from "
                               f"sign|mediapipe|bvh|hand-joints|dexycb")
