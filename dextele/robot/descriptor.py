@@ -26,10 +26,11 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from dextele.errors import DescriptorError
+from dextele.robot.robot_yaml import read_robot_yaml
+from dextele.robot.urdf_file import check_urdf
 
 SIDES = ("left", "right")
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
@@ -37,7 +38,7 @@ ARM_POINTS = ("shoulder", "elbow", "wrist")
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)  # no NaN/inf in any number
 
 
 class ArmFrames(_Strict):
@@ -136,8 +137,9 @@ class CollisionSpec(_Strict):
 
 #: [rad/s] velocity limit of a joint whose URDF gives none (or 0) and robot.yaml sets none
 DEFAULT_MAX_VELOCITY = 1.0
-#: [1/s] acceleration limit per unit of velocity limit where robot.yaml sets none (full speed in 0.2 s)
-DEFAULT_ACCELERATION_PER_VELOCITY = 5.0
+#: [1/s] acceleration limit per unit of velocity limit where robot.yaml sets none: full speed in 0.1 s (for
+#: YuMi's 3.14 rad/s joints 31 rad/s², about 9 m/s² at a 0.3 m lever; ABB gives 11 m/s² at the TCP)
+DEFAULT_ACCELERATION_PER_VELOCITY = 10.0
 
 
 class RateLimits(_Strict):
@@ -301,7 +303,7 @@ class Robot:
     def max_acceleration(self) -> np.ndarray:
         """[N] acceleration limits [rad/s² or m/s²] of the actuated joints: ``robot.yaml``'s
         ``max_acceleration``, else :data:`DEFAULT_ACCELERATION_PER_VELOCITY` × :attr:`max_velocity` (full
-        speed reached in 0.2 s)."""
+        speed reached in 0.1 s)."""
         d = self.descriptor
         return np.array([d.max_acceleration.value_for(j, DEFAULT_ACCELERATION_PER_VELOCITY * v)
                          for j, v in zip(d.actuated_joints, self.max_velocity)], dtype=float)
@@ -379,17 +381,25 @@ class Robot:
 # URDF facts used by validation
 # --------------------------------------------------------------------------------------------------
 class UrdfInfo:
-    """The joint tree of a URDF, read with yourdfpy (no meshes loaded)."""
+    """The joint tree of a URDF, checked by :func:`~dextele.robot.urdf_file.check_urdf`, then read with
+    yourdfpy (no meshes loaded; its log lines silenced, the error is ours)."""
 
     def __init__(self, path: Path):
+        import logging
+
         import yourdfpy
 
         self.path = path
+        check_urdf(path)
+        log = logging.getLogger("yourdfpy.urdf")  # the logger yourdfpy's parser writes to
+        was_disabled, log.disabled = log.disabled, True
         try:
             urdf = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
                                       build_collision_scene_graph=False, load_collision_meshes=False)
         except Exception as exc:
-            raise DescriptorError(f"{path}: cannot parse URDF: {exc}") from exc
+            raise DescriptorError(f"{path}: cannot parse URDF: {str(exc).splitlines()[0]}") from None
+        finally:
+            log.disabled = was_disabled
         self._urdf = urdf
         self.links = [link.name for link in urdf.robot.links]
         self.joints = {j.name: j for j in urdf.robot.joints}
@@ -483,6 +493,8 @@ def _format_validation_error(file: Path, exc: ValidationError, model: type[BaseM
         return f"{file}: {loc}: unknown field; expected one of: {allowed}"
     msg = err["msg"].removeprefix("Value error, ")
     got = err.get("input")
+    if err["type"] == "finite_number":
+        return f"{file}: {loc}: {got!r} is not a finite number; expected a finite number"
     shown = "" if isinstance(got, (dict, list)) or got is None else f" (got {got!r})"
     return f"{file}: {loc or 'top level'}: {msg}{shown}"
 
@@ -511,12 +523,7 @@ def _model_at(model: type[BaseModel], loc: tuple) -> Optional[type[BaseModel]]:
 def peek_robot_name(folder: Path) -> str:
     """The ``name`` field of ``folder/robot.yaml`` without full validation (for plugin listing)."""
     path = Path(folder) / "robot.yaml"
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise DescriptorError(f"{path}: no such file; a robot folder must hold robot.yaml") from None
-    except yaml.YAMLError as exc:
-        raise DescriptorError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
+    data = read_robot_yaml(path)
     if not isinstance(data, dict) or not isinstance(data.get("name"), str):
         raise DescriptorError(f"{path}: name: missing; expected the robot's name as a string")
     return data["name"]
@@ -537,12 +544,7 @@ def load_descriptor(path: Path | str) -> Robot:
     path = Path(path).expanduser().resolve()
     if path.is_dir():
         path = path / "robot.yaml"
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise DescriptorError(f"{path}: no such file; expected a robot.yaml or a folder holding one") from None
-    except yaml.YAMLError as exc:
-        raise DescriptorError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
+    data = read_robot_yaml(path)
     if not isinstance(data, dict):
         raise DescriptorError(f"{path}: top level: expected a mapping of fields")
     try:

@@ -1,0 +1,291 @@
+"""Reading a URDF defensively, before yourdfpy or Pinocchio see it.
+
+:func:`check_urdf` refuses, each with one line ``<urdf>: <element>: <problem>; expected ...``, what would
+otherwise hang, crash or quietly produce NaN further on:
+
+* a file above :data:`URDF_MAX_BYTES` (refused unread), XML that is not well formed or nested deeper than
+  :data:`URDF_MAX_DEPTH`, a ``<!DOCTYPE>`` (no entity declaration, internal or external, is ever expanded);
+* missing names, duplicate link or joint names, unknown joint or geometry types, a ``<limit>``-less
+  revolute or prismatic joint, attributes urdfdom requires;
+* numbers that are not finite decimals (``nan``, ``inf``, ``1_0``), vectors of the wrong length, a zero
+  joint axis, ``lower > upper``, a negative velocity or effort limit;
+* a joint tree that is not a tree: a link with two parent joints, no root link or two of them, a cycle,
+  joints naming links that do not exist.
+
+:func:`resolve_mesh` finds a ``<mesh filename>`` the usual ways (``package://`` through
+``ROS_PACKAGE_PATH``, a folder of that package name above the robot, or the robot folder itself), and
+:func:`check_meshes` reports the first mesh that does not resolve. :func:`urdf_without_meshes` gives the
+URDF text without mesh geometry for consumers that need only the kinematics.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Optional
+
+from dextele.errors import DescriptorError
+
+#: [bytes] largest URDF read (16 MiB; the built-in ones are about 55 KiB); larger files are refused unread
+URDF_MAX_BYTES = 16 << 20
+#: deepest element nesting accepted (a URDF needs 5: robot/link/visual/geometry/box; urdfdom stops at 500)
+URDF_MAX_DEPTH = 64
+
+JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed", "floating", "planar")
+GEOMETRY_TYPES = ("box", "cylinder", "sphere", "mesh")
+_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+
+# element -> {attribute: (count of numbers, required)}; urdfdom's parser requires what is marked True
+_NUMERIC = {
+    "origin": {"xyz": (3, False), "rpy": (3, False)},
+    "axis": {"xyz": (3, False)},
+    "limit": {"lower": (1, False), "upper": (1, False), "effort": (1, True), "velocity": (1, True)},
+    "mimic": {"multiplier": (1, False), "offset": (1, False)},
+    "dynamics": {"damping": (1, False), "friction": (1, False)},
+    "safety_controller": {"soft_lower_limit": (1, False), "soft_upper_limit": (1, False),
+                          "k_position": (1, False), "k_velocity": (1, True)},
+    "calibration": {"rising": (1, False), "falling": (1, False)},
+    "mass": {"value": (1, True)},
+    "inertia": {k: (1, True) for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")},
+    "box": {"size": (3, True)},
+    "cylinder": {"radius": (1, True), "length": (1, True)},
+    "sphere": {"radius": (1, True)},
+    "mesh": {"scale": (3, False)},
+    "color": {"rgba": (4, True)},
+}
+
+
+class _NoDoctype(ET.TreeBuilder):
+    """An ElementTree builder that refuses any ``<!DOCTYPE>`` (and with it every entity declaration)."""
+
+    def doctype(self, name: str, pubid: Optional[str], system: Optional[str]) -> None:
+        raise ValueError("a <!DOCTYPE> declaration")
+
+
+def parse_urdf_xml(path: Path) -> ET.Element:
+    """The root element of a URDF file, read within :data:`URDF_MAX_BYTES` and without a DOCTYPE.
+
+    Raises:
+        DescriptorError: too large, unreadable, or not well-formed XML; one line naming the file.
+    """
+    size = path.stat().st_size
+    if size > URDF_MAX_BYTES:
+        raise DescriptorError(f"{path}: file size: {size} bytes; expected at most {URDF_MAX_BYTES} bytes "
+                              f"(16 MiB) for a URDF")
+    parser = ET.XMLParser(target=_NoDoctype())
+    try:
+        parser.feed(path.read_bytes())
+        return parser.close()
+    except ET.ParseError as exc:
+        raise DescriptorError(f"{path}: line {exc.position[0]}: not well-formed XML: {str(exc).split(':')[0]}; "
+                              f"expected a URDF (XML) file") from None
+    except ValueError as exc:
+        raise DescriptorError(f"{path}: {exc} is not allowed; expected a plain URDF without DTD or entities") from None
+
+
+def check_urdf(path: Path) -> ET.Element:
+    """Check a URDF's syntax, numbers and joint tree (see the module docstring); returns its root element.
+
+    Args:
+        path: The URDF file.
+
+    Raises:
+        DescriptorError: the first problem, as one line ``<urdf>: <element>: <problem>; expected ...``.
+    """
+    root = parse_urdf_xml(path)
+
+    def fail(where: str, problem: str) -> None:
+        raise DescriptorError(f"{path}: {where}: {problem}")
+
+    if root.tag != "robot":
+        fail("top level", f"<{root.tag}> element; expected <robot>")
+    if not root.get("name"):
+        fail("robot", "no name attribute; expected <robot name=\"...\">")
+    stack = [(root, 1)]
+    while stack:
+        element, depth = stack.pop()
+        if depth > URDF_MAX_DEPTH:
+            fail(f"<{element.tag}>", f"nested {depth} elements deep; expected at most {URDF_MAX_DEPTH}")
+        stack += [(child, depth + 1) for child in element]
+    links = _named(root, "link", fail)
+    joints = _named(root, "joint", fail)
+    for i, material in enumerate(root.findall("material")):
+        _check_numbers(material, f"material {material.get('name', i + 1)!r}", fail)
+    for name, link in links.items():
+        _check_numbers(link, f"link {name!r}", fail)
+        for tag in ("visual", "collision"):
+            for element in link.findall(tag):
+                _check_geometry(element, f"link {name!r}: <{tag}>", fail)
+    for name, joint in joints.items():
+        _check_joint(name, joint, links, fail)
+    _check_tree(links, joints, fail)
+    return root
+
+
+def _named(root: ET.Element, tag: str, fail) -> dict[str, ET.Element]:
+    """``{name: element}`` of the root's ``<link>`` or ``<joint>`` children; names present and unique."""
+    out: dict[str, ET.Element] = {}
+    for i, element in enumerate(root.findall(tag)):
+        name = element.get("name")
+        if not name:
+            fail(f"{tag} #{i + 1}", f"no name attribute; expected <{tag} name=\"...\">")
+        if name in out:
+            fail(f"{tag} {name!r}", f"name given twice; expected unique {tag} names")
+        out[name] = element
+    if tag == "link" and not out:
+        fail("robot", "no <link>; expected at least one link")
+    return out
+
+
+def _check_numbers(element: ET.Element, where: str, fail) -> None:
+    """Every numeric attribute below ``element`` (see ``_NUMERIC``) is present where required and finite."""
+    for child in element.iter():
+        for attribute, (count, required) in _NUMERIC.get(child.tag, {}).items():
+            text = child.get(attribute)
+            if text is None:
+                if required:
+                    fail(where, f"<{child.tag}> has no {attribute!r}; expected {count} number(s)")
+                continue
+            parts = text.split()
+            if len(parts) != count or not all(_NUMBER.fullmatch(p) for p in parts) or \
+                    not all(abs(float(p)) < float("inf") for p in parts):
+                fail(where, f"<{child.tag} {attribute}={text!r}> is not valid; expected {count} finite decimal "
+                            f"number{'s' if count > 1 else ''}")
+
+
+def _check_geometry(element: ET.Element, where: str, fail) -> None:
+    geometry = element.find("geometry")
+    shapes = list(geometry) if geometry is not None else []
+    if len(shapes) != 1 or shapes[0].tag not in GEOMETRY_TYPES:
+        found = ", ".join(f"<{s.tag}>" for s in shapes) or "none"
+        fail(where, f"geometry: {found}; expected one of {', '.join(GEOMETRY_TYPES)} inside <geometry>")
+    if shapes[0].tag == "mesh" and not shapes[0].get("filename"):
+        fail(where, "<mesh> has no filename; expected <mesh filename=\"...\">")
+
+
+def _check_joint(name: str, joint: ET.Element, links: dict[str, ET.Element], fail) -> None:
+    where = f"joint {name!r}"
+    kind = joint.get("type")
+    if kind not in JOINT_TYPES:
+        fail(where, f"type {kind!r}; expected one of {', '.join(JOINT_TYPES)}")
+    for tag in ("parent", "child"):
+        element = joint.find(tag)
+        link = element.get("link") if element is not None else None
+        if not link:
+            fail(where, f"no <{tag} link=...>; expected the {tag} link's name")
+        if link not in links:
+            fail(where, f"{tag} link {link!r} is not a link of this URDF; expected one of its <link> names")
+    _check_numbers(joint, where, fail)
+    axis = joint.find("axis")
+    if kind in ("revolute", "continuous", "prismatic") and axis is not None and axis.get("xyz") is not None:
+        if not any(float(v) for v in axis.get("xyz").split()):
+            fail(where, f"<axis xyz={axis.get('xyz')!r}> is zero; expected a non-zero axis")
+    limit = joint.find("limit")
+    if kind in ("revolute", "prismatic"):
+        if limit is None:
+            fail(where, f"{kind} joint without <limit>; expected <limit lower=... upper=... effort=... "
+                        f"velocity=...>")
+        lower, upper = float(limit.get("lower", 0)), float(limit.get("upper", 0))
+        if lower > upper:
+            fail(where, f"<limit> lower {lower} is above upper {upper}; expected lower <= upper")
+    if limit is not None:
+        for attribute in ("effort", "velocity"):
+            if float(limit.get(attribute)) < 0:
+                fail(where, f"<limit {attribute}={limit.get(attribute)!r}> is negative; expected a value >= 0")
+    mimic = joint.find("mimic")
+    if mimic is not None and not mimic.get("joint"):
+        fail(where, "<mimic> has no joint attribute; expected <mimic joint=\"...\">")
+
+
+def _check_tree(links: dict[str, ET.Element], joints: dict[str, ET.Element], fail) -> None:
+    """One root link, one parent joint per other link, every link reachable from the root (no cycle)."""
+    parent_joint: dict[str, str] = {}
+    children: dict[str, list[str]] = {name: [] for name in links}
+    for name, joint in joints.items():
+        parent, child = joint.find("parent").get("link"), joint.find("child").get("link")
+        if child in parent_joint:
+            fail(f"link {child!r}", f"child of two joints, {parent_joint[child]!r} and {name!r}; expected one "
+                                    f"parent joint per link (a URDF is a tree)")
+        parent_joint[child] = name
+        children[parent].append(child)
+    roots = [name for name in links if name not in parent_joint]
+    if len(roots) > 1:
+        fail("robot", f"{len(roots)} root links ({', '.join(map(repr, roots[:5]))}); expected exactly one link "
+                      f"that is no joint's child")
+    if not roots:
+        fail("robot", "no root link: every link is a joint's child, so the joints form a cycle; expected a tree")
+    reached, stack = {roots[0]}, [roots[0]]
+    while stack:
+        for child in children[stack.pop()]:
+            if child not in reached:
+                reached.add(child)
+                stack.append(child)
+    cut = next(name for name in links if name not in reached) if len(reached) < len(links) else None
+    if cut is not None:
+        fail(f"joint {parent_joint[cut]!r}", f"part of a cycle (link {cut!r} cannot be reached from the root "
+                                             f"link {roots[0]!r}); expected a tree")
+
+
+# --------------------------------------------------------------------------------------------------
+# meshes
+# --------------------------------------------------------------------------------------------------
+def mesh_candidates(filename: str, urdf_path: Path, robot_folder: Path) -> list[Path]:
+    """Where a ``<mesh filename>`` may be, in the order they are tried.
+
+    ``package://PKG/REST``: ``DIR/PKG/REST`` (or ``DIR/REST`` when ``DIR`` is named ``PKG``) for each
+    ``DIR`` on ``ROS_PACKAGE_PATH``; then, for the URDF's folder, the robot folder and each of their parent
+    folders ``A``: ``A/REST`` when ``A`` is named ``PKG``, and ``A/PKG/REST``; then ``REST`` relative to the
+    robot folder and to the URDF's folder. ``file://PATH`` and absolute paths: that path. Anything else:
+    relative to the URDF's folder.
+    """
+    if filename.startswith("file://"):
+        return [Path(filename[len("file://"):])]
+    if not filename.startswith("package://"):
+        return [urdf_path.parent / filename]
+    package, _, rest = filename[len("package://"):].partition("/")
+    out: list[Path] = []
+    for entry in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep):
+        if entry:
+            out += [Path(entry) / rest] if Path(entry).name == package else [Path(entry) / package / rest]
+    for start in dict.fromkeys((urdf_path.parent.resolve(), robot_folder.resolve())):
+        for folder in (start, *start.parents):
+            out += [folder / rest] if folder.name == package else []
+            out.append(folder / package / rest)
+    out += [robot_folder / rest, urdf_path.parent / rest]
+    return list(dict.fromkeys(out))
+
+
+def resolve_mesh(filename: str, urdf_path: Path, robot_folder: Path) -> Optional[Path]:
+    """The first existing file of :func:`mesh_candidates`, or None."""
+    return next((p for p in mesh_candidates(filename, urdf_path, robot_folder) if p.is_file()), None)
+
+
+def check_meshes(urdf_path: Path, robot_folder: Path) -> None:
+    """Every ``<mesh filename>`` of the URDF resolves (see :func:`mesh_candidates`).
+
+    Raises:
+        DescriptorError: one line naming the link, the filename and the paths tried.
+    """
+    for link in parse_urdf_xml(urdf_path).findall("link"):
+        for tag in ("visual", "collision"):
+            for mesh in link.findall(f"{tag}/geometry/mesh"):
+                filename = mesh.get("filename", "")
+                tried = mesh_candidates(filename, urdf_path, robot_folder)
+                if not any(p.is_file() for p in tried):
+                    shown = ", ".join(map(str, tried[:4])) + (f", ... ({len(tried) - 4} more)" if len(tried) > 4 else "")
+                    raise DescriptorError(
+                        f"{urdf_path}: link {link.get('name')!r}: <{tag}> mesh {filename!r} not found (tried {shown}); "
+                        f"expected the file there, or its package folder on ROS_PACKAGE_PATH")
+
+
+def urdf_without_meshes(urdf_path: Path) -> str:
+    """The URDF's text with every ``<visual>`` and ``<collision>`` that holds a mesh removed."""
+    root = parse_urdf_xml(urdf_path)
+    for link in root.iter("link"):
+        for tag in ("visual", "collision"):
+            for element in link.findall(tag):
+                if element.find("geometry/mesh") is not None:
+                    link.remove(element)
+    return ET.tostring(root, encoding="unicode")
