@@ -221,3 +221,20 @@ def test_streaming_is_causal(cut, seed):
     out_b = _stream(b, StreamingConditioner(FPS))
     for key in out_a:
         np.testing.assert_array_equal(out_a[key][:cut + 1], out_b[key][:cut + 1], err_msg=key)
+
+
+def test_motion_info_reports_repairs(tmp_path):
+    from click.testing import CliRunner
+
+    from dextele.cli import cli
+    from dextele.motion import save_motion
+
+    m = synthesize(4, FPS, seed=3)
+    path = tmp_path / "flipped.npz"
+    save_motion(condition_motion(_inject_flips(m, _flippable(m)[:2])), path)
+    out = CliRunner().invoke(cli, ["motion", "info", str(path)], catch_exceptions=False).output
+    assert "repaired frames: hand flip 0 left / 2 right, hand jump 0 left / 0 right" in out and "None" not in out
+    save_motion(m.replace(left_hand_pos=np.full_like(m.left_hand_pos, np.nan)), path)
+    out = CliRunner().invoke(cli, ["motion", "info", str(path)], catch_exceptions=False).output
+    assert "not conditioned; conditioning would repair: hand flip 0 left / 0 right" in out
+    assert "left: arm 0." in out and "hand missing" in out and "None" not in out

@@ -59,10 +59,17 @@ def info_cmd(file, as_json) -> None:
         return
     click.echo(f"{file}: {s['frames']} frames at {s['fps']:g} fps ({s['duration_s']:.2f} s), source {s['source']}")
     click.echo("  missing frames: " + ", ".join(f"{p} {n}" for p, n in s["missing"].items()))
+    c = s["conditioning"]
+    click.echo(f"  {'repaired frames' if c['recorded'] else 'not conditioned; conditioning would repair'}: "
+               + ", ".join(f"{reason.replace('_', ' ')} {n['left']} left / {n['right']} right"
+                           for reason, n in c["counts"].items())
+               + (f" (One-Euro {c['one_euro']})" if c["one_euro"] else ""))
     for side in ("left", "right"):
         d = s[side]
-        click.echo(f"  {side}: arm {d['arm_length_m']} m, hand {d['hand_length_m']} m, "
-                   f"wrist range {d['wrist_range_m']}, reach {d['reach_range']}")
+        arm = f"arm {d['arm_length_m']} m" if d["arm_length_m"] is not None else "arm missing"
+        hand = f"hand {d['hand_length_m']} m" if d["hand_length_m"] is not None else "hand missing"
+        wrist = f", wrist range {d['wrist_range_m']}, reach {d['reach_range']}" if d["wrist_range_m"] else ""
+        click.echo(f"  {side}: {arm}, {hand}{wrist}")
         angles = d["finger_angle_deg"]
         click.echo("    finger angle deg (min/median/max): " + ", ".join(
             f"{f} {a[0]:.0f}/{a[2]:.0f}/{a[4]:.0f}" if a else f"{f} -" for f, a in angles.items()))

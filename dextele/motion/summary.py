@@ -24,12 +24,15 @@ def summarise(motion: Motion) -> dict:
         ``hand_length_m`` (medians), ``wrist_range_m`` ([min xyz], [max xyz] in the torso frame),
         ``wrist_from_shoulder_range_m``, ``reach_range`` (wrist distance from the shoulder / arm length,
         min/max), ``hand_range_m`` (all 21 points) and ``finger_angle_deg`` (per finger min, p5, p50, p95,
-        max of the three-point angle; 180 = straight).
+        max of the three-point angle; 180 = straight); ``conditioning``: frames repaired per reason and side
+        (``counts``) and the One-Euro parameters, from ``meta`` when the clip was conditioned
+        (``recorded: true``), else what :func:`~dextele.motion.conditioning.condition_motion` would repair.
     """
     out = {
         "frames": motion.T, "fps": round(float(motion.fps), 4), "duration_s": round(motion.duration, 3),
         "missing": {p: int(motion.missing(p).sum()) for p in PARTS},
         "source": motion.meta.get("source"),
+        "conditioning": _conditioning(motion),
     }
     for side in SIDES:
         arm = motion.arm_pos(side)
@@ -56,3 +59,11 @@ def summarise(motion: Motion) -> dict:
 
 def _none(x: float):
     return None if not np.isfinite(x) else round(float(x), 4)
+
+
+def _conditioning(motion: Motion) -> dict:
+    from dextele.motion.conditioning import condition_motion
+
+    recorded = "conditioning" in motion.meta
+    record = (motion if recorded else condition_motion(motion)).meta["conditioning"]
+    return {"recorded": recorded, "counts": record["counts"], "one_euro": record["one_euro"]}
