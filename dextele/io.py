@@ -7,11 +7,14 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
+import lzma
 import os
 import re
 import tempfile
 import time
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Iterator
 
@@ -125,20 +128,213 @@ def atomic_savez(path: os.PathLike | str, **arrays) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+# --------------------------------------------------------------------------------------------------
+# Bounded reading of input files (docs/frames.md, "Reading untrusted files")
+# --------------------------------------------------------------------------------------------------
+#: Default cap on the memory one input file may expand to [bytes]: the members of an ``.npz`` after
+#: inflating (as their zip entries declare them, checked before inflating), one ``.npy`` array (as its
+#: header declares it, checked before allocating), a pickle file. ``DEXTELE_MAX_INPUT_BYTES`` overrides it.
+MAX_INPUT_BYTES = 1 << 30
+#: Deepest nesting of JSON arrays and objects accepted in input files (e.g. a motion's ``meta``).
+MAX_JSON_DEPTH = 64
+_READ_CHUNK = 1 << 24
+#: a JSON string literal, or an unterminated one up to the end (so a failed match never rescans the text)
+_JSON_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"?', re.DOTALL)
+#: what inflating a damaged or unsupported zip member raises
+_INFLATE_ERRORS = (zipfile.BadZipFile, zlib.error, lzma.LZMAError, EOFError, OSError, RuntimeError,
+                   NotImplementedError, ValueError)
+
+
+def max_input_bytes(error: type[Exception]) -> int:
+    """The input cap [bytes]: ``DEXTELE_MAX_INPUT_BYTES`` if set, else :data:`MAX_INPUT_BYTES`.
+
+    Args:
+        error: Exception class raised when the variable is not a positive integer.
+    """
+    raw = os.environ.get("DEXTELE_MAX_INPUT_BYTES")
+    if raw is None:
+        return MAX_INPUT_BYTES
+    if not raw.strip().isdigit() or int(raw) <= 0:
+        raise error(f"DEXTELE_MAX_INPUT_BYTES: {raw!r}; expected a positive whole number of bytes")
+    return int(raw)
+
+
+def over_cap(where: str, what: str, nbytes: int, cap: int) -> str:
+    """The message for input larger than the cap (``where``: file and field; ``what``: what is that big)."""
+    return (f"{where}: {what} of {nbytes} bytes exceeds the input cap of {cap} bytes; expected a smaller "
+            f"file (raise the cap with DEXTELE_MAX_INPUT_BYTES)")
+
+
 def read_npz(path: os.PathLike | str, error: type[Exception], expected: str) -> dict[str, np.ndarray]:
-    """All arrays of an ``.npz`` (no pickles), or one-line ``error`` naming the file and what was expected.
+    """All arrays of an ``.npz`` (no pickles), read within the input cap, or one-line ``error``.
+
+    Every member must be an ``.npy`` array. The sizes the zip entries declare are checked against
+    :func:`max_input_bytes` before anything is inflated, and each array's header against its entry before
+    the array is allocated (see :func:`read_npy_stream`).
 
     Args:
         path: The file.
         error: Exception class to raise (an :class:`~dextele.errors.InputError` subclass).
         expected: What the file should be, for the message (e.g. ``"a DexTele motion v1 .npz"``).
+
+    Returns:
+        ``{member name without .npy: array}`` in archive order.
     """
     path = Path(path)
+    cap = max_input_bytes(error)
+    arrays = {}
+    with _open_zip(path, error, expected) as archive:
+        infos = archive.infolist()
+        total = sum(info.file_size for info in infos)
+        if total > cap:
+            raise error(over_cap(str(path), f"{len(infos)} members, inflated", total, cap))
+        for info in infos:
+            if info.is_dir() or not info.filename.endswith(".npy"):
+                raise error(f"{path}: {info.filename}: not an .npy member; expected {expected} holding only "
+                            f".npy arrays")
+            key = info.filename[:-len(".npy")]
+            try:
+                with archive.open(info) as stream:
+                    arrays[key] = read_npy_stream(stream, info.file_size, f"{path}: {key}", error, cap)
+            except _INFLATE_ERRORS as exc:
+                raise error(f"{path}: {key}: cannot inflate ({_reason(exc)}); expected {expected}") from None
+    return arrays
+
+
+def npz_keys(path: os.PathLike | str, error: type[Exception], expected: str) -> list[str]:
+    """The array names of an ``.npz`` without inflating anything (from its zip directory), or ``error``.
+
+    Args:
+        path: The file.
+        error: Exception class to raise.
+        expected: What the file should be, for the message.
+    """
+    with _open_zip(Path(path), error, expected) as archive:
+        return [name[:-len(".npy")] if name.endswith(".npy") else name for name in archive.namelist()]
+
+
+def read_npy(path: os.PathLike | str, error: type[Exception], expected: str) -> np.ndarray:
+    """The array of an ``.npy`` file (no pickles), read within the input cap, or one-line ``error``.
+
+    Args:
+        path: The file.
+        error: Exception class to raise.
+        expected: What the file should be, for the message.
+    """
+    path = Path(path)
+    cap = max_input_bytes(error)
     try:
-        with np.load(path, allow_pickle=False) as npz:
-            return {key: npz[key] for key in npz.files}
+        with open(path, "rb") as stream:
+            return read_npy_stream(stream, os.fstat(stream.fileno()).st_size, str(path), error, cap)
     except FileNotFoundError:
         raise error(f"{path}: no such file; expected {expected}") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise error(f"{path}: not a readable .npz ({reason}); expected {expected}") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot read ({_reason(exc)}); expected {expected}") from None
+
+
+def read_npy_stream(stream, size: int, where: str, error: type[Exception], cap: int) -> np.ndarray:
+    """One ``.npy`` array from a binary stream of ``size`` bytes, checked before it is allocated.
+
+    The header (format 1.0 or 2.0) is parsed by ``numpy.lib.format``; arrays of Python objects are
+    refused (they would need unpickling), and so is a shape whose bytes exceed ``cap`` or what the stream
+    holds after the header. The data is then read in chunks straight into the array.
+
+    Args:
+        stream: Positioned at the start of the ``.npy`` bytes.
+        size: Bytes in the stream [bytes].
+        where: File (and member) for messages.
+        error: Exception class to raise.
+        cap: Largest array accepted [bytes].
+    """
+    fmt = np.lib.format
+    try:
+        version = fmt.read_magic(stream)
+        if version == (1, 0):
+            shape, fortran, dtype = fmt.read_array_header_1_0(stream)
+        elif version == (2, 0):
+            shape, fortran, dtype = fmt.read_array_header_2_0(stream)
+        else:
+            raise ValueError(f"format version {version[0]}.{version[1]}; only 1.0 and 2.0 are read")
+    except (ValueError, TypeError) as exc:
+        raise error(f"{where}: not a readable .npy array ({_reason(exc)}); expected an array written by "
+                    f"numpy.save") from None
+    if dtype.hasobject:
+        raise error(f"{where}: dtype {dtype} holds Python objects (pickled); expected numbers or text")
+    count = 1
+    for n in shape:
+        count *= n
+    nbytes = count * dtype.itemsize
+    if max(count, nbytes) > cap:
+        raise error(over_cap(where, f"shape {list(shape)} {dtype}", max(count, nbytes), cap))
+    held = size - stream.tell()
+    if nbytes > held:
+        raise error(f"{where}: header claims shape {list(shape)} {dtype} ({nbytes} bytes) but {held} bytes "
+                    f"follow it; expected a complete array")
+    flat = np.empty(count, dtype)
+    if nbytes:
+        view = memoryview(flat.view(np.uint8))
+        done = 0
+        while done < nbytes:
+            got = stream.readinto(view[done:done + _READ_CHUNK])
+            if not got:
+                raise error(f"{where}: data ends after {done} of {nbytes} bytes; expected a complete array")
+            done += got
+    return flat.reshape(shape[::-1]).T if fortran else flat.reshape(shape)
+
+
+def loads_json(text: str, error: type[Exception], where: str) -> object:
+    """Parse JSON from an input file, refusing nesting deeper than :data:`MAX_JSON_DEPTH` before parsing.
+
+    Args:
+        text: The JSON text.
+        error: Exception class to raise.
+        where: File and field for messages (e.g. ``"clip.npz: meta"``).
+    """
+    depth = json_depth(text)
+    if depth > MAX_JSON_DEPTH:
+        raise error(f"{where}: JSON nested {depth} levels deep; expected at most {MAX_JSON_DEPTH}")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise error(f"{where}: not valid JSON ({exc.msg} at char {exc.pos}); expected a JSON object") from None
+
+
+def json_depth(text: str) -> int:
+    """Deepest nesting of ``[`` and ``{`` in JSON ``text``, string literals skipped, without parsing it.
+
+    Linear in the length (one regular-expression pass, then a cumulative sum). On malformed text it may
+    over-count, never under-count, the depth a parser would reach before failing.
+    """
+    code = np.frombuffer(_JSON_STRING.sub("", text).encode("utf-8", "surrogatepass"), dtype=np.uint8)
+    step = np.isin(code, (ord("["), ord("{"))).astype(np.int64) - np.isin(code, (ord("]"), ord("}")))
+    return int(np.cumsum(step).max(initial=0))
+
+
+def _open_zip(path: Path, error: type[Exception], expected: str) -> zipfile.ZipFile:
+    """``zipfile.ZipFile(path)`` (its directory only), or one-line ``error`` saying what the file is."""
+    try:
+        return zipfile.ZipFile(path)
+    except FileNotFoundError:
+        raise error(f"{path}: no such file; expected {expected}") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise error(f"{path}: not a readable .npz ({_not_a_zip(path, exc)}); expected {expected}") from None
+
+
+def _not_a_zip(path: Path, exc: Exception) -> str:
+    """What a file that is not a zip archive seems to be."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(6)
+    except OSError:
+        return _reason(exc)
+    if not head:
+        return "the file is empty"
+    if head == b"\x93NUMPY":
+        return "it is a single .npy array, not a zip archive of them"
+    return "not a zip archive"
+
+
+def _reason(exc: Exception) -> str:
+    """First line of an exception's message (or its type name)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__

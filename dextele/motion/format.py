@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from dextele.errors import MotionError
-from dextele.io import atomic_savez, read_npz
+from dextele.io import atomic_savez, loads_json, read_npz
 
 FORMAT = "dextele-motion-v1"
 PARTS = ("left_arm", "right_arm", "left_hand", "right_hand")
@@ -30,6 +30,11 @@ ARRAY_KEYS = {
 KEYS = ("fps", *ARRAY_KEYS, "meta")
 #: a quaternion whose norm is further than this from 1 is rejected
 QUAT_NORM_TOLERANCE = 1e-3
+#: accepted frame rates [Hz] (slowest, fastest), bounds included
+FPS_RANGE = (1e-3, 1e4)
+#: a position coordinate further than this from the torso origin [m] is rejected (no body is that big;
+#: such values come from wrong units or corrupt files, and make solvers fail)
+MAX_COORDINATE_M = 1e3
 _SHAPE_TEXT = {(3, 3): "[T, 3, 3]", (3, 4): "[T, 3, 4]", (21, 3): "[T, 21, 3]"}
 
 
@@ -149,9 +154,12 @@ def validate_arrays(data: dict, source: str) -> None:
     """
     fps = np.asarray(data["fps"])
     if fps.ndim != 0 or not np.issubdtype(fps.dtype, np.number) or np.issubdtype(fps.dtype, np.complexfloating):
-        raise MotionError(f"{source}: fps: got {fps!r}; expected a real scalar > 0")
+        raise MotionError(f"{source}: fps: got shape {list(fps.shape)} dtype {fps.dtype}; expected a real scalar > 0")
     if not np.isfinite(fps) or fps <= 0:
         raise MotionError(f"{source}: fps: got {float(fps)}; expected a finite number > 0")
+    if not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
+        raise MotionError(f"{source}: fps: got {float(fps):g}; expected {FPS_RANGE[0]:g} <= fps <= "
+                          f"{FPS_RANGE[1]:g} [Hz]")
 
     T = None
     for key, tail in ARRAY_KEYS.items():
@@ -173,6 +181,8 @@ def validate_arrays(data: dict, source: str) -> None:
             t = int(np.argwhere(np.isinf(arr))[0][0])
             raise MotionError(f"{source}: {key}: infinite value in frame {t}; expected finite values "
                               f"(or a whole frame of NaN for a missing frame)")
+        if key.endswith("_pos"):
+            check_coordinates(arr, source, key)
         whole = nan.all(axis=(1, 2))
         partial = nan.any(axis=(1, 2)) & ~whole
         if partial.any():
@@ -194,6 +204,25 @@ def validate_arrays(data: dict, source: str) -> None:
             raise MotionError(f"{source}: {side}_arm_quat: frame {t} is "
                               f"{'missing' if quat_missing[t] else 'present'} but {side}_arm_pos is not; "
                               f"expected an arm's positions and orientations to be missing together")
+
+
+def check_coordinates(points: np.ndarray, source: str, key: str) -> None:
+    """Refuse positions further than :data:`MAX_COORDINATE_M` from the origin (NaN is ignored).
+
+    Args:
+        points: [T, ...] positions [m].
+        source: File name (or ``"Motion"``) that the message starts with.
+        key: The field, for the message.
+
+    Raises:
+        MotionError: one line naming the frame and the value.
+    """
+    with np.errstate(invalid="ignore"):
+        far = np.abs(np.asarray(points, dtype=float)) > MAX_COORDINATE_M
+    if far.any():
+        where = tuple(np.argwhere(far)[0])
+        raise MotionError(f"{source}: {key}: coordinate {float(points[where]):.3g} m in frame {where[0]}; "
+                          f"expected |x| <= {MAX_COORDINATE_M:g} m (positions in metres)")
 
 
 def load_motion(path: os.PathLike | str) -> Motion:
@@ -221,10 +250,7 @@ def load_motion(path: os.PathLike | str) -> Motion:
     if meta_raw.ndim != 0 or meta_raw.dtype.kind not in "US":
         raise MotionError(f"{path}: meta: dtype {meta_raw.dtype} shape {list(meta_raw.shape)}; "
                           f"expected a JSON string")
-    try:
-        meta = json.loads(str(meta_raw))
-    except json.JSONDecodeError as exc:
-        raise MotionError(f"{path}: meta: not valid JSON ({exc.msg} at char {exc.pos}); expected a JSON object") from None
+    meta = loads_json(str(meta_raw), MotionError, f"{path}: meta")
     if not isinstance(meta, dict):
         raise MotionError(f"{path}: meta: a JSON {type(meta).__name__}; expected a JSON object")
     return Motion(fps=float(data["fps"]), meta=meta, **{k: data[k] for k in ARRAY_KEYS})

@@ -297,7 +297,7 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y") ->
     with np.errstate(over="ignore", invalid="ignore"):  # absurd offsets are refused just below
         pos, rot = _bvh_fk(parents, offsets, channels, motion)
         pos = pos * unit
-    check_coordinates(np.where(np.isnan(pos), np.inf, pos), str(path), "joint positions")
+    check_coordinates(pos, str(path), "joint positions")
     idx = {}
     for key, aliases in _BVH_ALIASES.items():
         found = [names.index(a) for a in aliases if a in names]
@@ -379,6 +379,8 @@ def _parse_bvh(path: Path):
         values = np.array(tokens[i + 6:], dtype=float)
     except (IndexError, ValueError) as exc:
         raise MotionError(f"{path}: malformed BVH ({exc}); expected HIERARCHY ... MOTION Frames: N Frame Time: dt") from None
+    if not (np.isfinite(values).all() and all(np.isfinite(o).all() for o in offsets)):
+        raise MotionError(f"{path}: non-finite number (nan or inf) in OFFSET or MOTION; expected finite values")
     width = sum(len(c) for c in channels)
     if values.size != n_frames * width or n_frames == 0:
         raise MotionError(f"{path}: MOTION: {values.size} values for {n_frames} frames × {width} channels; "
@@ -590,6 +592,7 @@ class _DataUnpickler(pickle.Unpickler):
     """Resolves only :data:`PICKLE_GLOBALS`; anything else stops the load before it is called."""
 
     def find_class(self, module: str, name: str):
+        module = "builtins" if module == "__builtin__" else module  # protocol 0-2 pickles use Python 2's name
         try:
             return PICKLE_GLOBALS[(module, name)]
         except KeyError:

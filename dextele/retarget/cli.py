@@ -31,6 +31,7 @@ def resolve_robot(robot_name, robot_paths):
 def load_clips(paths) -> list[tuple[str, object]]:
     """``(name, Motion)`` for every clip in the files: DexTele motion v1 ``.npz``, or any layout that
     :func:`dextele.motion.readers.read_any` reads (Sign HDF5, MediaPipe landmarks, BVH, hand pickles)."""
+    from dextele.io import npz_keys
     from dextele.motion import load_motion
     from dextele.motion.readers import read_any
 
@@ -39,14 +40,7 @@ def load_clips(paths) -> list[tuple[str, object]]:
         p = Path(p)
         if not p.is_file():
             raise MotionError(f"{p}: no such file; expected a motion file (.npz, .h5, .bvh, .pkl)")
-        is_v1 = False
-        if p.suffix.lower() == ".npz":
-            try:
-                with np.load(p, allow_pickle=False) as z:
-                    is_v1 = "left_arm_pos" in z.files
-            except Exception as exc:
-                raise MotionError(f"{p}: not a readable .npz ({exc}); expected a DexTele motion v1 file") from None
-        if is_v1:
+        if p.suffix.lower() == ".npz" and "left_arm_pos" in npz_keys(p, MotionError, "a motion .npz"):
             clips.append((p.stem, load_motion(p)))
         else:
             clips.extend(read_any(p).items())

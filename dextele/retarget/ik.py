@@ -193,7 +193,12 @@ class _ArmSolver:
         cost = self.cost(arm, R_root_wrist)
         for _ in range(o["max_iterations"]):
             self.t_elbow.target_world = self._elbow_target(arm)
-            self.solver.solve(True)
+            try:
+                self.solver.solve(True)
+            except RuntimeError as exc:  # placo's QP failed (e.g. infeasible); no partial result to keep
+                reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise RetargetError(f"ik: {self.side} arm: the QP solver failed ({reason}) for wrist target "
+                                    f"{np.round(arm[2], 4).tolist()} m; expected reachable, finite targets") from None
             self.robot.update_kinematics()
             q_new = self.get_q()
             step = np.max(np.abs(q_new - q))
