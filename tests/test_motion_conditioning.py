@@ -238,3 +238,10 @@ def test_motion_info_reports_repairs(tmp_path):
     out = CliRunner().invoke(cli, ["motion", "info", str(path)], catch_exceptions=False).output
     assert "not conditioned; conditioning would repair: hand flip 0 left / 0 right" in out
     assert "left: arm 0." in out and "hand missing" in out and "None" not in out
+
+
+def test_live_capture_conditions_with_the_one_euro_filter_by_default():
+    from dextele.capture.teleop import LandmarksToMotionStage
+
+    assert LandmarksToMotionStage(30.0, (640, 480), "camera 0").conditioner.one_euro == OneEuroParams()
+    assert LandmarksToMotionStage(30.0, (640, 480), "camera 0", one_euro=None).conditioner.one_euro is None

@@ -14,7 +14,7 @@ class CaptureOptionError(InputError):
 
 
 def _filter_options(func):
-    func = click.option("--beta", type=click.FloatRange(min=0), default=10.0, show_default=True,
+    func = click.option("--beta", type=click.FloatRange(min=0), default=40.0, show_default=True,
                         help="One-Euro speed coefficient [Hz per m/s]; higher = less lag in fast motion.")(func)
     func = click.option("--min-cutoff", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
                         help="One-Euro cutoff at rest [Hz]; lower = smoother when still.")(func)

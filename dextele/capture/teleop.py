@@ -20,6 +20,7 @@ import numpy as np
 
 from dextele.capture.pipeline import Packet, RunResult, Stage
 from dextele.errors import InputError
+from dextele.motion.conditioning import OneEuroParams, StreamingConditioner
 from dextele.trajectory import Trajectory
 
 
@@ -202,28 +203,37 @@ class SessionRecorder:
 
 
 class LandmarksToMotionStage(Stage):
-    """``data["landmarks"]`` (a :class:`~dextele.capture.landmarks.LandmarkFrame`) -> ``data["motion"]`` (T = 1).
+    """``data["landmarks"]`` (a :class:`~dextele.capture.landmarks.LandmarkFrame`) -> ``data["motion"]`` (T = 1),
+    conditioned causally (:class:`~dextele.motion.conditioning.StreamingConditioner`: flips, outliers, then
+    the One-Euro filter, so that a flip is repaired before it can be smoothed into its neighbours).
 
     Args:
         fps: Frame rate of the input [1/s].
         image_wh: Image width, height [px].
         source: Name of the input (for messages and the motion's meta).
+        one_euro: Filter parameters, None for no filtering (default: on, with
+            :class:`~dextele.motion.conditioning.OneEuroParams`).
     """
 
     name = "to_motion"
 
-    def __init__(self, fps: float, image_wh: tuple[int, int], source: str):
+    def __init__(self, fps: float, image_wh: tuple[int, int], source: str,
+                 one_euro: OneEuroParams | None = OneEuroParams()):
         from dextele.capture.landmarks import LandmarkSequence
 
         self._sequence_type = LandmarkSequence
         self.fps, self.image_wh, self.source = fps, image_wh, source
+        self.conditioner = StreamingConditioner(fps, one_euro=one_euro)
+
+    def open(self) -> None:
+        self.conditioner.reset()
 
     def process(self, packet: Packet) -> Packet:
         from dextele.capture.capture import landmarks_to_motion
 
         one = self._sequence_type(self.fps, self.image_wh)
         one.append(packet.data.pop("landmarks"))
-        packet.data["motion"] = landmarks_to_motion(one.arrays(), source=self.source)
+        packet.data["motion"] = self.conditioner.step(landmarks_to_motion(one.arrays(), source=self.source))
         return packet
 
 
@@ -252,14 +262,13 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
         source = MotionReplaySource(load_motion(motion_path), max_frames=max_frames, realtime=realtime, loops=loops)
         input_name, source_name, fps = str(motion_path), "replay", source.fps
     else:
-        from dextele.capture.landmarks import LandmarkFilter
         from dextele.capture.mediapipe_stages import AssembleStage, FrameSource, mediapipe_stages
 
         source = FrameSource(video=video, camera=camera, max_frames=max_frames)
         input_name, source_name, fps = source.name, "read", source.fps
-        landmark_filter = LandmarkFilter(**filter_params) if filter_params is not None else None
-        stages += [*mediapipe_stages(split_mediapipe), AssembleStage(source.image_wh, landmark_filter),
-                   LandmarksToMotionStage(fps, source.image_wh, source.name)]
+        one_euro = OneEuroParams(**filter_params) if filter_params is not None else None
+        stages += [*mediapipe_stages(split_mediapipe), AssembleStage(source.image_wh, None),
+                   LandmarksToMotionStage(fps, source.image_wh, source.name, one_euro=one_euro)]
     robot_obj = load_robot(robot, robot_paths)
     options = {"checkpoint": checkpoint} if checkpoint else {}
     if retargeter is None:
