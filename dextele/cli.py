@@ -42,6 +42,15 @@ class LazyGroup(click.Group):
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
         return self._load(name)
 
+    def invoke(self, ctx: click.Context):
+        """Run the subcommand; a :class:`DexTeleError` becomes one ``Error: ...`` line (exit 2 for bad input)."""
+        try:
+            return super().invoke(ctx)
+        except DexTeleError as exc:
+            error = click.ClickException(str(exc))
+            error.exit_code = 2 if isinstance(exc, InputError) else 1
+            raise error from exc
+
     @staticmethod
     def _load(name: str) -> click.Command | None:
         target = LAZY_COMMANDS.get(name)
@@ -154,10 +163,13 @@ def robots_show(name, robot_paths, as_json) -> None:
 @robots_group.command("validate")
 @click.argument("path", type=click.Path())
 def robots_validate(path) -> None:
-    """Validate a robot folder or robot.yaml against its URDF (exit 0 'ok: NAME', exit 2 with the error)."""
+    """Validate a robot folder or robot.yaml against its URDF, and that the URDF's meshes resolve
+    (exit 0 'ok: NAME', exit 2 with the error)."""
     from dextele.robot import load_descriptor
+    from dextele.robot.urdf_file import check_meshes
 
     robot = load_descriptor(path)
+    check_meshes(robot.urdf_path, robot.folder)
     robot.kinematics()
     click.echo(f"ok: {robot.name}")
 

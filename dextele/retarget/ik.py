@@ -46,6 +46,7 @@ from dextele.motion.skeleton import hand_frames
 from dextele.retarget.base import Retargeter
 from dextele.robot import Robot
 from dextele.robot.descriptor import FINGERS, SIDES
+from dextele.robot.urdf_file import urdf_without_meshes
 
 # Iterations stop when a step lowers the cost by less than this fraction.
 _COST_RTOL = 1e-6
@@ -382,7 +383,9 @@ class IKRetargeter(Retargeter):
         self.slices = d.joint_slices()
         self.limits = robot.limits
         self.neutral = robot.neutral
-        self._placo = placo.RobotWrapper(str(robot.urdf_path), placo.Flags.ignore_collisions)
+        # IK needs only the kinematics: placo gets the URDF without meshes, so none has to resolve or load
+        self._placo = placo.RobotWrapper(str(robot.urdf_path), placo.Flags.ignore_collisions,
+                                         urdf_without_meshes(robot.urdf_path))
         model_joints = set(self.kin.model.names)
         for name in self._placo.joint_names():
             if name not in model_joints:  # locked in the kinematic model at zero (pin.neutral)

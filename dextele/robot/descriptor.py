@@ -598,9 +598,15 @@ def _validate_against_urdf(file: Path, d: RobotDescriptor, info: UrdfInfo) -> No
         for point in ARM_POINTS:
             check_link(f"arms.{side}.frames.{point}", getattr(arm.frames, point))
         wrist = arm.frames.wrist
-        if arm.joints[-1] not in info.ancestors_of_link(wrist):
+        above_wrist = info.ancestors_of_link(wrist)
+        if arm.joints[-1] not in above_wrist:
             fail(f"arms.{side}.frames.wrist", f"{wrist!r} is not below the last arm joint {arm.joints[-1]!r}; "
                                               f"expected the flange or a link attached to it")
+        skipped = [j for j in above_wrist[:above_wrist.index(arm.joints[-1])] if info.movable(j)]
+        if skipped:
+            fail(f"arms.{side}.joints", f"movable joint {skipped[-1]!r} lies between the last listed joint "
+                                        f"{arm.joints[-1]!r} and the wrist frame {wrist!r} but is not listed; "
+                                        f"expected every movable joint up to the flange")
 
     if d.hands:
         for side in SIDES:
@@ -630,12 +636,11 @@ def _validate_against_urdf(file: Path, d: RobotDescriptor, info: UrdfInfo) -> No
                                             f"available: {', '.join(hand.joints)}")
                 if m.joint in seen:
                     fail(f"{field}.joint", f"{m.joint!r} is already used by {seen[m.joint]}")
+                if flange not in info.ancestors_of_link(info.joints[m.joint].child):
+                    fail(f"{field}.joint", f"{m.joint!r} is not below the {side} arm's flange {flange!r}; expected "
+                                           f"a joint of the {side} hand")
                 seen[m.joint] = f"{field}.joint"
-        actuated = set(d.actuated_joints)
-        for m in info.effective_mimic(d):
-            if m.source not in actuated and m.source not in info.urdf_mimic:
-                fail("hands", f"URDF mimic joint {m.joint!r} follows {m.source!r}, which is not actuated; "
-                              f"list {m.source!r} under hands.*.joints or give an explicit mimic list")
+        _check_mimic(fail, d, info)
 
     for joint, (lo, hi) in d.limits.items():
         field = f"limits.{joint}"
@@ -648,9 +653,63 @@ def _validate_against_urdf(file: Path, d: RobotDescriptor, info: UrdfInfo) -> No
         field = f"neutral.{joint}"
         if joint not in d.actuated_joints:
             fail(field, f"{joint!r} is not an actuated joint; available: {', '.join(d.actuated_joints)}")
+        lo, hi = d.limits.get(joint, info.limits[joint])
+        if not lo - 1e-9 <= value <= hi + 1e-9:
+            source = "limits" if joint in d.limits else f"{urdf_name} limits"
+            fail(field, f"{value} is outside the joint's range [{lo}, {hi}] ({source}); expected a value within it")
     for i, cap in enumerate(d.collision.capsules):
         check_link(f"collision.capsules[{i}].link", cap.link)
     _check_rate_limits(fail, d, info)
+
+
+#: how far a mimic joint driven over its source's whole range may pass its own URDF limits, as a fraction of
+#: the mimic joint's range (covers URDF numbers rounded to a few digits)
+MIMIC_RANGE_TOLERANCE = 1e-3
+
+
+def _check_mimic(fail, d: RobotDescriptor, info: "UrdfInfo") -> None:
+    """Each effective mimic coupling leads (possibly through other mimics, without a cycle) to an actuated
+    joint, and maps that joint's range into the mimic joint's URDF limits (within
+    :data:`MIMIC_RANGE_TOLERANCE` of that range)."""
+    urdf_name = info.path.name
+    actuated = set(d.actuated_joints)
+    mimic = {m.joint: m for m in info.effective_mimic(d)}
+    for m in mimic.values():
+        explicit = m.joint not in info.urdf_mimic or info.urdf_mimic[m.joint] != m
+        what = f"mimic joint {m.joint!r}" if explicit else f"URDF mimic joint {m.joint!r}"
+        above = info.ancestors_of_link(info.joints[m.joint].child)
+        field = "hands." + next(side for side in SIDES if d.arms[side].joints[-1] in above)
+        field += ".mimic" if explicit else ""
+        if m.joint in actuated:
+            fail(field, f"{what} is also listed as an actuated hand joint; expected it either actuated or "
+                          f"following {m.source!r}, not both")
+        chain, source, gain, offset = [m.joint], m.source, m.multiplier, m.offset
+        while source in mimic and source not in actuated:
+            if source in chain:
+                fail(field, f"{what} is part of a mimic cycle {' -> '.join(chain + [source])}; expected each "
+                              f"chain of mimics to end at an actuated joint")
+            chain.append(source)
+            gain, offset = gain * mimic[source].multiplier, gain * mimic[source].offset + offset
+            source = mimic[source].source
+        if source not in info.joints:
+            movable = sorted(j for j in info.joints if info.movable(j))
+            fail(field, f"{what} follows {source!r}, which is not a joint of {urdf_name}; "
+                          f"{_choices(source, movable)}; expected its <mimic joint> to name an existing joint, "
+                          f"or an explicit hands.*.mimic list")
+        if source not in actuated:
+            fail(field, f"{what} follows {source!r}, which is not actuated; list {source!r} under "
+                          f"hands.*.joints or give an explicit mimic list")
+        if info.joints[m.joint].type == "continuous":
+            continue
+        lo, hi = d.limits.get(source, info.limits[source])
+        reach = sorted((gain * lo + offset, gain * hi + offset))
+        mlo, mhi = info.limits[m.joint]
+        tolerance = MIMIC_RANGE_TOLERANCE * (mhi - mlo)
+        if reach[0] < mlo - tolerance or reach[1] > mhi + tolerance:
+            fail(field, f"{what} = {gain:g} * {source!r} + {offset:g} reaches [{reach[0]:.6g}, {reach[1]:.6g}] "
+                          f"over the range [{lo:g}, {hi:g}] of {source!r}, outside its own limits [{mlo:g}, {mhi:g}] in "
+                          f"{urdf_name}; expected a coupling that stays within them (or tighter limits for "
+                          f"{source!r})")
 
 
 def _check_rate_limits(fail, d: RobotDescriptor, info: "UrdfInfo") -> None:

@@ -52,11 +52,15 @@ class RobotKinematics:
         self.robot = robot
         d = robot.descriptor
         self.joint_names = d.actuated_joints
-        full = pin.buildModelFromUrdf(str(robot.urdf_path))
         mimic = {m.joint: m for m in robot.mimic}
         keep = set(self.joint_names) | set(mimic)
-        lock = [full.getJointId(name) for name in list(full.names)[1:] if name not in keep]
-        self.model = pin.buildReducedModel(full, lock, pin.neutral(full)) if lock else full
+        try:  # the URDF passed check_urdf; this catches what urdfdom still refuses, as one line
+            full = pin.buildModelFromUrdf(str(robot.urdf_path))
+            lock = [full.getJointId(name) for name in list(full.names)[1:] if name not in keep]
+            self.model = pin.buildReducedModel(full, lock, pin.neutral(full)) if lock else full
+        except (RuntimeError, ValueError) as exc:
+            raise DescriptorError(f"{robot.urdf_path}: Pinocchio cannot build a model: "
+                                  f"{str(exc).strip().splitlines()[0]}; expected a URDF that urdfdom parses") from None
         self.data = self.model.createData()
 
         index = {name: i for i, name in enumerate(self.joint_names)}

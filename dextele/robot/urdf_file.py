@@ -235,9 +235,9 @@ def mesh_candidates(filename: str, urdf_path: Path, robot_folder: Path) -> list[
     """Where a ``<mesh filename>`` may be, in the order they are tried.
 
     ``package://PKG/REST``: ``DIR/PKG/REST`` (or ``DIR/REST`` when ``DIR`` is named ``PKG``) for each
-    ``DIR`` on ``ROS_PACKAGE_PATH``; then, for the URDF's folder, the robot folder and each of their parent
-    folders ``A``: ``A/REST`` when ``A`` is named ``PKG``, and ``A/PKG/REST``; then ``REST`` relative to the
-    robot folder and to the URDF's folder. ``file://PATH`` and absolute paths: that path. Anything else:
+    ``DIR`` on ``ROS_PACKAGE_PATH``; then ``REST`` relative to the robot folder and to the URDF's folder;
+    then, for the URDF's folder, the robot folder and each of their parent folders ``A``: ``A/REST`` when
+    ``A`` is named ``PKG``, and ``A/PKG/REST``. ``file://PATH`` and absolute paths: that path. Anything else:
     relative to the URDF's folder.
     """
     if filename.startswith("file://"):
@@ -249,11 +249,11 @@ def mesh_candidates(filename: str, urdf_path: Path, robot_folder: Path) -> list[
     for entry in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep):
         if entry:
             out += [Path(entry) / rest] if Path(entry).name == package else [Path(entry) / package / rest]
+    out += [robot_folder / rest, urdf_path.parent / rest]
     for start in dict.fromkeys((urdf_path.parent.resolve(), robot_folder.resolve())):
         for folder in (start, *start.parents):
             out += [folder / rest] if folder.name == package else []
             out.append(folder / package / rest)
-    out += [robot_folder / rest, urdf_path.parent / rest]
     return list(dict.fromkeys(out))
 
 
@@ -274,7 +274,7 @@ def check_meshes(urdf_path: Path, robot_folder: Path) -> None:
                 filename = mesh.get("filename", "")
                 tried = mesh_candidates(filename, urdf_path, robot_folder)
                 if not any(p.is_file() for p in tried):
-                    shown = ", ".join(map(str, tried[:4])) + (f", ... ({len(tried) - 4} more)" if len(tried) > 4 else "")
+                    shown = ", ".join(map(str, tried[:3])) + (f" and {len(tried) - 3} more" if len(tried) > 3 else "")
                     raise DescriptorError(
                         f"{urdf_path}: link {link.get('name')!r}: <{tag}> mesh {filename!r} not found (tried {shown}); "
                         f"expected the file there, or its package folder on ROS_PACKAGE_PATH")
