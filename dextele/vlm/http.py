@@ -11,6 +11,8 @@ a log line or a returned text (:func:`redact`).
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import email.utils
 import json
 import logging
@@ -19,7 +21,7 @@ import re
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any, Iterator, Optional
 
 import httpx
 from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt, field_validator
@@ -181,6 +183,49 @@ def _body_excerpt(body: str, secret: Optional[str], n: int = 200) -> str:
     return text if len(text) <= n else text[: n - 3] + "..."
 
 
+class _SecretFilter(logging.Filter):
+    """Scrubs the API keys of requests in flight from httpx's and httpcore's own log records (their DEBUG
+    lines list response headers, where a careless server may echo the key)."""
+
+    def __init__(self):
+        super().__init__()
+        self._lock = threading.Lock()
+        self._secrets: collections.Counter[str] = collections.Counter()
+
+    @contextlib.contextmanager
+    def active(self, secret: Optional[str]) -> Iterator[None]:
+        """Scrub ``secret`` from the records logged while the block runs."""
+        if not secret:
+            yield
+            return
+        with self._lock:
+            self._secrets[secret] += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._secrets[secret] -= 1
+                if self._secrets[secret] <= 0:
+                    del self._secrets[secret]
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        with self._lock:
+            secrets = list(self._secrets)
+        if secrets:
+            message = record.getMessage()
+            scrubbed = message
+            for secret in secrets:
+                scrubbed = redact(scrubbed, secret)
+            if scrubbed != message:
+                record.msg, record.args = scrubbed, None
+        return True
+
+
+_SECRETS = _SecretFilter()
+for _name in ("httpx", "httpcore.connection", "httpcore.http11", "httpcore.http2", "httpcore.proxy", "httpcore.socks"):
+    logging.getLogger(_name).addFilter(_SECRETS)  # every logger httpx and httpcore log to (httpcore imports late)
+
+
 @dataclass(frozen=True)
 class _Reply:
     status: int
@@ -202,9 +247,11 @@ class _Exchange(threading.Thread):
     stops waiting (:meth:`cancel`); the thread itself ends at its next chunk or its own timeout.
     """
 
-    def __init__(self, url: str, payload: dict[str, Any], headers: Optional[dict[str, str]], timeout_s: float):
+    def __init__(self, url: str, payload: dict[str, Any], headers: Optional[dict[str, str]], timeout_s: float,
+                 secret: Optional[str]):
         super().__init__(name="dextele-vlm-http", daemon=True)
         self.url, self.payload, self.headers, self.timeout_s = url, payload, headers, timeout_s
+        self.secret = secret
         self.reply: Optional[_Reply] = None
         self.error: Optional[BaseException] = None
         self._cancelled = threading.Event()
@@ -215,7 +262,7 @@ class _Exchange(threading.Thread):
 
     def run(self) -> None:
         try:
-            with httpx.Client(timeout=self.timeout_s, follow_redirects=False) as client:
+            with _SECRETS.active(self.secret), httpx.Client(timeout=self.timeout_s, follow_redirects=False) as client:
                 with client.stream("POST", self.url, json=self.payload, headers=self.headers) as response:
                     chunks, size = [], 0
                     for chunk in response.iter_bytes():
@@ -232,7 +279,8 @@ class _Exchange(threading.Thread):
             self.error = exc
 
 
-def _exchange(url: str, payload: dict[str, Any], headers: Optional[dict[str, str]], timeout_s: float) -> _Reply:
+def _exchange(url: str, payload: dict[str, Any], headers: Optional[dict[str, str]], timeout_s: float,
+              secret: Optional[str]) -> _Reply:
     """One attempt, bounded by ``timeout_s`` [s] in all (connect, upload, headers, every chunk of the body).
 
     Raises:
@@ -240,7 +288,7 @@ def _exchange(url: str, payload: dict[str, Any], headers: Optional[dict[str, str
         _BodyTooLarge: the body is longer than :data:`MAX_BODY_BYTES`.
         Exception: whatever httpx raised.
     """
-    exchange = _Exchange(url, payload, headers, timeout_s)
+    exchange = _Exchange(url, payload, headers, timeout_s, secret)
     exchange.start()
     exchange.join(timeout_s)
     if exchange.is_alive():
@@ -318,7 +366,7 @@ def post_json(
     for attempt in range(attempts):
         wait = policy.backoff_s * 2**attempt
         try:
-            reply = _exchange(url, payload, headers, max(deadline - time.monotonic(), 1e-3))
+            reply = _exchange(url, payload, headers, max(deadline - time.monotonic(), 1e-3), secret)
         except httpx.TimeoutException:
             problem = f"timed out after {timeout_s:g} s"
         except Exception as exc:  # every other failure of the exchange becomes a VLMError too
@@ -329,8 +377,8 @@ def post_json(
             status = reply.status
             if 200 <= status < 300:
                 return _decode_json(reply, url, label, secret)
-            body = reply.body.decode("utf-8", errors="replace")
-            problem = f"HTTP {status} {reply.reason}: {_body_excerpt(body, secret)}"
+            excerpt = _body_excerpt(reply.body.decode("utf-8", errors="replace"), secret)
+            problem = f"HTTP {status} {reply.reason}" + (f": {excerpt}" if excerpt else "")
             if status != 429 and status < 500:
                 if status in (401, 403) and auth_hint:
                     problem += f"; {auth_hint}"
@@ -346,8 +394,10 @@ def post_json(
                 wait = asked
         if attempt + 1 < attempts:
             wait = min(wait, policy.max_wait_s)
-            if time.monotonic() + wait >= deadline:
-                problem += f"; no time left for a retry within timeout_s {timeout_s:g} s"
+            left = deadline - time.monotonic()
+            if wait >= left:
+                if left > 0:
+                    problem += f"; no time left for a retry within timeout_s {timeout_s:g} s"
                 attempts = attempt + 1
                 break
             log.warning("%s: %s: %s; retrying in %.2f s (attempt %d of %d)",
