@@ -110,14 +110,18 @@ def robots_group() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def robots_list(robot_paths, as_json) -> None:
     """List registered robots with their DOF per part."""
-    from dextele.plugins import get_registry
+    from dextele.errors import DescriptorError
+    from dextele.plugins import DISABLE_ENV, get_registry
     from dextele.robot import load_descriptor
 
     registry = get_registry(robot_paths)
     rows = []
     for name in registry.names("robot"):
         info = registry.get("robot", name)
-        summary = load_descriptor(info.value).summary()
+        try:
+            summary = load_descriptor(info.value).summary()
+        except DescriptorError as exc:
+            raise DescriptorError(f"{exc}; to list the other robots, set {DISABLE_ENV}={name}") from None
         rows.append({"name": name, "origin": info.origin, "dof": summary["dof"],
                      "description": summary["description"]})
     if as_json:

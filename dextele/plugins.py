@@ -8,7 +8,9 @@ contributed under which origin:
 * ``entry point <distribution>`` -- objects in the entry-point group ``dextele``;
 * ``path <dir>`` -- robot folders given with ``--robot-path`` or ``DEXTELE_ROBOT_PATH`` (colon-separated).
 
-A name claimed twice within a kind is a :class:`~dextele.errors.PluginError` naming both origins.
+A name claimed twice within a kind is a :class:`~dextele.errors.PluginError` naming both origins. A plugin
+that fails to load (or a robot folder whose ``robot.yaml`` cannot be read) is a ``PluginError`` naming it and
+the value of ``DEXTELE_DISABLE_PLUGINS`` (comma-separated) that switches it off, so the other plugins work.
 """
 
 from __future__ import annotations
@@ -26,10 +28,11 @@ import pluggy
 import yaml
 
 from dextele import hookspecs
-from dextele.errors import PluginError
+from dextele.errors import DescriptorError, PluginError
 
 ENTRY_POINT_GROUP = "dextele"
 ROBOT_PATH_ENV = "DEXTELE_ROBOT_PATH"
+DISABLE_ENV = "DEXTELE_DISABLE_PLUGINS"
 KINDS = ("robot", "grasp_policy", "vlm_backend", "retarget_method")
 _HOOK_OF_KIND = {
     "robot": "dextele_robot_dirs",
@@ -167,6 +170,21 @@ def _where(info: PluginInfo) -> str:
     return info.as_json()["target"]
 
 
+def disabled_plugins() -> frozenset[str]:
+    """The names in ``DEXTELE_DISABLE_PLUGINS`` (comma-separated; blanks ignored).
+
+    A name switches off: a built-in module of ``registry.yaml`` (``dextele_plugins.grasp_policies.mpc_casadi``),
+    every entry point of a distribution (``dextele-acme``) or one entry point by its name, a robot by its
+    name or its folder's name, or a grasp policy, VLM backend or retargeting method by its name.
+    """
+    return frozenset(name.strip() for name in os.environ.get(DISABLE_ENV, "").split(",") if name.strip())
+
+
+def _switch_off_hint(name: str) -> str:
+    """How to run without the plugin called ``name`` (keeping what is already switched off)."""
+    return f"to run without it, set {DISABLE_ENV}={','.join(sorted(disabled_plugins() | {name}))}"
+
+
 def _distribution_of(ep: importlib.metadata.EntryPoint) -> str:
     dist = getattr(ep, "dist", None)
     return dist.name if dist is not None else ep.value.split(":")[0]
@@ -183,64 +201,93 @@ def build_registry(robot_paths: Iterable[os.PathLike | str] = (), *, use_env: bo
         The filled :class:`Registry`.
 
     Raises:
-        PluginError: a plugin fails to import, or a name is provided twice.
+        PluginError: a plugin fails to import or its hook fails (naming the ``DEXTELE_DISABLE_PLUGINS``
+            value that switches it off), or a name is provided twice.
     """
     pm = pluggy.PluginManager("dextele")
     pm.add_hookspecs(hookspecs)
     origins: dict[int, str] = {}
+    switch_names: dict[int, str] = {}
+    off = disabled_plugins()
 
-    def register(obj: Any, name: str, origin: str) -> None:
+    def register(obj: Any, name: str, origin: str, switch_name: str) -> None:
         pm.register(obj, name=name)
         origins[id(obj)] = origin
+        switch_names[id(obj)] = switch_name
 
     for module_name in read_registry().get("modules", []):
+        if module_name in off:
+            continue
         try:
             module = importlib.import_module(module_name)
-        except ImportError as exc:
-            raise PluginError(f"registry.yaml: modules: cannot import {module_name!r}: {exc}") from exc
-        register(module, module_name, "builtin")
+        except Exception as exc:  # a broken built-in must name itself too
+            raise PluginError(f"registry.yaml: modules: cannot import {module_name!r}: {_first_line(exc)}; "
+                              f"{_switch_off_hint(module_name)}") from exc
+        register(module, module_name, "builtin", module_name)
 
     for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
         dist = _distribution_of(ep)
+        if dist in off or ep.name in off:
+            continue
         try:
             obj = ep.load()
         except Exception as exc:  # a broken third-party plugin must name itself
-            raise PluginError(f"entry point {ep.name!r} of {dist}: cannot load {ep.value!r}: {exc}") from exc
-        register(obj, f"ep:{dist}:{ep.name}", f"entry point {dist}")
+            raise PluginError(f"entry point {ep.name!r} of {dist}: cannot load {ep.value!r}: {_first_line(exc)}; "
+                              f"{_switch_off_hint(dist)}") from exc
+        register(obj, f"ep:{dist}:{ep.name}", f"entry point {dist}", dist)
 
     paths = [Path(p) for p in robot_paths]
     if use_env:
         paths += [Path(p) for p in os.environ.get(ROBOT_PATH_ENV, "").split(os.pathsep) if p]
     for root in paths:
         dirs = robot_dirs_under(root)
-        register(_RobotPathPlugin(dirs), f"path:{root}", f"path {Path(root).expanduser().resolve()}")
+        register(_RobotPathPlugin(dirs), f"path:{root}", f"path {Path(root).expanduser().resolve()}", Path(root).name)
 
     registry = Registry()
     for kind, hook_name in _HOOK_OF_KIND.items():
         hook = getattr(pm.hook, hook_name)
         for impl in reversed(hook.get_hookimpls()):  # registration order
             origin = origins[id(impl.plugin)]
-            result = impl.function() or ()
-            if kind == "robot":
-                from dextele.robot.descriptor import peek_robot_name
-
-                for folder in result:
-                    folder = Path(folder)
-                    registry.add(PluginInfo(kind, peek_robot_name(folder), origin, folder))
-            else:
-                for name, value in dict(result).items():
+            try:
+                result = impl.function() or ()
+                items = [(None, Path(f)) for f in result] if kind == "robot" else list(dict(result).items())
+            except Exception as exc:  # a hook that raises or returns the wrong type
+                raise PluginError(f"{origin}: {hook_name} failed: {_first_line(exc)}; "
+                                  f"{_switch_off_hint(switch_names[id(impl.plugin)])}") from exc
+            for name, value in items:
+                if kind == "robot":
+                    name = _robot_name(value, off)
+                if name is not None and name not in off:
                     registry.add(PluginInfo(kind, name, origin, value))
     return registry
 
 
+def _robot_name(folder: Path, off: frozenset[str]) -> str | None:
+    """The name of the robot in ``folder`` (None when its folder name is switched off)."""
+    from dextele.robot.descriptor import peek_robot_name
+
+    if folder.name in off:
+        return None
+    try:
+        return peek_robot_name(folder)
+    except DescriptorError as exc:
+        raise PluginError(f"{exc}; {_switch_off_hint(folder.name)}") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
 @functools.lru_cache(maxsize=8)
-def _cached_registry(robot_paths: tuple[str, ...], env: str) -> Registry:
+def _cached_registry(robot_paths: tuple[str, ...], env: str, disabled: str) -> Registry:
     return build_registry(robot_paths, use_env=True)
 
 
 def get_registry(robot_paths: Iterable[os.PathLike | str] = ()) -> Registry:
-    """The plugin registry, cached per robot path list and ``DEXTELE_ROBOT_PATH`` value."""
-    return _cached_registry(tuple(str(p) for p in robot_paths), os.environ.get(ROBOT_PATH_ENV, ""))
+    """The plugin registry, cached per robot path list and ``DEXTELE_ROBOT_PATH`` and
+    ``DEXTELE_DISABLE_PLUGINS`` values."""
+    return _cached_registry(tuple(str(p) for p in robot_paths), os.environ.get(ROBOT_PATH_ENV, ""),
+                            os.environ.get(DISABLE_ENV, ""))
 
 
 def clear_cache() -> None:
