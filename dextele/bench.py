@@ -93,7 +93,8 @@ def bench_fk(robot_name, robot_paths, seconds, threads, as_json) -> None:
 @click.option("--seconds", default=4.0, show_default=True, help="Length of the synthetic clip [s].")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def bench_retarget_cmd(robot_name, robot_paths, methods, seconds, as_json) -> None:
-    """Streaming p50/p95 ms per frame (both arms + both hands) and offline frames/s per method, one core."""
+    """Streaming p50/p95 ms per frame (both arms + both hands, motion limiter included; its own cost apart) and
+    offline frames/s per method, one core."""
     from dextele.plugins import get_registry
     from dextele.retarget.benchmark import bench_retarget
     from dextele.robot import load_robot
@@ -112,4 +113,5 @@ def bench_retarget_cmd(robot_name, robot_paths, methods, seconds, as_json) -> No
     for name, row in res["methods"].items():
         ratio = f"  ({row['stream_p50_vs_ik']:.2f}x ik)" if base else ""
         click.echo(f"  {name:<8} stream p50 {row['stream_p50_ms']:7.2f} ms  p95 {row['stream_p95_ms']:7.2f} ms"
-                   f"{ratio}   offline {row['offline_frames_per_s']:8.1f} frames/s")
+                   f"{ratio}   limiter p50 {row['limiter_p50_ms']:.3f} ms   offline {row['offline_frames_per_s']:8.1f} "
+                   f"frames/s")

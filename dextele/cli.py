@@ -74,6 +74,13 @@ def robot_path_option(func):
     )(func)
 
 
+def no_limit_option(func):
+    """``--no-limit``: turn the motion limiter off (research only)."""
+    return click.option("--no-limit", is_flag=True,
+                        help="Research only: skip the motion limiter, so commands may exceed the robot's joint "
+                             "velocity and acceleration limits (never send them to a real robot).")(func)
+
+
 def echo_json(data) -> None:
     """Print ``data`` as indented JSON."""
     click.echo(json.dumps(data, indent=2, default=str))

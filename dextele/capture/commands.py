@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import click
 
-from dextele.cli import echo_json, robot_path_option
+from dextele.cli import echo_json, no_limit_option, robot_path_option
 from dextele.errors import InputError
 
 
@@ -96,10 +96,11 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
               help="Replay --motion this many times.")
 @_filter_options
 @_pipeline_options
+@no_limit_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output (per-stage breakdown).")
 def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoint, grasp_policy, vlm, object_name,
                no_sim, output, video_out, realtime, loops, no_filter, min_cutoff, beta, split_mediapipe, max_frames,
-               sequential, queue_size, as_json) -> None:
+               sequential, queue_size, no_limit, as_json) -> None:
     """Run the live loop: capture -> streaming retarget -> grasp policy -> simulated robot.
 
     Prints per-stage latency and overall frames/s; records the session (-o) and optionally a video.
@@ -118,7 +119,8 @@ def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoin
         checkpoint=checkpoint, grasp_policy=grasp_policy, vlm=vlm, object_name=object_name, sim=not no_sim,
         output=output, video_out=video_out, realtime=realtime, loops=loops,
         filter_params=None if no_filter else {"min_cutoff": min_cutoff, "beta": beta},
-        max_frames=max_frames, pipelined=not sequential, queue_size=queue_size, split_mediapipe=split_mediapipe)
+        max_frames=max_frames, pipelined=not sequential, queue_size=queue_size, split_mediapipe=split_mediapipe,
+        limit=not no_limit)
     if as_json:
         echo_json(report)
         return

@@ -19,7 +19,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from dextele.capture.pipeline import Packet, RunResult, Stage
-from dextele.errors import InputError
+from dextele.errors import InputError, RetargetError
 from dextele.motion.conditioning import OneEuroParams, StreamingConditioner
 from dextele.trajectory import Trajectory
 
@@ -78,7 +78,7 @@ class RetargetStage(Stage):
     def process(self, packet: Packet) -> Packet:
         q = np.asarray(self.retargeter.step(packet.data["motion"]), dtype=float).reshape(-1)
         if q.shape != (self.n_joints,):
-            raise ValueError(f"retargeter {type(self.retargeter).__name__}.step returned shape {q.shape}; "
+            raise RetargetError(f"retargeter {type(self.retargeter).__name__}.step returned shape {q.shape}; "
                              f"expected ({self.n_joints},)")
         packet.data["q_retarget"] = q
         return packet
@@ -97,7 +97,8 @@ def make_retargeter(robot, method: str | None, robot_paths=(), fallback: str | N
         robot_paths: Extra robot folders (for the registry).
         fallback: Method used, with a warning, when ``method`` cannot be constructed for this robot (e.g.
             no checkpoint); None: no fallback.
-        options: Passed to the method's constructor.
+        options: Passed to :func:`dextele.retarget.api.make_retargeter` (``limit``, ``start``) and the
+            method's constructor.
 
     Returns:
         ``(retargeter, method_name)``.
@@ -106,7 +107,7 @@ def make_retargeter(robot, method: str | None, robot_paths=(), fallback: str | N
         PluginError: the method (and the fallback) is not registered.
     """
     from dextele.plugins import default, get_registry
-    from dextele.retarget.cli import make_retargeter as build
+    from dextele.retarget.api import make_retargeter as build
 
     name = method or default("retarget_method")
     try:
@@ -118,7 +119,8 @@ def make_retargeter(robot, method: str | None, robot_paths=(), fallback: str | N
             raise
         warnings.warn(f"retarget method {name!r} unavailable for {robot.name} ({exc}); using {fallback!r}",
                       stacklevel=2)
-        return build(fallback, robot), fallback
+        options.pop("checkpoint", None)
+        return build(fallback, robot, **options), fallback
 
 
 class SessionRecorder:
@@ -241,12 +243,14 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                checkpoint=None, grasp_policy=None, vlm=None, object_name=None, sim=True, output=None,
                video_out=None, realtime=False, loops=1, filter_params: dict | None = None,
                max_frames: int | None = None, pipelined: bool = True, queue_size: int = 2,
-               retargeter=None, split_mediapipe: bool = False) -> dict:
+               retargeter=None, split_mediapipe: bool = False, limit: bool = True) -> dict:
     """Assemble and run one teleoperation session (see ``dextele teleop --help`` for the options).
 
     ``retargeter`` (an object with ``step(frame)`` and ``reset()``) replaces the registry lookup of
     ``method`` (API use: a retargeter already built, or one that is not a registered plugin).
     ``split_mediapipe`` runs MediaPipe Pose and Hands as two pipelined stages instead of one.
+    Every command passes the motion limiter (:mod:`dextele.retarget.limiter`), starting from the robot's
+    neutral pose, so the first frames ramp there; ``limit=False`` is for research only.
 
     Returns:
         ``{"input", "robot", "method", "grasp_policy", "timings", "metrics", "output", "video_out"}``;
@@ -272,9 +276,14 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
     robot_obj = load_robot(robot, robot_paths)
     options = {"checkpoint": checkpoint} if checkpoint else {}
     if retargeter is None:
-        retargeter, method_name = make_retargeter(robot_obj, method, robot_paths, **options)
+        retargeter, method_name = make_retargeter(robot_obj, method, robot_paths, limit=limit,
+                                                  start=robot_obj.neutral, **options)
     else:
+        from dextele.retarget.limiter import LimitedRetargeter
+
         method_name = method or getattr(retargeter, "name", "") or type(retargeter).__name__
+        if limit and not isinstance(retargeter, LimitedRetargeter):
+            retargeter = LimitedRetargeter(retargeter, start=robot_obj.neutral, robot=robot_obj)
     n = len(robot_obj.descriptor.actuated_joints)
     stages.append(RetargetStage(retargeter, n))
     if sim or grasp_policy or video_out:

@@ -1,7 +1,7 @@
 """``dextele bench retarget``: streaming latency and offline throughput of every retargeting method.
 
 Streaming: ``step(frame)`` on each frame of a synthetic clip (both arms and both hands), timed per call
-after a warm-up; p50/p95 [ms]. Offline: ``retarget(clip)`` on the whole clip, frames/s. All methods run
+after a warm-up; p50/p95 [ms], the motion limiter included, and the limiter's own share timed apart. Offline: ``retarget(clip)`` on the whole clip, frames/s. All methods run
 in the same process, one torch thread (one CPU core), so their numbers compare.
 """
 
@@ -24,12 +24,14 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
         seed: Clip seed.
 
     Returns:
-        ``{"frames": T, "methods": {name: {"stream_p50_ms", "stream_p95_ms", "offline_frames_per_s"}}}``.
+        ``{"frames": T, "methods": {name: {"stream_p50_ms", "stream_p95_ms", "limiter_p50_ms",
+        "limiter_p95_ms", "offline_frames_per_s"}}}``.
     """
     import torch
 
     from dextele.motion.synth import synthesize
-    from dextele.retarget.cli import make_retargeter
+    from dextele.retarget.api import make_retargeter
+    from dextele.retarget.limiter import hold_mask
 
     torch.set_num_threads(1)
     clip = synthesize(seconds, fps, seed=seed, noise=0.002)
@@ -41,16 +43,25 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
         for f in frames[:warmup]:
             rt.step(f)
         rt.reset()
-        times = []
+        times, limiter_times = [], []
+        limiter = rt._stream
         for f in frames:
             start = time.perf_counter()
             rt.step(f)
             times.append(time.perf_counter() - start)
+            raw, hold = rt.last_unlimited, hold_mask(f, rt.limits)[0]
+            state = (limiter.q, limiter.v, limiter._last_target)
+            start = time.perf_counter()
+            limiter.step(raw, hold)  # the limiter alone, on the same input and state
+            limiter_times.append(time.perf_counter() - start)
+            limiter.q, limiter.v, limiter._last_target = state
         start = time.perf_counter()
         rt.retarget(clip)
         offline = time.perf_counter() - start
-        ms = 1e3 * np.asarray(times)
+        ms, lim_ms = 1e3 * np.asarray(times), 1e3 * np.asarray(limiter_times)
         out["methods"][name] = {"stream_p50_ms": float(np.percentile(ms, 50)),
                                 "stream_p95_ms": float(np.percentile(ms, 95)),
+                                "limiter_p50_ms": float(np.percentile(lim_ms, 50)),
+                                "limiter_p95_ms": float(np.percentile(lim_ms, 95)),
                                 "offline_frames_per_s": clip.T / offline}
     return out

@@ -8,8 +8,11 @@ from pathlib import Path
 import click
 import numpy as np
 
-from dextele.cli import echo_json, robot_path_option
+from dextele.cli import echo_json, no_limit_option, robot_path_option
 from dextele.errors import InputError, MotionError
+from dextele.progress import advance, progress_bar
+from dextele.retarget.api import make_retargeter
+from dextele.retarget.limiter import MotionLimits, safety_report
 
 FINGER_COLUMNS = ("thumb", "index", "middle", "ring", "pinky")
 
@@ -45,16 +48,6 @@ def load_clips(paths) -> list[tuple[str, object]]:
         else:
             clips.extend(read_any(p).items())
     return clips
-
-
-def make_retargeter(method: str, robot, checkpoint=None, **options):
-    """An instance of the registered retargeting method ``method`` for ``robot``."""
-    from dextele.plugins import get_registry
-
-    cls = get_registry().get("retarget_method", method).value
-    if checkpoint is not None:
-        options["checkpoint"] = checkpoint
-    return cls(robot, **options)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -121,6 +114,36 @@ def train_cmd(robot_name, robot_paths, data, synth_seconds, method, output, epoc
 # --------------------------------------------------------------------------------------------------
 # retarget
 # --------------------------------------------------------------------------------------------------
+def run_method(rt, motion, stream: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(q, unlimited)``: a retargeter's output for a clip, offline or frame by frame, and the method's own
+    output before the motion limiter (None when ``rt`` is not limited)."""
+    from dextele.retarget.limiter import LimitedRetargeter
+
+    if stream:
+        rt.reset()
+        q, raw = [], []
+        for t in range(motion.T):
+            q.append(rt.step(motion.frame(t)))
+            raw.append(getattr(rt, "last_unlimited", None))
+            advance()
+        q = np.stack(q)
+        raw = np.stack(raw) if isinstance(rt, LimitedRetargeter) else None
+    else:
+        q = rt.retarget(motion)
+        raw = rt.last_unlimited if isinstance(rt, LimitedRetargeter) else None
+    return np.asarray(q, dtype=float), raw
+
+
+def format_safety(s: dict) -> str:
+    """One line: what the motion limiter did and the rate figures of the commands."""
+    head = (f"limiter: changed {s['binds_pct']:.1f}% of joint steps, lag {s['lag_frames']} frames; "
+            if s["limited"] else "limiter OFF (research only); ")
+    return (head + f"method output: {s['raw_velocity_violations']} velocity / {s['raw_acceleration_violations']} "
+            f"acceleration limit violations in {s['steps']} joint steps, max jump {s['raw_max_jump']:.3f} rad; "
+            f"commands: {s['velocity_violations']} / {s['acceleration_violations']}, max jump {s['max_jump']:.3f} rad, "
+            f"jerk {s['jerk']:.0f} rad/s^3")
+
+
 def format_metrics(m: dict) -> str:
     """One line: MPJPE, Quat, VE, AE and the finger errors."""
     fingers = " ".join(f"{f} {v:.3f}" for f, v in m.get("finger", {}).items())
@@ -138,8 +161,10 @@ def format_metrics(m: dict) -> str:
 @click.option("--stream", is_flag=True, help="Retarget frame by frame with step() (as live teleoperation does).")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Trajectory file (.npz).")
 @click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads.")
+@no_limit_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable summary.")
-def retarget_cmd(motion_path, robot_name, robot_paths, method, checkpoint, stream, output, threads, as_json) -> None:
+def retarget_cmd(motion_path, robot_name, robot_paths, method, checkpoint, stream, output, threads, no_limit,
+                 as_json) -> None:
     """Retarget a human motion file onto a robot; writes q [T, N] with the metrics embedded."""
     import torch
 
@@ -155,15 +180,13 @@ def retarget_cmd(motion_path, robot_name, robot_paths, method, checkpoint, strea
     motion = clips[0][1]
     robot = resolve_robot(robot_name, robot_paths)
     method = method or default("retarget_method") or "sag-gcn"
-    rt = make_retargeter(method, robot, checkpoint)
+    rt = make_retargeter(method, robot, checkpoint, limit=not no_limit)
     start = time.perf_counter()
-    if stream:
-        rt.reset()
-        q = np.stack([rt.step(motion.frame(t)) for t in range(motion.T)])
-    else:
-        q = rt.retarget(motion)
+    with progress_bar(motion.T, f"retarget {method}"):
+        q, raw = run_method(rt, motion, stream)
     seconds = time.perf_counter() - start
     metrics = evaluate(motion, robot.kinematics(), q)
+    metrics["safety"] = safety_report(q, raw, MotionLimits.from_robot(robot), motion.fps)
     Trajectory(robot=robot.name, method=method, fps=float(motion.fps), joint_names=robot.descriptor.actuated_joints,
                q=q, metrics=metrics).save(output)
     summary = {"output": str(output), "robot": robot.name, "method": method, "frames": int(motion.T),
@@ -175,50 +198,91 @@ def retarget_cmd(motion_path, robot_name, robot_paths, method, checkpoint, strea
     click.echo(f"{method} -> {robot.name}: {motion.T} frames, {q.shape[1]} joints, {seconds:.2f} s "
                f"({summary['mode']}); wrote {output}")
     click.echo("  " + format_metrics(metrics))
+    click.echo("  " + format_safety(metrics["safety"]))
 
 
 # --------------------------------------------------------------------------------------------------
 # eval
 # --------------------------------------------------------------------------------------------------
-def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict | None = None) -> dict:
-    """Frame-weighted mean metrics per method over clips ``[(name, Motion)]``.
+SAFETY_COUNTS = ("steps", "raw_velocity_violations", "raw_acceleration_violations", "velocity_violations",
+                 "acceleration_violations")
+
+
+def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict | None = None, limit: bool = True,
+                     clean: dict | None = None) -> dict:
+    """Frame-weighted mean metrics per method over clips ``[(name, Motion)]``, with the motion-safety columns.
 
     Args:
+        robot: The robot.
+        clips: ``[(name, Motion)]``.
+        methods: Method names.
+        checkpoint: Checkpoint for the learned methods.
         trajectories: When given, filled with ``{method: {clip name: Trajectory}}`` (metrics embedded).
+        limit: Follow every method with the motion limiter (``False``: research only).
+        clean: ``{clip name: Motion}`` noise-free versions of the clips; adds ``ve_clean`` and ``ae_clean``
+            (VE/AE against the clean motion: against the noisy input they mostly measure its noise).
+
+    Returns:
+        ``{method: row}``; a row holds the paper's metrics of the commands, ``mpjpe_unlimited`` and
+        ``quat_unlimited`` (of the method's own output), the summed limit-violation counts of the method's
+        output (``raw_*``) and of the commands, ``binds_pct``, the largest jumps, mean ``lag_frames`` and
+        ``jerk``, and ``frames_per_s``.
     """
     from dextele.metrics import evaluate
     from dextele.trajectory import Trajectory
 
     kin = robot.kinematics()
+    limits = MotionLimits.from_robot(robot)
     table = {}
     for method in methods:
-        rt = make_retargeter(method, robot, checkpoint if method != "ik" else None)
+        rt = make_retargeter(method, robot, checkpoint if method != "ik" else None, limit=limit)
         sums, weights, seconds, frames = {}, {}, 0.0, 0
+        safety = {k: 0 for k in SAFETY_COUNTS} | {"binds": 0.0, "raw_max_jump": 0.0, "max_jump": 0.0}
+
+        def add(key, value, weight):
+            if np.isfinite(value):
+                sums[key] = sums.get(key, 0.0) + value * weight
+                weights[key] = weights.get(key, 0) + weight
+
         for name, motion in clips:
             start = time.perf_counter()
-            q = rt.retarget(motion)
+            with progress_bar(motion.T, f"eval {method} {name}"):
+                q, raw = run_method(rt, motion, stream=False)
             seconds += time.perf_counter() - start
             frames += motion.T
             m = evaluate(motion, kin, q)
+            m["safety"] = sf = safety_report(q, raw, limits, motion.fps)
             if trajectories is not None:
                 trajectories.setdefault(method, {})[name] = Trajectory(
                     robot=robot.name, method=method, fps=float(motion.fps),
                     joint_names=robot.descriptor.actuated_joints, q=q, metrics=m)
             flat = {k: m[k] for k in ("mpjpe", "quat", "ve", "ae")} | {f: v for f, v in m["finger"].items()}
+            m_raw = evaluate(motion, kin, raw) if raw is not None else m
+            flat |= {"mpjpe_unlimited": m_raw["mpjpe"], "quat_unlimited": m_raw["quat"]}
+            if clean is not None and name in clean:
+                m_clean = evaluate(clean[name], kin, q)
+                flat |= {"ve_clean": m_clean["ve"], "ae_clean": m_clean["ae"]}
+            flat |= {"lag_frames": sf["lag_frames"], "jerk": sf["jerk"]}
             for k, v in flat.items():
-                if np.isfinite(v):
-                    sums[k] = sums.get(k, 0.0) + v * motion.T
-                    weights[k] = weights.get(k, 0) + motion.T
+                add(k, v, motion.T)
+            for k in SAFETY_COUNTS:
+                safety[k] += sf[k]
+            safety["binds"] += sf["binds_pct"] / 100.0 * sf["steps"]
+            safety["raw_max_jump"] = max(safety["raw_max_jump"], sf["raw_max_jump"])
+            safety["max_jump"] = max(safety["max_jump"], sf["max_jump"])
         row = {k: sums[k] / weights[k] for k in sums}
         fingers = [row[f] for f in FINGER_COLUMNS if f in row]
         row["finger_mean"] = float(np.mean(fingers)) if fingers else float("nan")
+        row |= {k: safety[k] for k in SAFETY_COUNTS}
+        row["binds_pct"] = 100.0 * safety.pop("binds") / max(1, safety["steps"])
+        row |= {"raw_max_jump": safety["raw_max_jump"], "max_jump": safety["max_jump"], "limited": limit}
         row["frames_per_s"] = frames / seconds if seconds > 0 else float("nan")
         table[method] = row
     return table
 
 
 def print_table(table: dict) -> None:
-    """The paper's table: one row per method."""
+    """The paper's table (one row per method), then the motion-safety table."""
     cols = ["mpjpe", "quat", "ve", "ae", *FINGER_COLUMNS, "finger_mean", "frames_per_s"]
     heads = ["MPJPE[m]", "Quat[rad]", "VE[m/s]", "AE[m/s2]", "thumb", "index", "middle", "ring", "pinky",
              "fing.mean", "frames/s"]
@@ -228,6 +292,24 @@ def print_table(table: dict) -> None:
         for c in cols:
             v = row.get(c, float("nan"))
             cells.append(f"{v:>10.1f}" if c == "frames_per_s" else f"{v:>10.4f}")
+        click.echo(f"{method:<9}" + "".join(cells))
+    if any("ve_clean" in row for row in table.values()):
+        click.echo("VE/AE above compare with the held-out clips as given, 2 mm point noise included; against the "
+                   "same clips without noise:")
+        for method, row in table.items():
+            click.echo(f"{method:<9}  VE {row.get('ve_clean', float('nan')):.4f} m/s  "
+                       f"AE {row.get('ae_clean', float('nan')):.3f} m/s^2")
+    limited = all(row.get("limited", True) for row in table.values())
+    click.echo("motion safety (" + ("limiter on" if limited else "limiter OFF: research only") + "; counts are "
+               "joint steps above the velocity / acceleration limits):")
+    heads = ["raw v>lim", "raw a>lim", "cmd v>lim", "cmd a>lim", "binds%", "rawjump", "maxjump", "lag[fr]",
+             "jerk", "MPJPE-raw", "Quat-raw"]
+    click.echo(f"{'method':<9}" + "".join(f"{h:>10}" for h in heads))
+    for method, row in table.items():
+        cells = [f"{row[k]:>10d}" for k in SAFETY_COUNTS[1:]]
+        cells += [f"{row['binds_pct']:>10.1f}", f"{row['raw_max_jump']:>10.3f}", f"{row['max_jump']:>10.3f}",
+                  f"{row.get('lag_frames', 0.0):>10.1f}", f"{row.get('jerk', float('nan')):>10.0f}",
+                  f"{row.get('mpjpe_unlimited', float('nan')):>10.4f}", f"{row.get('quat_unlimited', float('nan')):>10.4f}"]
         click.echo(f"{method:<9}" + "".join(cells))
 
 
@@ -242,8 +324,9 @@ def print_table(table: dict) -> None:
 @click.option("--clips", default=4, show_default=True, help="Held-out synthetic clips when --data is omitted.")
 @click.option("--seconds", default=8.0, show_default=True, help="Length of each held-out clip [s].")
 @click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads.")
+@no_limit_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds, threads, as_json) -> None:
+def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds, threads, no_limit, as_json) -> None:
     """Compare retargeting methods on the paper's metrics (MPJPE, Quat, VE, AE, finger angles)."""
     import torch
 
@@ -252,16 +335,18 @@ def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds,
 
     torch.set_num_threads(threads)
     robot = resolve_robot(robot_name, robot_paths)
+    clean = None
     if data:
         motions = load_clips(data)
         source = [str(p) for p in data]
     else:
         motions = [(f"heldout{i}", m) for i, m in enumerate(held_out_clips(clips, seconds))]
+        clean = {f"heldout{i}": m for i, m in enumerate(held_out_clips(clips, seconds, noise=0.0))}
         source = f"{clips} held-out synthetic clips of {seconds:g} s"
     methods = list(methods) or get_registry().names("retarget_method")
     if checkpoint and len([m for m in methods if m != "ik"]) > 1:
         raise InputError("--checkpoint: given with several learned methods; expected one --method with it")
-    table = evaluate_methods(robot, motions, methods, checkpoint)
+    table = evaluate_methods(robot, motions, methods, checkpoint, limit=not no_limit, clean=clean)
     if as_json:
         echo_json({"robot": robot.name, "data": source, "frames": int(sum(m.T for _, m in motions)),
                    "methods": table})

@@ -1,0 +1,40 @@
+"""Building retargeters from the plugin registry: what the CLI, teleop, benchmarks and the Python API use."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+
+def make_retargeter(method: str, robot, checkpoint=None, limit: bool = True, start: np.ndarray | None = None,
+                    **options):
+    """An instance of the registered retargeting method ``method`` for ``robot``.
+
+    Args:
+        method: Registered method name (``sag-gcn``, ``ik``, ``nlo`` or a third party's).
+        robot: The :class:`~dextele.robot.Robot`.
+        checkpoint: Model checkpoint for a learned method (None: the method's default).
+        limit: Follow the method with the motion limiter (:mod:`dextele.retarget.limiter`), so every command
+            respects the joints' position, velocity and acceleration limits. ``False`` is for research
+            only: the commands may then be ones a real robot cannot follow.
+        start: With ``limit``, the robot's command [N] before the first streaming ``step`` (e.g. its
+            neutral pose); None: the first command is taken as it is.
+        options: Passed to the method's constructor.
+
+    Returns:
+        A :class:`~dextele.retarget.base.Retargeter` (a
+        :class:`~dextele.retarget.limiter.LimitedRetargeter` with ``limit``).
+    """
+    from dextele.plugins import get_registry
+    from dextele.retarget.limiter import LimitedRetargeter
+
+    cls = get_registry().get("retarget_method", method).value
+    if checkpoint is not None:
+        options["checkpoint"] = checkpoint
+    rt = cls(robot, **options)
+    if not limit:
+        warnings.warn(f"{method}: the motion limiter is off (research only): commands may exceed {robot.name}'s "
+                      f"joint velocity and acceleration limits", stacklevel=2)
+        return rt
+    return LimitedRetargeter(rt, start=start)

@@ -1,0 +1,268 @@
+"""The motion limiter: every command respects position, velocity and acceleration limits, for any input,
+every method, offline and streaming; feasible motion passes unchanged; nearest equivalent angles; ramps
+after lost tracking."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dextele.retarget.limiter import (
+    MotionLimiter,
+    MotionLimits,
+    angle_difference,
+    braking_speed,
+    nearest_equivalent,
+    rate_violations,
+    safety_report,
+    smooth_trajectory,
+)
+
+FPS = 30.0
+#: relative slack for float round-off when checking a bound
+TOL = 1e-7
+
+
+def toy_limits() -> MotionLimits:
+    """Three joints: an ordinary one, one with range > 2π (wraps), a slow narrow one."""
+    return MotionLimits(joint_names=("a", "w", "s"), lower=np.array([-1.0, -5.0, 0.0]),
+                        upper=np.array([1.0, 5.0, 0.5]), max_velocity=np.array([2.0, 3.0, 0.6]),
+                        max_acceleration=np.array([20.0, 30.0, 3.0]), wraps=np.array([False, True, False]),
+                        neutral=np.array([0.0, 0.0, 0.1]), parts={"left_arm": slice(0, 3)})
+
+
+def assert_within(q: np.ndarray, lim: MotionLimits, fps: float = FPS) -> None:
+    """Every frame inside the position limits, every step inside the velocity and acceleration limits."""
+    assert np.isfinite(q).all()
+    assert (q >= lim.lower - 1e-12).all() and (q <= lim.upper + 1e-12).all()
+    v = np.abs(np.diff(q, axis=0)) * fps
+    assert (v <= lim.max_velocity * (1 + TOL) + 1e-12).all(), v.max(0) / lim.max_velocity
+    a = np.abs(np.diff(q, n=2, axis=0)) * fps ** 2
+    assert (a <= lim.max_acceleration * (1 + TOL) + 1e-9).all(), a.max(0) / lim.max_acceleration
+
+
+hostile_value = st.one_of(st.floats(-1e6, 1e6, allow_nan=False), st.just(float("nan")),
+                          st.sampled_from([2.0, -2.0, 1e300, -1e300, 7.0, -7.0]))
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.lists(hostile_value, min_size=3, max_size=3), min_size=2, max_size=60),
+       st.lists(st.booleans(), min_size=60, max_size=60), st.booleans())
+def test_any_targets_stay_within_limits_streaming_and_offline(rows, holds, use_hold):
+    lim = toy_limits()
+    targets = np.asarray(rows, dtype=float)
+    hold = np.repeat(np.asarray(holds[: len(targets)])[:, None], 3, axis=1) if use_hold else None
+    assert_within(MotionLimiter(lim, FPS).run(targets, hold), lim)
+    assert_within(smooth_trajectory(targets, lim, FPS, hold), lim)
+    start = MotionLimiter(lim, FPS, start=np.array([0.9, -4.9, 0.5]))
+    assert_within(np.vstack([start.q, start.run(targets, hold)]), lim)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000))
+def test_feasible_motion_passes_unchanged(seed):
+    """Smooth motion inside the bounds that starts and ends at rest (a robot does) is passed through exactly,
+    streaming and offline: sums of ``A (1 - cos(w t))`` with whole periods, at <= 80 % of every limit."""
+    lim = toy_limits()
+    rng = np.random.default_rng(seed)
+    T = 150
+    t = np.arange(T)[:, None] / FPS
+    w = 2 * np.pi * rng.integers(1, 5, size=(2, 3)) / ((T - 1) / FPS)  # whole periods over the clip
+    half = (lim.upper - lim.lower) / 2
+    # each of the two terms at most 40 % of the position, velocity and acceleration limits
+    amp = np.min(np.stack([0.2 * half, 0.4 * lim.max_velocity / w.max(0), 0.4 * lim.max_acceleration / (w ** 2).max(0)]), 0)
+    q = lim.lower + 0.2 * half + amp * (2 - np.cos(w[0] * t) - np.cos(w[1] * t))
+    np.testing.assert_allclose(MotionLimiter(lim, FPS).run(q), q, atol=1e-9)
+    np.testing.assert_allclose(smooth_trajectory(q, lim, FPS), q, atol=1e-9)
+    report = safety_report(MotionLimiter(lim, FPS).run(q), q, lim, FPS)
+    assert report["binds_pct"] == 0.0 and report["lag_frames"] == 0
+
+
+def test_braking_speed_is_the_largest_speed_that_stops_in_time():
+    a, dt = np.array(7.0), 1 / FPS
+    for d in (0.0, 1e-4, 0.003, 0.0117, 0.05, 0.4, 3.0):
+        def covered(v0):
+            total, v = 0.0, v0
+            while v > 0:
+                total += v * dt
+                v -= a * dt
+            return total
+        v = float(braking_speed(np.array(d), a, dt))
+        assert covered(v) <= d + 1e-12
+        assert covered(v * (1 + 1e-6) + 1e-9) > d - 1e-12
+
+
+def test_nearest_equivalent_angle_on_a_joint_with_range_over_two_pi():
+    lim = toy_limits()
+    # the method says -2.26 rad while the robot is at 3.9 rad: the same angle 2π away is 4.02 rad, inside
+    got = nearest_equivalent(np.array([0.5, -2.26, 0.2]), np.array([0.0, 3.9, 0.2]), lim)
+    np.testing.assert_allclose(got, [0.5, -2.26 + 2 * math.pi, 0.2])
+    # the nearer twin would be outside the limits: keep the target
+    got = nearest_equivalent(np.array([0.0, 2.0, 0.0]), np.array([0.0, -4.9, 0.0]), lim)
+    assert got[1] == pytest.approx(2.0 - 2 * math.pi)  # -4.28 is inside [-5, 5] and nearer -4.9
+    got = nearest_equivalent(np.array([0.0, 4.5, 0.0]), np.array([0.0, -4.9, 0.0]), lim)
+    assert got[1] == pytest.approx(4.5 - 2 * math.pi)
+    got = nearest_equivalent(np.array([0.0, 0.5, 0.0]), np.array([0.0, -4.9, 0.0]), lim)
+    assert got[1] == pytest.approx(0.5)  # 0.5 - 2π = -5.78 is outside
+    # streaming: a target flipping between the twins is followed without moving
+    L = MotionLimiter(lim, FPS, start=np.array([0.0, 3.9, 0.1]))
+    q = L.run(np.array([[0.0, 3.9, 0.1], [0.0, 3.9 - 2 * math.pi, 0.1]] * 5))
+    np.testing.assert_allclose(q[:, 1], 3.9, atol=1e-12)
+    assert np.abs(angle_difference(q, np.array([[0.0, 3.9 - 2 * math.pi, 0.1]]), lim)).max() < 1e-9
+
+
+def test_hold_then_ramp_on_reacquire_never_jumps():
+    lim = toy_limits()
+    T = 90
+    targets = np.zeros((T, 3))
+    targets[40:] = [0.9, 4.0, 0.45]
+    hold = np.zeros((T, 3), dtype=bool)
+    hold[20:40] = True  # tracking lost before the target moved
+    L = MotionLimiter(lim, FPS)
+    q = L.run(targets, hold)
+    assert_within(q, lim)
+    np.testing.assert_allclose(q[20:40], 0.0, atol=1e-12)  # held where it was
+    assert np.abs(q[41] - q[40]).max() < 0.2  # ramps, no jump
+    # and arrives (at 4.0 - 2π for the wrapping joint: the same angle, nearer where it was)
+    np.testing.assert_allclose(q[-1], [0.9, 4.0 - 2 * math.pi, 0.45], atol=1e-6)
+    # a stream that starts at the robot's neutral pose ramps to the first target
+    L = MotionLimiter(lim, FPS, start=lim.neutral)
+    first = L.step(np.array([1.0, 5.0, 0.5]))
+    assert np.abs(first - lim.neutral).max() <= (lim.max_acceleration / FPS ** 2).max() + 1e-12
+
+
+def test_rate_violations_counts_hand_computed_cases():
+    lim = toy_limits()
+    q = np.zeros((5, 3))
+    q[2, 0] = 0.1  # 3 rad/s > 2: two velocity violations (up and down), accel 90 and 180 > 20
+    r = rate_violations(q, lim, FPS)
+    assert r["steps"] == 12 and r["velocity"] == 2 and r["acceleration"] == 3
+    assert r["max_jump"] == pytest.approx(0.1) and r["max_rate_ratio"] == pytest.approx(1.5)
+
+
+# ------------------------------------------------------------------------------------------------
+# every method, offline and streaming, on hostile motion
+# ------------------------------------------------------------------------------------------------
+def hostile_clip(seed: int):
+    """A short synthetic clip with 2 m teleports, flipped palm frames, NaN frames, a hand missing every other
+    frame and a far-away arm."""
+    from dextele.motion.synth import synthesize
+
+    m = synthesize(1.2, FPS, seed=seed)
+    rng = np.random.default_rng(seed)
+    arrays = {k: v.copy() for k, v in m.arrays().items()}
+    T = m.T
+    tele = rng.choice(T, 4, replace=False)
+    for key in ("right_arm_pos", "right_hand_pos"):
+        arrays[key][tele] += np.array([2.0, -2.0, 1.0])
+    flips = rng.choice(T, 5, replace=False)
+    for side in ("left", "right"):  # palm frame turned by π about its x axis (normal flipped)
+        x, y, z, w = np.moveaxis(arrays[f"{side}_arm_quat"][flips, 2], -1, 0)
+        arrays[f"{side}_arm_quat"][flips, 2] = np.stack([w, -z, y, -x], axis=-1)
+    arrays["left_hand_pos"][1::2] = np.nan  # missing part toggling every frame
+    nan_frames = rng.choice(T, 3, replace=False)
+    for key in arrays:
+        arrays[key][nan_frames] = np.nan
+    arrays["left_arm_pos"][10:14] += 500.0  # huge coordinates
+    return m.replace(**arrays)
+
+
+@pytest.fixture(scope="module")
+def yumi():
+    from dextele.robot import load_robot
+
+    return load_robot("yumi")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["ik", "sag-gcn", "nlo"])
+def test_every_method_output_obeys_the_limits_on_hostile_motion(yumi, method):
+    from dextele.retarget.api import make_retargeter
+
+    lim = MotionLimits.from_robot(yumi)
+    clip = hostile_clip(3)
+    options = {"iters": 20} if method != "ik" else {}
+    rt = make_retargeter(method, yumi, **options)
+    q = rt.retarget(clip)
+    assert q.shape == (clip.T, lim.n)
+    assert_within(q, lim, clip.fps)
+    assert rate_violations(rt.last_unlimited, lim, clip.fps)["velocity"] > 0  # the input did need limiting
+    rt.reset()
+    stream = np.stack([rt.step(clip.frame(t)) for t in range(clip.T)])
+    assert_within(stream, lim, clip.fps)
+    rt.reset()  # resetting the method keeps the robot where it is: the next command ramps from there
+    after = rt.step(clip.frame(0))
+    assert_within(np.vstack([stream[-2:], after]), lim, clip.fps)
+
+
+def test_limited_is_the_default_everywhere(yumi, tmp_path):
+    """retarget writes limited commands and reports the limiter's figures; --no-limit says research only."""
+    from click.testing import CliRunner
+
+    from dextele.cli import cli
+    from dextele.motion import save_motion
+    from dextele.trajectory import load_trajectory
+
+    clip = hostile_clip(5)
+    path = tmp_path / "clip.npz"
+    save_motion(clip, path)
+    runner = CliRunner()
+    res = runner.invoke(cli, ["retarget", str(path), "--robot", "yumi", "--method", "ik", "-o", str(tmp_path / "a.npz")])
+    assert res.exit_code == 0, res.output
+    assert "limiter: changed" in res.output
+    traj = load_trajectory(tmp_path / "a.npz")
+    assert_within(traj.q, MotionLimits.from_robot(yumi), clip.fps)
+    safety = traj.metrics["safety"]
+    assert safety["velocity_violations"] == 0 and safety["acceleration_violations"] == 0
+    assert safety["raw_velocity_violations"] > 0
+    res = runner.invoke(cli, ["retarget", str(path), "--robot", "yumi", "--method", "ik", "--no-limit",
+                              "-o", str(tmp_path / "b.npz")])
+    assert res.exit_code == 0, res.output
+    assert "limiter OFF (research only)" in res.output
+    assert load_trajectory(tmp_path / "b.npz").metrics["safety"]["velocity_violations"] > 0
+
+
+def test_robot_yaml_rate_overrides(twoarm_dir, tmp_path):
+    """max_velocity / max_acceleration per joint, by pattern, default and scale; unknown joints refused."""
+    import shutil
+
+    import yaml
+
+    from dextele.errors import DescriptorError
+    from dextele.robot import load_descriptor
+
+    folder = tmp_path / "robot"
+    shutil.copytree(twoarm_dir, folder)
+    base = load_descriptor(folder)
+    joints = base.descriptor.actuated_joints
+    doc = yaml.safe_load((folder / "robot.yaml").read_text())
+    doc["max_velocity"] = {"joints": {joints[0]: 0.7, "*": 1.5}, "scale": 0.5}
+    doc["max_acceleration"] = {"default": 4.0}
+    (folder / "robot.yaml").write_text(yaml.safe_dump(doc))
+    robot = load_descriptor(folder)
+    assert robot.max_velocity[0] == pytest.approx(0.35)
+    assert robot.max_velocity[1] <= 0.75 + 1e-12  # the pattern (a mimic may tighten it further)
+    np.testing.assert_allclose(robot.max_acceleration, 4.0)
+    doc["max_velocity"] = {"joints": {"no_such_joint": 1.0}}
+    (folder / "robot.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(DescriptorError, match=r"max_velocity\.joints\.no_such_joint: 'no_such_joint' matches no"):
+        load_descriptor(folder)
+    doc["max_velocity"] = {"default": -1.0}
+    (folder / "robot.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(DescriptorError, match="max_velocity"):
+        load_descriptor(folder)
+
+
+@settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.integers(0, 1000))
+def test_limiter_is_causal(seed):
+    """Streaming output at frame t depends on frames <= t only."""
+    lim = toy_limits()
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(-3, 3, size=(30, 3))
+    b = a.copy()
+    b[20:] = rng.uniform(-3, 3, size=(10, 3))
+    qa, qb = MotionLimiter(lim, FPS).run(a), MotionLimiter(lim, FPS).run(b)
+    np.testing.assert_array_equal(qa[:20], qb[:20])
