@@ -654,7 +654,7 @@ def _validate_against_urdf(file: Path, d: RobotDescriptor, info: UrdfInfo) -> No
         if joint not in d.actuated_joints:
             fail(field, f"{joint!r} is not an actuated joint; available: {', '.join(d.actuated_joints)}")
         lo, hi = d.limits.get(joint, info.limits[joint])
-        if not lo - 1e-9 <= value <= hi + 1e-9:
+        if not lo <= value <= hi:
             source = "limits" if joint in d.limits else f"{urdf_name} limits"
             fail(field, f"{value} is outside the joint's range [{lo}, {hi}] ({source}); expected a value within it")
     for i, cap in enumerate(d.collision.capsules):

@@ -109,6 +109,7 @@ def check_urdf(path: Path) -> ET.Element:
         if depth > URDF_MAX_DEPTH:
             fail(f"<{element.tag}>", f"nested {depth} elements deep; expected at most {URDF_MAX_DEPTH}")
         stack += [(child, depth + 1) for child in element]
+    _check_raw_separators(path, fail)
     links = _named(root, "link", fail)
     joints = _named(root, "joint", fail)
     for i, material in enumerate(root.findall("material")):
@@ -122,6 +123,20 @@ def check_urdf(path: Path) -> ET.Element:
         _check_joint(name, joint, links, fail)
     _check_tree(links, joints, fail)
     return root
+
+
+_NUMERIC_ATTRIBUTE_TEXT = re.compile(
+    r"\s(%s)\s*=\s*(\"[^\"]*\"|'[^']*')" % "|".join(sorted({a for attrs in _NUMERIC.values() for a in attrs})))
+
+
+def _check_raw_separators(path: Path, fail) -> None:
+    """No tab or line break inside a numeric attribute: XML parsers turn them into spaces, urdfdom does not."""
+    text = path.read_text(encoding="utf-8", errors="replace")
+    for match in _NUMERIC_ATTRIBUTE_TEXT.finditer(text):
+        if any(c in match.group(2) for c in "\t\r\n"):
+            line = text.count("\n", 0, match.start(2)) + 1
+            fail(f"line {line}", f"{match.group(1)}={match.group(2)!r} has a tab or line break inside; expected numbers "
+                                 f"separated by spaces")
 
 
 def _named(root: ET.Element, tag: str, fail) -> dict[str, ET.Element]:
@@ -148,7 +163,8 @@ def _check_numbers(element: ET.Element, where: str, fail) -> None:
                 if required:
                     fail(where, f"<{child.tag}> has no {attribute!r}; expected {count} number(s)")
                 continue
-            parts = text.split()
+            # as urdfdom reads them: a scalar exactly, a vector split at spaces
+            parts = [text] if count == 1 else [p for p in text.split(" ") if p]
             if len(parts) != count or not all(_NUMBER.fullmatch(p) for p in parts) or \
                     not all(abs(float(p)) < float("inf") for p in parts):
                 fail(where, f"<{child.tag} {attribute}={text!r}> is not valid; expected {count} finite decimal "
