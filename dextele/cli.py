@@ -159,7 +159,8 @@ def robots_show(name, robot_paths, as_json) -> None:
         if joints:
             click.echo(f"  {part}:")
             for j in joints:
-                click.echo(f"    {j['name']:<36} [{j['lower']:+.3f}, {j['upper']:+.3f}]")
+                click.echo(f"    {j['name']:<36} [{j['lower']:+.3f}, {j['upper']:+.3f}]  "
+                           f"v <= {j['max_velocity']:.3g}/s  a <= {j['max_acceleration']:.3g}/s^2")
     for side, frames in summary["frames"]["arms"].items():
         click.echo(f"  {side} arm frames: shoulder {frames['shoulder']}, elbow {frames['elbow']}, "
                    f"wrist {frames['wrist']}, hand rpy {frames['hand_rotation_rpy']}")

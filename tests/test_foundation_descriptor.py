@@ -174,7 +174,8 @@ def test_cli_show_json(twoarm_dir):
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     assert data["dof"] == {"left_arm": 4, "right_arm": 4, "left_hand": 2, "right_hand": 2, "total": 12}
-    assert data["joints"]["left_arm"][2] == {"name": "l_el_pitch", "lower": -2.0, "upper": 0.0}
+    assert data["joints"]["left_arm"][2] == {"name": "l_el_pitch", "lower": -2.0, "upper": 0.0,
+                                             "max_velocity": 2.0, "max_acceleration": 20.0}  # URDF velocity, 10x
     assert data["frames"]["arms"]["left"]["wrist"] == "l_wrist"
 
 

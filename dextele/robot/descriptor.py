@@ -358,13 +358,16 @@ class Robot:
         d = self.descriptor
         parts = {part: d.actuated_joints[s] for part, s in d.joint_slices().items()}
         lim = dict(zip(d.actuated_joints, self.limits.tolist()))
+        vel = dict(zip(d.actuated_joints, self.max_velocity.tolist()))
+        acc = dict(zip(d.actuated_joints, self.max_acceleration.tolist()))
         return {
             "name": d.name,
             "description": d.description,
             "folder": str(self.folder),
             "urdf": str(self.urdf_path),
             "dof": {part: len(j) for part, j in parts.items()} | {"total": len(d.actuated_joints)},
-            "joints": {part: [{"name": j, "lower": lim[j][0], "upper": lim[j][1]} for j in js]
+            "joints": {part: [{"name": j, "lower": lim[j][0], "upper": lim[j][1], "max_velocity": vel[j],
+                               "max_acceleration": acc[j]} for j in js]
                        for part, js in parts.items()},
             "mimic": [m.model_dump() for m in self.mimic],
             "frames": {
