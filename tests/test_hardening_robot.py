@@ -142,6 +142,18 @@ def test_invalid_utf8_is_refused(tmp_path, capfd):
     assert _refused(folder, capfd, "robot.yaml") == "line 4: byte 0xff is not valid UTF-8; expected a UTF-8 text file"
 
 
+def test_integer_too_long_to_convert_is_refused(tmp_path, capfd):
+    folder = _robot(tmp_path, yaml_text=_sub(YAML_TEXT, NEUTRAL, "neutral: {l_sh_pitch: %s}\nlimits:" % ("9" * 6000)))
+    assert _refused(folder, capfd, "robot.yaml").startswith("not valid YAML: Exceeds the limit (4300 digits)")
+
+
+def test_device_as_robot_yaml_is_refused_unread(tmp_path, capfd):
+    folder = _robot(tmp_path)
+    (folder / "robot.yaml").unlink()
+    (folder / "robot.yaml").symlink_to("/dev/zero")  # endless: must not be read
+    assert _refused(folder, capfd, "robot.yaml") == "not a regular file; expected a robot.yaml file"
+
+
 def test_duplicate_keys_and_merge_keys(tmp_path):
     from dextele.robot.robot_yaml import read_robot_yaml
 
@@ -184,6 +196,8 @@ URDF_CASES = {
     "parent link missing": (('<parent link="torso"/>\n    <child link="head"/>', '<parent link="tors"/>\n    <child link="head"/>'),
                             "joint 'head_yaw': parent link 'tors' is not a link of this URDF; expected one of its "
                             "<link> names"),
+    "control character in a name": (('<link name="base"></link>', '<link name="base"></link><link name="a&#9;b"></link>'),
+                                    "link 'a\\tb': name holds a control character; expected a printable name"),
     "duplicate link": (('<link name="head"></link>', '<link name="head"></link><link name="head"></link>'),
                        "link 'head': name given twice; expected unique link names"),
     "unknown geometry": (('<collision><geometry><cylinder radius="0.03" length="0.2"/>',
@@ -295,6 +309,9 @@ def test_hang_cases_end_in_time(tmp_path):
     big_yaml = _robot(tmp_path / "big_yaml")  # 11 MB of capsules: 5 minutes for the pure-Python loader
     capsule = "    - {link: l_forearm, a: [0, 0, 0], b: [0, 0, -0.22], radius: 0.03, group: left_arm}\n"
     (big_yaml / "robot.yaml").write_text(YAML_TEXT + capsule * 130_000)
+    fifo = _robot(tmp_path / "fifo")  # opening a pipe for reading blocks until someone writes
+    (fifo / "robot.yaml").unlink()
+    os.mkfifo(fifo / "robot.yaml")
     big_urdf = _robot(tmp_path / "big_urdf")
     (big_urdf / "twoarm.urdf").write_text(_sub(URDF_TEXT, "</robot>", "<!--" + "x" * (17 << 20) + "-->\n</robot>"))
 
@@ -305,6 +322,8 @@ def test_hang_cases_end_in_time(tmp_path):
     size = (big_yaml / "robot.yaml").stat().st_size
     assert _one_line_refusal(_cli_in_subprocess(big_yaml), big_yaml / "robot.yaml") == (
         f"file size: {size} bytes; expected at most 1048576 bytes (1 MiB) for a robot.yaml")
+    assert _one_line_refusal(_cli_in_subprocess(fifo), fifo / "robot.yaml") == (
+        "not a regular file; expected a robot.yaml file")
     size = (big_urdf / "twoarm.urdf").stat().st_size
     assert _one_line_refusal(_cli_in_subprocess(big_urdf), big_urdf / "twoarm.urdf") == (
         f"file size: {size} bytes; expected at most 16777216 bytes (16 MiB) for a URDF")
@@ -405,41 +424,66 @@ def test_random_urdf_attributes(where, text, tmp_path_factory, capfd):
 
 
 # ---- plugins: one broken plugin, switched off -------------------------------------------------------
-def _broken_distribution(site: Path) -> None:
-    (site / "broken_dextele").mkdir(parents=True)
-    (site / "broken_dextele" / "__init__.py").write_text('raise RuntimeError("boom")\n')
-    info = site / "dextele_broken-0.1.dist-info"
+def _distribution(site: Path, name: str, init: str) -> None:
+    """An installed distribution ``dextele-<name>`` whose entry point is the module ``<name>_dextele``."""
+    (site / f"{name}_dextele").mkdir(parents=True)
+    (site / f"{name}_dextele" / "__init__.py").write_text(textwrap.dedent(init))
+    info = site / f"dextele_{name}-0.1.dist-info"
     info.mkdir()
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: dextele-broken\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text("[dextele]\nbroken = broken_dextele\n")
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: dextele-{name}\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[dextele]\n{name} = {name}_dextele\n")
     (info / "RECORD").write_text("")
 
 
-def _dextele(*args, env_extra):
-    env = {k: v for k, v in os.environ.items() if k not in ("DEXTELE_ROBOT_PATH", "DEXTELE_DISABLE_PLUGINS")}
-    return subprocess.run([sys.executable, "-m", "dextele.cli", *args], capture_output=True, text=True,
-                          env=env | env_extra, timeout=60)
+@pytest.fixture
+def plugin_env(tmp_path, monkeypatch):
+    """A folder to install distributions into (on sys.path), no robot path, nothing switched off."""
+    from dextele.plugins import clear_cache
+
+    monkeypatch.delenv("DEXTELE_ROBOT_PATH", raising=False)
+    monkeypatch.delenv("DEXTELE_DISABLE_PLUGINS", raising=False)
+    site = tmp_path / "site"
+    site.mkdir()
+    monkeypatch.syspath_prepend(str(site))
+    clear_cache()
+    yield site
+    clear_cache()
 
 
-def test_broken_plugin_names_the_switch_and_the_switch_works(tmp_path):
-    _broken_distribution(tmp_path / "site")
-    env = {"PYTHONPATH": str(tmp_path / "site")}
-    broken = _dextele("robots", "list", env_extra=env)
-    assert broken.returncode == 2
-    assert broken.stderr == ("Error: entry point 'broken' of dextele-broken: cannot load 'broken_dextele': boom; "
-                             "to run without it, set DEXTELE_DISABLE_PLUGINS=dextele-broken\n")
-    ok = _dextele("robots", "list", env_extra=env | {"DEXTELE_DISABLE_PLUGINS": "dextele-broken"})
-    assert ok.returncode == 0 and "yumi" in ok.stdout, ok.stderr
+def _cli(*args) -> tuple[int, str]:
+    result = CliRunner().invoke(cli, list(args))
+    return result.exit_code, result.output
 
 
-def test_unreadable_robot_folder_and_invalid_robot_can_be_switched_off(tmp_path, monkeypatch):
+def test_broken_plugin_names_the_switch_and_the_switch_works(plugin_env, monkeypatch):
+    _distribution(plugin_env, "broken", 'raise RuntimeError("boom")\n')
+    assert _cli("robots", "list") == (2, "Error: entry point 'broken' of dextele-broken: cannot load 'broken_dextele': "
+                                         "boom; to run without it, set DEXTELE_DISABLE_PLUGINS=dextele-broken\n")
+    monkeypatch.setenv("DEXTELE_DISABLE_PLUGINS", "dextele-broken")
+    code, output = _cli("robots", "list")
+    assert code == 0 and "yumi" in output, output
+
+
+def test_plugin_hook_that_raises_names_the_switch(plugin_env, monkeypatch):
+    _distribution(plugin_env, "raising", '''
+        from dextele import hookimpl
+
+        @hookimpl
+        def dextele_grasp_policies():
+            raise KeyError("no config")
+        ''')
+    assert _cli("plugins") == (2, "Error: entry point dextele-raising: dextele_grasp_policies failed: 'no config'; to "
+                                  "run without it, set DEXTELE_DISABLE_PLUGINS=dextele-raising\n")
+    monkeypatch.setenv("DEXTELE_DISABLE_PLUGINS", "raising")  # the entry point's name works too
+    assert _cli("plugins")[0] == 0
+
+
+def test_unreadable_robot_folder_and_invalid_robot_can_be_switched_off(plugin_env, tmp_path, monkeypatch):
     from dextele.errors import PluginError
     from dextele.plugins import build_registry
 
     unreadable = _robot(tmp_path / "a")
     (unreadable / "robot.yaml").write_bytes(b"name: \xff\n")
-    monkeypatch.delenv("DEXTELE_ROBOT_PATH", raising=False)
-    monkeypatch.delenv("DEXTELE_DISABLE_PLUGINS", raising=False)
     with pytest.raises(PluginError) as info:
         build_registry([unreadable])
     assert str(info.value) == (f"{unreadable / 'robot.yaml'}: line 1: byte 0xff is not valid UTF-8; expected a "
@@ -451,30 +495,8 @@ def test_unreadable_robot_folder_and_invalid_robot_can_be_switched_off(tmp_path,
 
     invalid = _robot(tmp_path / "b", yaml_text=_sub(YAML_TEXT, NEUTRAL, "neutral: {l_sh_pitch: 9}\nlimits:"))
     monkeypatch.delenv("DEXTELE_DISABLE_PLUGINS")
-    result = CliRunner().invoke(cli, ["robots", "list", "--robot-path", str(invalid)])
-    assert result.exit_code == 2
-    assert result.output.strip().endswith("; to list the other robots, set DEXTELE_DISABLE_PLUGINS=twoarm")
+    code, output = _cli("robots", "list", "--robot-path", str(invalid))
+    assert code == 2 and output.endswith("; to list the other robots, set DEXTELE_DISABLE_PLUGINS=twoarm\n")
     monkeypatch.setenv("DEXTELE_DISABLE_PLUGINS", "twoarm")
-    result = CliRunner().invoke(cli, ["robots", "list", "--robot-path", str(invalid)])
-    assert result.exit_code == 0 and "twoarm" not in result.output and "yumi" in result.output
-
-
-def test_plugin_hook_that_raises_names_the_switch(tmp_path, monkeypatch):
-    site = tmp_path / "site"
-    (site / "raising_dextele").mkdir(parents=True)
-    (site / "raising_dextele" / "__init__.py").write_text(textwrap.dedent('''
-        from dextele import hookimpl
-
-        @hookimpl
-        def dextele_grasp_policies():
-            raise KeyError("no config")
-        '''))
-    info = site / "dextele_raising-0.1.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: dextele-raising\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text("[dextele]\nraising = raising_dextele\n")
-    out = _dextele("plugins", env_extra={"PYTHONPATH": str(site)})
-    assert out.returncode == 2
-    assert out.stderr == ("Error: entry point dextele-raising: dextele_grasp_policies failed: 'no config'; to run "
-                          "without it, set DEXTELE_DISABLE_PLUGINS=dextele-raising\n")
-    assert _dextele("plugins", env_extra={"PYTHONPATH": str(site), "DEXTELE_DISABLE_PLUGINS": "raising"}).returncode == 0
+    code, output = _cli("robots", "list", "--robot-path", str(invalid))
+    assert code == 0 and "twoarm" not in output and "yumi" in output

@@ -8,6 +8,7 @@ lines, where plain YAML loaders silently keep the last value.
 
 from __future__ import annotations
 
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -64,19 +65,13 @@ def read_robot_yaml(path: Path) -> Any:
         The parsed document (a mapping for any sensible descriptor; the caller checks its shape).
 
     Raises:
-        DescriptorError: missing, larger than :data:`ROBOT_YAML_MAX_BYTES`, not UTF-8, not YAML, nested
-            too deeply, or a key given twice; one line naming the file.
+        DescriptorError: missing, not a regular file, larger than :data:`ROBOT_YAML_MAX_BYTES`, not UTF-8,
+            not YAML, nested too deeply, or a key given twice; one line naming the file.
     """
     try:
-        size = path.stat().st_size
-        if size > ROBOT_YAML_MAX_BYTES:
-            raise DescriptorError(f"{path}: file size: {size} bytes; expected at most {ROBOT_YAML_MAX_BYTES} "
-                                  f"bytes (1 MiB) for a robot.yaml")
-        raw = path.read_bytes()
+        raw = read_bounded(path, ROBOT_YAML_MAX_BYTES, "1 MiB", "robot.yaml")
     except FileNotFoundError:
         raise DescriptorError(f"{path}: no such file; expected a robot.yaml or a folder holding one") from None
-    except IsADirectoryError:
-        raise DescriptorError(f"{path}: is a directory; expected a robot.yaml file") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -97,3 +92,28 @@ def read_robot_yaml(path: Path) -> Any:
         raise DescriptorError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
     except RecursionError:
         raise DescriptorError(f"{path}: not valid YAML: nested too deeply; expected a flat descriptor") from None
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts
+        raise DescriptorError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
+
+
+def read_bounded(path: Path, max_bytes: int, shown: str, what: str) -> bytes:
+    """The bytes of a regular file of at most ``max_bytes``, read without ever holding more than that.
+
+    Args:
+        path: The file.
+        max_bytes: Largest size accepted [bytes].
+        shown: ``max_bytes`` for people (``"1 MiB"``).
+        what: What the file is, for the message (``"robot.yaml"``).
+
+    Raises:
+        FileNotFoundError: no such file.
+        DescriptorError: not a regular file (a folder, a device, a pipe), or larger than ``max_bytes``.
+    """
+    if not stat.S_ISREG(path.stat().st_mode):
+        raise DescriptorError(f"{path}: not a regular file; expected a {what} file")
+    with path.open("rb") as f:
+        raw = f.read(max_bytes + 1)
+    if len(raw) > max_bytes:
+        raise DescriptorError(f"{path}: file size: {path.stat().st_size} bytes; expected at most {max_bytes} "
+                              f"bytes ({shown}) for a {what}")
+    return raw

@@ -5,7 +5,7 @@ otherwise hang, crash or quietly produce NaN further on:
 
 * a file above :data:`URDF_MAX_BYTES` (refused unread), XML that is not well formed or nested deeper than
   :data:`URDF_MAX_DEPTH`, a ``<!DOCTYPE>`` (no entity declaration, internal or external, is ever expanded);
-* missing names, duplicate link or joint names, unknown joint or geometry types, a ``<limit>``-less
+* missing, duplicate or unprintable link or joint names, unknown joint or geometry types, a ``<limit>``-less
   revolute or prismatic joint, attributes urdfdom requires;
 * numbers that are not finite decimals (``nan``, ``inf``, ``1_0``), vectors of the wrong length, a zero
   joint axis, ``lower > upper``, a negative velocity or effort limit;
@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Optional
 
 from dextele.errors import DescriptorError
+from dextele.robot.robot_yaml import read_bounded
 
 #: [bytes] largest URDF read (16 MiB; the built-in ones are about 55 KiB); larger files are refused unread
 URDF_MAX_BYTES = 16 << 20
@@ -68,15 +69,12 @@ def parse_urdf_xml(path: Path) -> ET.Element:
     """The root element of a URDF file, read within :data:`URDF_MAX_BYTES` and without a DOCTYPE.
 
     Raises:
-        DescriptorError: too large, unreadable, or not well-formed XML; one line naming the file.
+        DescriptorError: not a regular file, too large, or not well-formed XML; one line naming the file.
     """
-    size = path.stat().st_size
-    if size > URDF_MAX_BYTES:
-        raise DescriptorError(f"{path}: file size: {size} bytes; expected at most {URDF_MAX_BYTES} bytes "
-                              f"(16 MiB) for a URDF")
+    raw = read_bounded(path, URDF_MAX_BYTES, "16 MiB", "URDF")
     parser = ET.XMLParser(target=_NoDoctype())
     try:
-        parser.feed(path.read_bytes())
+        parser.feed(raw)
         return parser.close()
     except ET.ParseError as exc:
         raise DescriptorError(f"{path}: line {exc.position[0]}: not well-formed XML: {str(exc).split(':')[0]}; "
@@ -148,6 +146,8 @@ def _named(root: ET.Element, tag: str, fail) -> dict[str, ET.Element]:
             fail(f"{tag} #{i + 1}", f"no name attribute; expected <{tag} name=\"...\">")
         if name in out:
             fail(f"{tag} {name!r}", f"name given twice; expected unique {tag} names")
+        if not name.isprintable():
+            fail(f"{tag} {name!r}", "name holds a control character; expected a printable name")
         out[name] = element
     if tag == "link" and not out:
         fail("robot", "no <link>; expected at least one link")
