@@ -33,9 +33,11 @@ def resolve_robot(robot_name, robot_paths):
 
 def load_clips(paths) -> list[tuple[str, object]]:
     """``(name, Motion)`` for every clip in the files: DexTele motion v1 ``.npz``, or any layout that
-    :func:`dextele.motion.readers.read_any` reads (Sign HDF5, MediaPipe landmarks, BVH, hand pickles)."""
+    :func:`dextele.motion.readers.read_any` reads (Sign HDF5, MediaPipe landmarks, BVH, hand pickles); every
+    clip input-conditioned (:func:`dextele.motion.conditioning.condition_motion`)."""
     from dextele.io import npz_keys
     from dextele.motion import load_motion
+    from dextele.motion.conditioning import condition_motion
     from dextele.motion.readers import read_any
 
     clips = []
@@ -44,7 +46,7 @@ def load_clips(paths) -> list[tuple[str, object]]:
         if not p.is_file():
             raise MotionError(f"{p}: no such file; expected a motion file (.npz, .h5, .bvh, .pkl)")
         if p.suffix.lower() == ".npz" and "left_arm_pos" in npz_keys(p, MotionError, "a motion .npz"):
-            clips.append((p.stem, load_motion(p)))
+            clips.append((p.stem, condition_motion(load_motion(p))))  # a no-op when already conditioned
         else:
             clips.extend(read_any(p).items())
     return clips
@@ -84,12 +86,12 @@ def train_cmd(robot_name, robot_paths, data, synth_seconds, method, output, epoc
     from dextele.retarget.train import synthetic_corpus, train
 
     torch.set_num_threads(threads)
-    robot = resolve_robot(robot_name, robot_paths)
     motions, labels = [], []
     if data:
-        clips = load_clips(data)
+        clips = load_clips(data)  # before the robot: bad data is refused without loading it
         motions += [m for _, m in clips]
         labels.append(",".join(str(p) for p in data))
+    robot = resolve_robot(robot_name, robot_paths)
     if synth_seconds or not data:
         seconds = synth_seconds or 600.0
         motions += synthetic_corpus(seconds, seed)
@@ -334,15 +336,15 @@ def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds,
     from dextele.retarget.train import held_out_clips
 
     torch.set_num_threads(threads)
-    robot = resolve_robot(robot_name, robot_paths)
     clean = None
     if data:
-        motions = load_clips(data)
+        motions = load_clips(data)  # before the robot: bad data is refused without loading it
         source = [str(p) for p in data]
     else:
         motions = [(f"heldout{i}", m) for i, m in enumerate(held_out_clips(clips, seconds))]
         clean = {f"heldout{i}": m for i, m in enumerate(held_out_clips(clips, seconds, noise=0.0))}
         source = f"{clips} held-out synthetic clips of {seconds:g} s"
+    robot = resolve_robot(robot_name, robot_paths)
     methods = list(methods) or get_registry().names("retarget_method")
     if checkpoint and len([m for m in methods if m != "ik"]) > 1:
         raise InputError("--checkpoint: given with several learned methods; expected one --method with it")
