@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from dextele.errors import RetargetError
 from dextele.motion.format import SIDES, Motion
 from dextele.motion.mapping import RobotTargets, map_to_robot
 from dextele.motion.rotations import matrix_to_quat, quat_angle
@@ -125,7 +126,8 @@ def evaluate(motion: Motion, kin, q: np.ndarray, targets: RobotTargets | None = 
     """
     q = np.asarray(q, dtype=float)
     if q.ndim != 2 or q.shape != (motion.T, kin.n):
-        raise ValueError(f"evaluate: q has shape {list(q.shape)}; expected [{motion.T}, {kin.n}]")
+        raise RetargetError(f"evaluate: q has shape {list(q.shape)}; expected [{motion.T}, {kin.n}] (a retargeting "
+                            f"method returned the wrong shape)")
     targets = map_to_robot(motion, kin) if targets is None else targets
     robot = robot_points(kin, q)
     cat = lambda key, src: np.concatenate([src[key][s] for s in SIDES])  # noqa: E731

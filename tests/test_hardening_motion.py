@@ -206,7 +206,9 @@ def test_pickle_is_unpickled_once(tmp_path, monkeypatch):
     calls = []
     real = readers.load_data_pickle
     monkeypatch.setattr(readers, "load_data_pickle", lambda p: calls.append(p) or real(p))
-    (tmp_path / "h.pkl").write_bytes(pickle.dumps(np.zeros((3, 21, 3))))
+    from dextele.motion.synth import synthesize
+
+    (tmp_path / "h.pkl").write_bytes(pickle.dumps(synthesize(0.2, 30, seed=0).right_hand_pos))
     read_any(tmp_path / "h.pkl")
     assert len(calls) == 1
 
@@ -502,3 +504,99 @@ def test_long_clip_round_trip_is_bounded(tmp_path, monkeypatch):
     code, out = run("motion", "info", tmp_path / "long.npz")
     assert_refused(code, out, tmp_path / "long.npz")
     assert "DEXTELE_MAX_INPUT_BYTES" in out
+
+
+def test_progress_counts_every_frame(monkeypatch, twoarm_dir):
+    """Offline ik and sag-gcn report each frame to the open progress bar (shown on a terminal only)."""
+    pytest.importorskip("placo")
+    import dextele.progress as progress
+    from dextele.motion.synth import synthesize
+    from dextele.retarget.cli import make_retargeter
+    from dextele.robot import load_robot
+
+    class Counter:
+        n = 0
+
+        def update(self, frames):
+            self.n += frames
+
+    motion, robot = synthesize(0.2, 30, seed=1), load_robot(twoarm_dir)
+    for method in ("ik", "sag-gcn"):
+        counter = Counter()
+        monkeypatch.setattr(progress, "_bars", [counter])
+        make_retargeter(method, robot).retarget(motion)
+        assert counter.n == motion.T, method
+    progress.advance(5)  # no bar open: nothing happens
+
+
+# --------------------------------------------------------------------------------------------------
+# BVH and Sign HDF5
+# --------------------------------------------------------------------------------------------------
+BVH = """HIERARCHY
+ROOT Hips
+{{
+  OFFSET 0 0 0
+  CHANNELS 3 Xposition Yposition Zposition
+  JOINT LeftShoulder
+  {{
+    OFFSET {off} 140 0
+    CHANNELS 3 Zrotation Xrotation Yrotation
+    JOINT LeftElbow {{ OFFSET 30 0 0 CHANNELS 3 Zrotation Xrotation Yrotation
+      JOINT LeftWrist {{ OFFSET 25 0 0 CHANNELS 3 Zrotation Xrotation Yrotation End Site {{ OFFSET 5 0 0 }} }} }}
+  }}
+  JOINT RightShoulder
+  {{
+    OFFSET -20 140 0
+    CHANNELS 3 Zrotation Xrotation Yrotation
+    JOINT RightElbow {{ OFFSET -30 0 0 CHANNELS 3 Zrotation Xrotation Yrotation
+      JOINT RightWrist {{ OFFSET -25 0 0 CHANNELS 3 Zrotation Xrotation Yrotation End Site {{ OFFSET -5 0 0 }} }} }}
+  }}
+}}
+MOTION
+Frames: 2
+Frame Time: {dt}
+{values}
+"""
+
+
+@pytest.mark.parametrize("off, dt, value", [(20, "0", "0"), (20, "nan", "0"), (20, "-0.1", "0"), (20, "1e-300", "0"),
+                                            (20, "0.03", "nan"), (20, "0.03", "1e300"), ("1e300", "0.03", "0"),
+                                            (20, "0.03", "x")])
+def test_bad_bvh(tmp_path, off, dt, value):
+    path = tmp_path / "m.bvh"
+    path.write_text(BVH.format(off=off, dt=dt, values="\n".join([" ".join([value] * 21)] * 2)))
+    assert_refused(*run("motion", "convert", path, "-o", tmp_path / "x.npz"), path)
+
+
+def test_good_bvh_still_reads(tmp_path):
+    path = tmp_path / "m.bvh"
+    path.write_text(BVH.format(off=20, dt="0.03", values="\n".join([" ".join(["0"] * 21)] * 2)))
+    (clip,) = read_any(path).values()
+    assert clip.T == 2 and clip.fps == pytest.approx(1 / 0.03)
+
+
+def test_bad_sign_h5(tmp_path):
+    h5py = pytest.importorskip("h5py")
+    parts = [f"{s}_{p}_pos" for s in "lr" for p in ("up", "fr", "hd")]
+    for name, change in {"text": ("l_up_pos", np.array([b"a"] * 4)), "frames": ("l_fr_pos", np.zeros((5, 3))),
+                         "empty": (None, None), "units": ("r_hd_pos", np.full((4, 3), 1e200))}.items():
+        path = tmp_path / f"{name}.h5"
+        with h5py.File(path, "w") as f:
+            g = f.create_group("word")
+            for k in parts:
+                g[k] = np.zeros((0 if name == "empty" else 4, 3))
+            for s in "lr":
+                g[f"{s}_glove_pos"] = np.zeros((0 if name == "empty" else 4, 16, 3))
+            if change[0]:
+                del g[change[0]]
+                g[change[0]] = change[1]
+        assert_refused(*run("motion", "convert", path, "-o", tmp_path / "x.npz"), path)
+
+
+@pytest.mark.parametrize("option", [["--window", "0"], ["--batch", "0"], ["--lr", "nan"], ["--epochs", "0"],
+                                    ["--window", "500"]])
+def test_bad_training_settings(tmp_path, option):
+    clip = write_v1(tmp_path / "c.npz")
+    code, out = run("train", "--robot", "yumi", "--data", clip, "-o", tmp_path / "m.pt", "--quiet", *option)
+    assert code == 2 and out.count("\n") == 1 and out.startswith("Error: "), out
+    assert option[0] in out and not (tmp_path / "m.pt").exists()

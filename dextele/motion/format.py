@@ -153,7 +153,7 @@ def validate_arrays(data: dict, source: str) -> None:
         MotionError: one line ``<source>: <key>: <problem>; expected ...``.
     """
     fps = np.asarray(data["fps"])
-    if fps.ndim != 0 or not np.issubdtype(fps.dtype, np.number) or np.issubdtype(fps.dtype, np.complexfloating):
+    if fps.ndim != 0 or fps.dtype.kind not in "iuf":
         raise MotionError(f"{source}: fps: got shape {list(fps.shape)} dtype {fps.dtype}; expected a real scalar > 0")
     if not np.isfinite(fps) or fps <= 0:
         raise MotionError(f"{source}: fps: got {float(fps)}; expected a finite number > 0")
@@ -164,7 +164,7 @@ def validate_arrays(data: dict, source: str) -> None:
     T = None
     for key, tail in ARRAY_KEYS.items():
         arr = np.asarray(data[key])
-        if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        if arr.dtype.kind not in "iuf":
             raise MotionError(f"{source}: {key}: dtype {arr.dtype}; expected real numbers")
         if arr.ndim != 3 or arr.shape[1:] != tail:
             raise MotionError(f"{source}: {key}: shape {list(arr.shape)}; expected {_SHAPE_TEXT[tail]}")

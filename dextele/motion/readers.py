@@ -69,6 +69,8 @@ def _assemble(fps: float, meta: dict, arm: dict, hand: dict, R_hand: dict | None
 # Sign dataset HDF5 (NLO, Zhang et al. 2022)
 # --------------------------------------------------------------------------------------------------
 SIGN_PARTS = {"up": 0, "fr": 1, "hd": 2}
+#: metres per Sign-dataset unit (centimetres)
+SIGN_UNIT_M = 0.01
 
 
 def read_sign_h5(path: os.PathLike | str, fps: float = 30.0, glove_frame: str = "hd") -> dict[str, Motion]:
@@ -114,20 +116,32 @@ def read_sign_h5(path: os.PathLike | str, fps: float = 30.0, glove_frame: str = 
             lacking = [k for k in need if k not in g]
             if lacking:
                 raise MotionError(f"{path}: {word}/{lacking[0]}: missing dataset; expected {', '.join(need)}")
-            data = {k: np.asarray(g[k], dtype=float) for k in g.keys() if k in need or k.endswith("_quat")}
+            keys = [k for k in g.keys() if k in need or k.endswith("_quat")]
+            for k in keys:
+                if not isinstance(g[k], h5py.Dataset) or g[k].dtype.kind not in "iuf":
+                    raise MotionError(f"{path}: {word}/{k}: not a dataset of real numbers; expected float positions")
+            nbytes = sum(g[k].size for k in keys) * 8
+            if nbytes > max_input_bytes(MotionError):
+                raise MotionError(over_cap(f"{path}: {word}", "datasets", nbytes, max_input_bytes(MotionError)))
+            data = {k: np.asarray(g[k], dtype=float) for k in keys}
             for k in need:
                 expected = (16, 3) if "glove" in k else (3,)
                 if data[k].ndim != len(expected) + 1 or data[k].shape[1:] != expected:
                     raise MotionError(f"{path}: {word}/{k}: shape {list(data[k].shape)}; expected "
                                       f"[T, {', '.join(map(str, expected))}]")
-            out[word] = _sign_clip(path, word, data, fps, glove_frame)
+                T = len(data[need[0]])
+                if len(data[k]) != T or T == 0:
+                    raise MotionError(f"{path}: {word}/{k}: {len(data[k])} frames, {need[0]} {T}; expected the "
+                                      f"same T >= 1 in every dataset")
+                check_coordinates(data[k] * SIGN_UNIT_M, f"{path}: {word}", k)
+            out[word] = _sign_clip(path, word, data, _fps(fps, path), glove_frame)
     if not out:
         raise MotionError(f"{path}: no sign-word groups; expected one HDF5 group per word")
     return out
 
 
 def _sign_clip(path: Path, word: str, data: dict, fps: float, glove_frame: str) -> Motion:
-    cm = 0.01
+    cm = SIGN_UNIT_M
     arm = {s: np.stack([data[f"{s[0]}_{p}_pos"] for p in SIGN_PARTS], axis=1) * cm for s in SIDES}
     mid = (arm["left"][:, 0] + arm["right"][:, 0]) / 2
     line = arm["left"][:, 0] - arm["right"][:, 0]

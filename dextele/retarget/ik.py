@@ -43,6 +43,7 @@ from dextele import hookimpl
 from dextele.errors import RetargetError, require
 from dextele.motion.rotations import quat_to_matrix
 from dextele.motion.skeleton import hand_frames
+from dextele.progress import advance
 from dextele.retarget.base import Retargeter
 from dextele.robot import Robot
 from dextele.robot.descriptor import FINGERS, SIDES
@@ -476,7 +477,10 @@ class IKRetargeter(Retargeter):
             q [T, N] within the limits.
         """
         self.reset()
-        raw = np.stack([self.solve_frame(f) for f in frames]) if frames else np.zeros((0, self.kin.n))
+        raw = np.zeros((len(frames), self.kin.n))
+        for t, f in enumerate(frames):
+            raw[t] = self.solve_frame(f)
+            advance()
         alpha = self._alpha(fps)
         if alpha < 1.0 and len(raw) > 1:
             raw = _lowpass(_lowpass(raw, alpha, self.continuous)[::-1], alpha, self.continuous)[::-1]

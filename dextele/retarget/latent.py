@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from dextele.errors import MotionError, RetargetError
+from dextele.progress import advance
 from dextele.retarget.base import Retargeter
 from dextele.retarget.checkpoint import bundled_checkpoint, load_checkpoint
 from dextele.retarget.graphs import human_graphs, robot_graph
@@ -122,6 +123,7 @@ class LatentRetargeter(Retargeter):
                 last = {k: v[-1:] for k, v in self.loss.robot_state(q[-1:]).items()}
             prev = (last, t[-1:])
             out.append(self._hold_missing(q, t))
+            advance(b - a)
         return self._finish(torch.cat(out))
 
     def optimise(self, z0: torch.Tensor, tg, iters: int, lr: float, prev=None) -> torch.Tensor:

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dextele.errors import CheckpointError
+from dextele.errors import CheckpointError, InputError, MotionError
 from dextele.retarget.checkpoint import FORMAT, kinematic_hash, load_checkpoint, save_checkpoint
 from dextele.retarget.graphs import HumanGraphs, human_graphs
 from dextele.retarget.latent import build_networks
@@ -38,7 +38,9 @@ class Corpus:
                 starts.append(torch.arange(offset, offset + m.T - window + 1))
             offset += m.T
         if not starts:
-            raise ValueError(f"training data: every clip is shorter than the window of {window} frames")
+            longest = max((m.T for m in motions), default=0)
+            raise MotionError(f"training data: every clip is shorter than the window (longest {longest} frames, "
+                              f"window {window}); expected a clip of at least {window} frames or a smaller --window")
         self.graphs = HumanGraphs(torch.cat([g.arm for g in graphs]), torch.cat([g.hand for g in graphs]),
                                   torch.cat([g.valid for g in graphs]))
         self.targets = Targets.cat(targets)
@@ -78,7 +80,17 @@ def train(robot, method: str, motions, out: Path, epochs: int = 20, seed: int = 
 
     Returns:
         The final checkpoint dictionary.
+
+    Raises:
+        InputError: a setting out of range, or no clip as long as ``window``.
     """
+    sizes = {"epochs": epochs, "window": window, "batch": batch, "hidden": hidden, "latent": latent,
+             "steps-per-epoch": 1 if max_steps_per_epoch is None else max_steps_per_epoch}
+    for name, value in sizes.items():
+        if value < 1:
+            raise InputError(f"train: --{name}: got {value}; expected an integer >= 1")
+    if not (math.isfinite(lr) and lr > 0):
+        raise InputError(f"train: --lr: got {lr}; expected a finite number > 0")
     out = Path(out)
     kin = robot.kinematics()
     torch.manual_seed(seed)
