@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import json
 import sys
+import warnings
 
 import click
 
@@ -223,6 +224,10 @@ def robots_hand_frame(name, robot_paths, as_json) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``dextele`` command."""
+    # Degenerate human geometry (coincident points) gives NaN in the motion code, which marks the frame
+    # missing by design; numpy's warning about it would only add lines to the one-line contract.
+    warnings.filterwarnings("ignore", r"(invalid value|divide by zero) encountered", RuntimeWarning,
+                            r"dextele\.motion\.")
     try:
         cli.main(args=argv, prog_name="dextele", standalone_mode=False)
     except click.exceptions.Abort:

@@ -48,10 +48,11 @@ def run(*args) -> tuple[int, str]:
     return code, out.getvalue() + err.getvalue()
 
 
-def assert_refused(code: int, output: str, path: Path) -> None:
-    """Exit 2, one line ``Error: <path>: ...``, no traceback, no numpy hint."""
+def assert_refused(code: int, output: str, path: Path | None) -> None:
+    """Exit 2, one line ``Error: <path>: ...`` (``path`` None: any ``Error:`` line), no traceback, no numpy
+    hint."""
     assert code == 2, output
-    assert output.count("\n") == 1 and output.startswith(f"Error: {path}: "), output
+    assert output.count("\n") == 1 and output.startswith(f"Error: {path}: " if path else "Error: "), output
     assert "Traceback" not in output and "allow_pickle" not in output, output
 
 
@@ -228,6 +229,15 @@ def test_deep_meta_json_is_refused(tmp_path):
     assert run("motion", "info", ok)[0] == 0
 
 
+@pytest.mark.parametrize("raw", [b"\x00\xd8\x00\x00", b"\x00\x00\x11\x00", b"\xff\xff\xff\xff"])
+def test_meta_with_invalid_code_points(tmp_path, raw):
+    refused_by_info(write_v1(tmp_path / "m.npz", meta=np.frombuffer(raw * 2, dtype="<U2").reshape(())))
+
+
+def test_meta_as_utf8_bytes_reads(tmp_path):
+    assert load_motion(write_v1(tmp_path / "m.npz", meta=np.bytes_('{"a": "\u00e9"}'.encode()))).meta == {"a": "é"}
+
+
 def test_zip_bomb_is_refused_before_inflating(tmp_path, monkeypatch):
     monkeypatch.setenv("DEXTELE_MAX_INPUT_BYTES", str(1 << 20))
     path = write_zip(tmp_path / "bomb.npz", {"left_arm_pos.npy": npy_header((2 << 20, 1)) + bytes(16 << 20)},
@@ -372,6 +382,49 @@ def test_wrong_dtypes_and_shapes(tmp_path, key, dtype, shape):
         assert_refused(code, out, path)
 
 
+def _from_bytes(raw: bytes, dtype: str, shape: tuple) -> np.ndarray:
+    """An array of ``shape`` and ``dtype`` whose bytes are ``raw``, repeated or cut to fit."""
+    dt = np.dtype(dtype)
+    nbytes = int(np.prod(shape)) * dt.itemsize
+    data = (raw or b"\0") * (nbytes // max(len(raw), 1) + 1)
+    return np.frombuffer(data[:nbytes], dtype=dt).reshape(shape)
+
+
+TAILS = {"fps": None, "meta": None, "left_arm_pos": (3, 3), "right_arm_pos": (3, 3), "left_arm_quat": (3, 4),
+         "right_arm_quat": (3, 4), "left_hand_pos": (21, 3), "right_hand_pos": (21, 3),
+         "pose_world_landmarks": (33, 3), "pose_world_visibility": (33,), "left_hand_world_landmarks": (21, 3),
+         "right_hand_world_landmarks": (21, 3)}
+
+
+def _shape(key: str, frames: int) -> tuple:
+    return () if TAILS[key] is None else (frames, *TAILS[key])
+
+
+@FUZZ
+@given(key=st.sampled_from(KEYS), dtype=st.sampled_from(["<f8", "<f8", ">f4", "<i2", "<U4", "|S3"]),
+       raw=st.binary(max_size=600), frames=st.just(4))
+def test_random_member_contents(tmp_path, key, dtype, raw, frames):
+    path = write_v1(tmp_path / "raw.npz", **{key: _from_bytes(raw, dtype, _shape(key, frames))})
+    code, out = run("motion", "info", path)
+    if code != 0:  # conditioning's own check of the clip it made names no file ("Motion: ...")
+        assert_refused(code, out, None)
+
+
+MP_KEYS = ["pose_world_landmarks", "pose_world_visibility", "left_hand_world_landmarks",
+           "right_hand_world_landmarks", "fps"]
+
+
+@FUZZ
+@given(key=st.sampled_from(MP_KEYS), dtype=st.sampled_from(["<f8", "<f4", "<i4", "<U2", "|b1"]),
+       raw=st.binary(max_size=600), frames=st.sampled_from([1, 6]))
+def test_random_mediapipe_contents(tmp_path, key, dtype, raw, frames):
+    path = tmp_path / "mp.npz"
+    np.savez(path, **_mediapipe(T=frames, **{key: _from_bytes(raw, dtype, _shape(key, frames))}))
+    code, out = run("motion", "convert", path, "-o", tmp_path / "x.npz")
+    if code != 0:
+        assert_refused(code, out, None)
+
+
 @pytest.mark.parametrize("fps", [1e300, 1e5, 0.0, -1.0, -np.inf, np.inf, np.nan, 1e-300])
 def test_absurd_fps(tmp_path, fps):
     refused_by_info(write_v1(tmp_path / "fps.npz", fps=np.float64(fps)))
@@ -486,6 +539,9 @@ def test_one_line_from_the_executable(tmp_path):
     for path in cases:
         proc = subprocess.run([DEXTELE, "motion", "info", str(path)], capture_output=True, text=True, timeout=60)
         assert_refused(proc.returncode, proc.stdout + proc.stderr, path)
+    flat = write_v1(tmp_path / "flat.npz", left_hand_pos=np.zeros((4, 21, 3)))  # all points coincide
+    proc = subprocess.run([DEXTELE, "motion", "info", str(flat)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
 
 
 # --------------------------------------------------------------------------------------------------

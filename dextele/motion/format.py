@@ -250,10 +250,23 @@ def load_motion(path: os.PathLike | str) -> Motion:
     if meta_raw.ndim != 0 or meta_raw.dtype.kind not in "US":
         raise MotionError(f"{path}: meta: dtype {meta_raw.dtype} shape {list(meta_raw.shape)}; "
                           f"expected a JSON string")
-    meta = loads_json(str(meta_raw), MotionError, f"{path}: meta")
+    meta = loads_json(_meta_text(meta_raw, path), MotionError, f"{path}: meta")
     if not isinstance(meta, dict):
         raise MotionError(f"{path}: meta: a JSON {type(meta).__name__}; expected a JSON object")
     return Motion(fps=float(data["fps"]), meta=meta, **{k: data[k] for k in ARRAY_KEYS})
+
+
+def _meta_text(meta_raw: np.ndarray, path: Path) -> str:
+    """The text of a 0-d ``U`` (UTF-32) or ``S`` (UTF-8) array, or a MotionError for invalid code points."""
+    if meta_raw.dtype.kind == "U":
+        raw, encoding = meta_raw.astype(f"<U{meta_raw.dtype.itemsize // 4}").tobytes(), "utf-32-le"
+    else:
+        raw, encoding = meta_raw.tobytes(), "utf-8"
+    try:
+        return raw.decode(encoding).rstrip("\0")
+    except UnicodeDecodeError as exc:
+        raise MotionError(f"{path}: meta: not valid text ({exc.reason} at byte {exc.start}); expected a JSON "
+                          f"string") from None
 
 
 def save_motion(motion: Motion, path: os.PathLike | str) -> None:

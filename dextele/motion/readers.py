@@ -545,7 +545,7 @@ def _fps(value, path: Path | str, key: str = "fps") -> float:
     """A frame rate [Hz] within :data:`~dextele.motion.format.FPS_RANGE`, or a MotionError naming ``path``."""
     arr = np.asarray(value)
     if arr.ndim != 0 or arr.dtype.kind not in "iuf":
-        raise MotionError(f"{path}: {key}: got {value!r}; expected a real scalar [Hz]")
+        raise MotionError(f"{path}: {key}: got shape {list(arr.shape)} dtype {arr.dtype}; expected a real scalar [Hz]")
     fps = float(arr)
     if not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
         raise MotionError(f"{path}: {key}: got {fps:g}; expected {FPS_RANGE[0]:g} <= fps <= {FPS_RANGE[1]:g} [Hz]")
