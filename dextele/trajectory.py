@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from dextele.errors import InputError
-from dextele.io import atomic_savez, read_npz
+from dextele.io import atomic_savez, loads_json, read_npz
 
 
 class TrajectoryError(InputError):
@@ -97,10 +97,7 @@ def load_trajectory(path: os.PathLike | str) -> Trajectory:
         raise TrajectoryError(f"{path}: q: non-finite value {q[t, j]} at frame {t}, joint {names[j]!r}; "
                               f"expected finite joint values")
     metrics_text = text("metrics", "{}")
-    try:
-        metrics = json.loads(metrics_text) if metrics_text else {}
-    except json.JSONDecodeError as exc:
-        raise TrajectoryError(f"{path}: metrics: not valid JSON ({exc.msg}); expected a JSON string") from None
+    metrics = loads_json(metrics_text, TrajectoryError, f"{path}: metrics") if metrics_text else {}
     return Trajectory(robot=text("robot"), method=text("method", "") or "", fps=float(fps),
                       joint_names=[str(n) for n in names], q=q.astype(float), metrics=metrics)
 

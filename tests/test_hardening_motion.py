@@ -656,3 +656,15 @@ def test_bad_training_settings(tmp_path, option):
     code, out = run("train", "--robot", "yumi", "--data", clip, "-o", tmp_path / "m.pt", "--quiet", *option)
     assert code == 2 and out.count("\n") == 1 and out.startswith("Error: "), out
     assert option[0] in out and not (tmp_path / "m.pt").exists()
+
+
+def test_deep_trajectory_metrics_are_refused(tmp_path):
+    """Trajectory files embed JSON too (``metrics``); it goes through the same depth check."""
+    from dextele.trajectory import Trajectory, TrajectoryError, load_trajectory
+
+    path = tmp_path / "t.npz"
+    Trajectory(robot="r", method="ik", fps=30.0, joint_names=["a"], q=np.zeros((2, 1)), metrics={}).save(path)
+    data = dict(np.load(path))
+    np.savez(path, **(data | {"metrics": np.str_("[" * 100_000 + "]" * 100_000)}))
+    with pytest.raises(TrajectoryError, match=r"t.npz: metrics: JSON nested 100000 levels deep; expected at most"):
+        load_trajectory(path)
