@@ -122,7 +122,7 @@ def jitter(q: np.ndarray) -> float:
 
 def test_smoothing_reduces_jitter(twoarm):
     motion = synthesize(2.0, 30.0, seed=2, noise=0.01)
-    raw = IKRetargeter(twoarm, cutoff_hz=0.0, previous_weight=0.0).retarget(motion)
+    raw = IKRetargeter(twoarm, cutoff_hz=0.0, previous_weight=0.0, rate_limits=False).retarget(motion)
     smooth = IKRetargeter(twoarm).retarget(motion)
     assert jitter(smooth) < 0.5 * jitter(raw)
     streaming = IKRetargeter(twoarm)
@@ -155,3 +155,18 @@ def test_reset_makes_streaming_repeatable(twoarm):
     ik.reset()
     second = np.stack([ik.step(motion.frame(t)) for t in range(motion.T)])
     np.testing.assert_array_equal(first, second)
+
+
+def test_rate_limits_bound_every_warm_step(twoarm):
+    """With ``rate_limits`` (the default) no joint of a warm-started frame moves faster than its velocity limit;
+    without, the same noisy clip does (so the bound is the option's doing)."""
+    motion = synthesize(2.0, 30.0, seed=5, noise=0.01)
+    v_max = twoarm.max_velocity * (1 + 1e-6) + 1e-9
+    rates = lambda q: np.abs(np.diff(q, axis=0)) * motion.fps  # noqa: E731
+    free = IKRetargeter(twoarm, cutoff_hz=0.0, rate_limits=False).retarget(motion)
+    assert (rates(free) > v_max).any()
+    for ik in (IKRetargeter(twoarm, cutoff_hz=0.0), IKRetargeter(twoarm)):
+        assert (rates(ik.retarget(motion)) <= v_max).all()
+        ik.reset()
+        stream = np.stack([ik.step(motion.frame(t)) for t in range(motion.T)])
+        assert (rates(stream)[1:] <= v_max).all()  # the first step leaves the cold start

@@ -23,6 +23,9 @@ Each frame is solved on its own, warm-started from the previous frame's solution
   their drivers exactly (placo has no coupling with an offset). The residuals are fingertip vectors
   expressed in the hand frame: wrist→tip of every finger the descriptor lists, and thumb tip→other tips.
   They do not depend on the arm. Box limits are handled by freezing joints that a step pushes outward.
+* **Rates** -- a warm-started frame moves every joint at most ``v_max / fps`` (``robot.max_velocity``) from
+  the previous frame's solution: velocity limits are hard constraints of the arms' QP and narrow the hands'
+  box (option ``rate_limits``). The low-pass below keeps that bound (it averages steps).
 * **Smoothing** -- besides the previous-frame regularisation, a first-order low-pass with cutoff
   ``cutoff_hz``: causal in :meth:`IKRetargeter.step`, zero-phase (forward then backward) in
   :meth:`IKRetargeter.retarget`, so offline output has no lag.
@@ -166,7 +169,7 @@ class _ArmSolver:
 
     # ---- solve -------------------------------------------------------------------------------------
     def solve(self, q0: np.ndarray, arm: np.ndarray, R_root_hand: np.ndarray | None,
-              q_prev: np.ndarray | None) -> tuple[np.ndarray, float]:
+              q_prev: np.ndarray | None, dt: float | None = None) -> tuple[np.ndarray, float]:
         """Iterate the QP from ``q0``.
 
         Args:
@@ -174,6 +177,9 @@ class _ArmSolver:
             arm: [3, 3] shoulder, elbow, wrist targets [m], root frame.
             R_root_hand: [3, 3] target hand orientation, or None to drop the orientation task.
             q_prev: [n] previous frame's solution for the regularisation task, or None (cold start).
+            dt: Frame period [s]: with ``q_prev``, the joints' velocity limits are hard QP constraints, each
+                of the ``max_iterations`` iterations moving at most ``v_max dt / max_iterations``, so the
+                frame's step stays within ``v_max dt``. None: no rate constraint.
 
         Returns:
             The solution [n] (within limits) and its cost.
@@ -190,6 +196,10 @@ class _ArmSolver:
         else:
             self.t_prev.set_joints(dict(zip(self.joints, q_prev.tolist())))
             self.t_prev.configure(f"{self.side}_previous", "soft", o["previous_weight"])
+        rate = q_prev is not None and dt is not None and dt > 0
+        self.solver.enable_velocity_limits(rate)
+        if rate:
+            self.solver.dt = dt / o["max_iterations"]
         self.set_q(q0)
         q = q0.copy()
         cost = self.cost(arm, R_root_wrist)
@@ -231,6 +241,7 @@ class _HandSolver:
         self.kin = kin
         self.index = [d.actuated_joints.index(j) for j in d.hand_joints(side)]
         self.limits = robot.limits[self.index]
+        self.max_velocity = robot.max_velocity[self.index]
         self.neutral = robot.neutral[self.index]
         arm = d.arms[side]
         self.R_wrist_hand = arm.R_wrist_hand
@@ -290,10 +301,12 @@ class _HandSolver:
         return vecs, J.reshape(-1, J.shape[-1])
 
     def solve(self, q_full: np.ndarray, points: np.ndarray, R_root_hand: np.ndarray,
-              q_prev: np.ndarray | None) -> np.ndarray:
+              q_prev: np.ndarray | None, dt: float | None = None) -> np.ndarray:
         """Hand joints [n_hand] matching the human fingertip vectors, starting from ``q_full`` [N].
 
-        Levenberg-Marquardt: a step is kept only if it lowers the cost, otherwise the damping grows.
+        Levenberg-Marquardt: a step is kept only if it lowers the cost, otherwise the damping grows. With
+        ``q_prev`` and a frame period ``dt`` [s], the box is narrowed to ``q_prev ± v_max dt`` (the joints'
+        velocity limits).
         """
         o = self.owner.options
         target = self.human_vectors(points, R_root_hand).reshape(-1)
@@ -302,6 +315,10 @@ class _HandSolver:
         w_prev = 0.0 if q_prev is None else o["previous_weight"]
         q_ref = q if q_prev is None else q_prev
         lo, hi = self.limits[:, 0], self.limits[:, 1]
+        if q_prev is not None and dt is not None and dt > 0:
+            reach = self.max_velocity * dt
+            lo, hi = np.maximum(lo, q_prev - reach), np.minimum(hi, q_prev + reach)
+            q = np.clip(q, lo, hi)
         eye = np.eye(len(q))
 
         def evaluate(q_hand):
@@ -363,13 +380,17 @@ class IKRetargeter(Retargeter):
         tolerance: Stop when no joint moves more than this in an iteration [rad] (default 1e-5).
         restarts: Random starts tried on a cold start, besides the neutral pose (default 16).
         seed: Seed of those random starts (default 0).
+        rate_limits: Keep each frame's step within the joints' velocity limits (``robot.max_velocity``):
+            hard velocity constraints in the arms' QP (placo), a narrowed box for the hands (default True).
+            The motion limiter that follows every method then rarely has to act, and a 7-DOF arm uses its
+            redundancy instead of lagging one joint.
     """
 
     name = "ik"
     DEFAULTS = {
         "wrist_weight": 1.0, "orientation_weight": 0.1, "elbow_weight": 0.3, "shoulder_weight": 0.3, "previous_weight": 1e-3,
         "posture_weight": 1e-7, "hand_damping": 1e-4, "cutoff_hz": 8.0, "max_iterations": 30,
-        "tolerance": 1e-5, "restarts": 16, "seed": 0,
+        "tolerance": 1e-5, "restarts": 16, "seed": 0, "rate_limits": True,
     }
 
     def __init__(self, robot: Robot, **options):
@@ -393,9 +414,11 @@ class IKRetargeter(Retargeter):
                 self._placo.set_joint(name, 0.0)
         arm_joints = set(d.arm_joints("left") + d.arm_joints("right"))
         self.continuous = np.array([robot.urdf_info.joints[j].type == "continuous" for j in d.actuated_joints])
-        for name, (lo, hi), cont in zip(d.actuated_joints, self.limits, self.continuous):
+        for name, (lo, hi), cont, v_max in zip(d.actuated_joints, self.limits, self.continuous, robot.max_velocity):
             if name in arm_joints and not cont:  # placo has no position limits on continuous joints
                 self._placo.set_joint_limits(name, float(lo), float(hi))
+            if name in arm_joints:
+                self._placo.set_velocity_limit(name, float(v_max))
         self._placo.update_kinematics()
         self.arms = {side: _ArmSolver(self, self._placo, side) for side in SIDES}
         self.hands = {side: _HandSolver(self, side) for side in SIDES} if d.has_hands else {}
@@ -410,15 +433,18 @@ class IKRetargeter(Retargeter):
         self._filtered: np.ndarray | None = None
         self._rng = np.random.default_rng(self.options["seed"])
 
-    def solve_frame(self, targets: FrameTargets) -> np.ndarray:
+    def solve_frame(self, targets: FrameTargets, fps: float | None = None) -> np.ndarray:
         """Raw IK of one frame (no low-pass), warm-started from and updating the streaming state.
 
         Args:
             targets: The frame's targets in the robot's root frame.
+            fps: Frame rate [Hz]; with the ``rate_limits`` option, a warm-started part moves at most
+                ``v_max / fps`` per joint from its previous solution. None: no rate constraint.
 
         Returns:
             q [N] within the limits; missing parts hold their last valid value (neutral before any).
         """
+        dt = 1.0 / fps if self.options["rate_limits"] and fps and fps > 0 else None
         q = self._q.copy()
         for side in SIDES:
             part = f"{side}_arm"
@@ -428,7 +454,7 @@ class IKRetargeter(Retargeter):
             R_hand = targets.hand_rotation(side)
             solver, s = self.arms[side], self.slices[part]
             if self._solved[part]:
-                q[s], _ = solver.solve(q[s], arm, R_hand, q_prev=self._q[s])
+                q[s], _ = solver.solve(q[s], arm, R_hand, q_prev=self._q[s], dt=dt)
             else:
                 q[s] = self._cold_arm(solver, arm, R_hand)
             self._solved[part] = True
@@ -443,7 +469,7 @@ class IKRetargeter(Retargeter):
                 if not np.all(np.isfinite(R_hand)):
                     continue
             s = self.slices[part]
-            q[s] = solver.solve(q, points, R_hand, q_prev=self._q[s] if self._solved[part] else None)
+            q[s] = solver.solve(q, points, R_hand, q_prev=self._q[s] if self._solved[part] else None, dt=dt)
             self._solved[part] = True
         self._q = self._within_limits(q)
         return self._q.copy()
@@ -479,7 +505,7 @@ class IKRetargeter(Retargeter):
         self.reset()
         raw = np.zeros((len(frames), self.kin.n))
         for t, f in enumerate(frames):
-            raw[t] = self.solve_frame(f)
+            raw[t] = self.solve_frame(f, fps)
             advance()
         alpha = self._alpha(fps)
         if alpha < 1.0 and len(raw) > 1:
@@ -498,7 +524,7 @@ class IKRetargeter(Retargeter):
     def step(self, frame) -> np.ndarray:
         """Retarget one frame (see :meth:`Retargeter.step`): warm-started IK, then the causal low-pass."""
         (targets,) = frame_targets(frame, self.kin)
-        q = self.solve_frame(targets)
+        q = self.solve_frame(targets, frame.fps)
         if self._filtered is None:
             self._filtered = q
         else:
