@@ -162,10 +162,11 @@ def test_evil_pickle_through_the_executable(tmp_path):
 def test_pickle_bombs_are_refused(tmp_path):
     # numpy's own reconstructor asked for a 1e12-element array
     path = tmp_path / "alloc.pkl"
-    path.write_bytes(b"\x80\x02cnumpy._core.multiarray\n_reconstruct\ncnumpy\nndarray\nK\x00\x85C\x01b\x87R."
-                     .replace(b"K\x00\x85", b"\x8a\x06\x00\x10\xa5\xd4\xe8\x00\x85"))
+    shape = b"\x8a\x06" + (10**12).to_bytes(6, "little") + b"\x85"  # LONG1 1e12, TUPLE1
+    path.write_bytes(b"\x80\x02cnumpy._core.multiarray\n_reconstruct\ncnumpy\nndarray\n" + shape + b"C\x01b\x87R.")
     code, out = run("motion", "convert", path, "-o", tmp_path / "x.npz")
     assert_refused(code, out, path)
+    assert "_reconstruct((1000000000000,))" in out, out
     # "billion laughs": 2**40 hand frames by shared references, in a few hundred bytes
     frames = [np.zeros((21, 3))]
     for _ in range(40):
