@@ -188,7 +188,8 @@ def test_every_method_output_obeys_the_limits_on_hostile_motion(yumi, method):
     q = rt.retarget(clip)
     assert q.shape == (clip.T, lim.n)
     assert_within(q, lim, clip.fps)
-    assert rate_violations(rt.last_unlimited, lim, clip.fps)["velocity"] > 0  # the input did need limiting
+    raw = rate_violations(rt.last_unlimited, lim, clip.fps)
+    assert raw["velocity"] + raw["acceleration"] > 0  # the method's own output did need limiting
     rt.reset()
     stream = np.stack([rt.step(clip.frame(t)) for t in range(clip.T)])
     assert_within(stream, lim, clip.fps)

@@ -44,6 +44,7 @@ DEFAULTS = {
     "untrained_iters": 200,  # offline iterations when no checkpoint exists
     "chunk": 256,           # frames optimised together offline
     "collision": True,
+    "rate_weight": 1.0,     # offline: weight of the joint-rate term (squared relative excess over max_velocity)
 }
 
 
@@ -81,6 +82,7 @@ class LatentRetargeter(Retargeter):
         self.decoder.eval()
         self._kernels = None
         self.neutral = torch.as_tensor(robot.neutral, dtype=torch.float32)
+        self.max_velocity = torch.as_tensor(robot.max_velocity, dtype=torch.float32)
         self.slices = robot.descriptor.joint_slices()
         self.reset()
 
@@ -111,29 +113,40 @@ class LatentRetargeter(Retargeter):
             raise MotionError("retarget: motion has no frames; expected T >= 1")
         graphs, tg = human_graphs(motion), make_targets(motion, self.kin)
         iters = self.cfg["iters"] if self.trained else max(self.cfg["iters"], self.cfg["untrained_iters"])
-        out, prev = [], None
+        out, prev, prev_q = [], None, None
         for a in range(0, motion.T, self.cfg["chunk"]):
             b = min(a + self.cfg["chunk"], motion.T)
             g, t = graphs[a:b], tg[a:b]
             with torch.no_grad():
                 z0 = self.decoder.node_codes(self.encoder(g.arm, g.hand))
-            z = self.optimise(z0, t, iters, self.cfg["lr"], prev)
+            z = self.optimise(z0, t, iters, self.cfg["lr"], prev, rate=(motion.fps, prev_q))
             with torch.no_grad():
                 q = self.decoder(z, per_joint=True)
                 last = {k: v[-1:] for k, v in self.loss.robot_state(q[-1:]).items()}
-            prev = (last, t[-1:])
+            prev, prev_q = (last, t[-1:]), q[-1:]
             out.append(self._hold_missing(q, t))
             advance(b - a)
         return self._finish(torch.cat(out))
 
-    def optimise(self, z0: torch.Tensor, tg, iters: int, lr: float, prev=None) -> torch.Tensor:
+    def optimise(self, z0: torch.Tensor, tg, iters: int, lr: float, prev=None, rate=None) -> torch.Tensor:
         """Adam on the latent codes ``z0`` [B, N, Z] (per joint) or [B, 4, Z] (per part) for at most ``iters`` iterations (early stop after
-        ``patience`` iterations without a relative gain above ``tol``); returns the best codes."""
+        ``patience`` iterations without a relative gain above ``tol``); returns the best codes.
+
+        ``rate = (fps, q_before)`` adds ``rate_weight`` × the joint-rate term (:meth:`rate_penalty`) over the
+        B consecutive frames, ``q_before`` [1, N] (or None) being the frame before them."""
         z = z0.clone().requires_grad_(True)
         opt = torch.optim.Adam([z], lr=lr)
         best, best_z, stall = float("inf"), z0.clone(), 0
+
+        def objective(z):
+            q = self.decoder(z, per_joint=True)
+            loss, _ = self._loss(q, tg, prev)
+            if rate is not None and self.cfg["rate_weight"] > 0:
+                loss = loss + self.cfg["rate_weight"] * self.rate_penalty(q, *rate)
+            return loss
+
         for _ in range(iters):
-            loss, _ = self._loss(self.decoder(z, per_joint=True), tg, prev)
+            loss = objective(z)
             value = float(loss.detach())
             if value < best * (1 - self.cfg["tol"]):
                 best, best_z, stall = value, z.detach().clone(), 0
@@ -145,8 +158,20 @@ class LatentRetargeter(Retargeter):
             loss.backward()
             opt.step()
         with torch.no_grad():
-            final = float(self._loss(self.decoder(z, per_joint=True), tg, prev)[0])
+            final = float(objective(z))
         return z.detach() if final < best else best_z
+
+    def rate_penalty(self, q: torch.Tensor, fps: float, q_before: torch.Tensor | None = None) -> torch.Tensor:
+        """Joint-rate term of q [B, N] (consecutive frames; ``q_before`` [1, N] the frame before them, or None):
+        ``Σ_joints max(0, |Δq| fps / v_max − 1)²`` averaged over the steps. Zero while every joint stays
+        within its velocity limit, so the optimiser spends the limit instead of the motion limiter clipping
+        it later. (An acceleration term of the same form stalled the optimiser on noisy input.)"""
+        if q_before is not None:
+            q = torch.cat([q_before, q])
+        if len(q) < 2:
+            return q.new_zeros(())
+        ratio = (q[1:] - q[:-1]).abs() * (float(fps) / self.max_velocity)
+        return (torch.relu(ratio - 1.0) ** 2).sum(-1).mean()
 
     # ---- streaming ---------------------------------------------------------------------------------
     def reset(self) -> None:
