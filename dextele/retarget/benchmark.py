@@ -44,7 +44,7 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
             rt.step(f)
         rt.reset()
         times, limiter_times = [], []
-        limiter = rt._stream
+        limiter = rt.stream_limiter
         for f in frames:
             start = time.perf_counter()
             rt.step(f)

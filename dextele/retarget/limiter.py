@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dextele.errors import InputError
+from dextele.errors import InputError, RetargetError
 from dextele.motion.format import Motion
 from dextele.retarget.base import Retargeter
 
@@ -155,8 +155,8 @@ class MotionLimiter:
         lim, dt = self.limits, self.dt
         target = np.asarray(target, dtype=float).reshape(-1)
         if target.shape != (lim.n,):
-            raise InputError(f"motion limiter: command has {target.size} values; expected {lim.n} "
-                             f"({', '.join(lim.joint_names[:4])}, ...)")
+            raise RetargetError(f"motion limiter: command has {target.size} values; expected {lim.n} "
+                                f"({', '.join(lim.joint_names[:4])}, ...)")
         unknown = ~np.isfinite(self.q)
         if unknown.any():  # never commanded: start at the first target (or the neutral pose), at rest
             first = np.where(np.isfinite(target), target, lim.neutral)
@@ -184,6 +184,7 @@ class MotionLimiter:
                         braking_speed(lim.upper - q, lim.max_acceleration, dt))
         v_new = np.minimum(np.maximum(v_des, lo), hi)
         q_new = np.clip(q + v_new * dt, lim.lower, lim.upper)
+        v_new = (q_new - q) / dt  # the same unless float round-off met a position limit
 
         self._last_target = np.where(held, np.nan, tgt)
         self.q, self.v = q_new, v_new
@@ -294,6 +295,11 @@ class LimitedRetargeter(Retargeter):
 
     def reset(self) -> None:
         self.method.reset()
+
+    @property
+    def stream_limiter(self) -> MotionLimiter | None:
+        """The streaming limiter (its state: the last command and velocity), None before the first step."""
+        return self._stream
 
 
 # --------------------------------------------------------------------------------------------------
