@@ -140,6 +140,9 @@ MAX_JSON_DEPTH = 64
 _READ_CHUNK = 1 << 24
 #: a JSON string literal, or an unterminated one up to the end (so a failed match never rescans the text)
 _JSON_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"?', re.DOTALL)
+_BRACKET_STEP = np.zeros(256, dtype=np.int8)  # +1 for [ and {, -1 for ] and }
+_BRACKET_STEP[[ord("["), ord("{")]] = 1
+_BRACKET_STEP[[ord("]"), ord("}")]] = -1
 #: what inflating a damaged or unsupported zip member raises
 _INFLATE_ERRORS = (zipfile.BadZipFile, zlib.error, lzma.LZMAError, EOFError, OSError, RuntimeError,
                    NotImplementedError, ValueError)
@@ -300,14 +303,25 @@ def loads_json(text: str, error: type[Exception], where: str) -> object:
 
 
 def json_depth(text: str) -> int:
-    """Deepest nesting of ``[`` and ``{`` in JSON ``text``, string literals skipped, without parsing it.
+    """How deep ``[`` and ``{`` nest in ``text``, outside JSON strings, from its shallowest point, without
+    parsing it (the VLM reply parser and the file readers share it).
 
-    Linear in the length (one regular-expression pass, then a cumulative sum). On malformed text it may
-    over-count, never under-count, the depth a parser would reach before failing.
+    Strings are skipped as JSON reads them from the start of ``text``; the depth counts from the lowest
+    running level, so stray closing brackets (e.g. in prose before an object) cannot hide the depth. Linear
+    in ``len(text)``. On malformed text it may over-count, never under-count, the depth a parser would reach.
+
+    Args:
+        text: JSON, or prose holding JSON.
+
+    Returns:
+        The largest nesting depth (0 without brackets).
     """
-    code = np.frombuffer(_JSON_STRING.sub("", text).encode("utf-8", "surrogatepass"), dtype=np.uint8)
-    step = np.isin(code, (ord("["), ord("{"))).astype(np.int64) - np.isin(code, (ord("]"), ord("}")))
-    return int(np.cumsum(step).max(initial=0))
+    skeleton = _JSON_STRING.sub("", text).encode("utf-8", "surrogatepass")
+    level = np.cumsum(_BRACKET_STEP[np.frombuffer(skeleton, dtype=np.uint8)], dtype=np.int64)
+    if level.size == 0:
+        return 0
+    floor = np.minimum.accumulate(np.minimum(level, 0))
+    return int((level - floor).max())
 
 
 def _open_zip(path: Path, error: type[Exception], expected: str) -> zipfile.ZipFile:

@@ -32,7 +32,8 @@ from dextele.errors import VLMError
 from dextele.vlm import GraspContext, ask_with_fallback, make_backend
 from dextele.vlm.errors import APIKeyError
 from dextele.vlm.http import MAX_BODY_BYTES, api_key_from_env, looks_like_env_name, redact
-from dextele.vlm.parse import MAX_JSON_DEPTH, MAX_REPLY_CHARS, json_depth, parse_reply
+from dextele.io import json_depth
+from dextele.vlm.parse import MAX_JSON_DEPTH, MAX_REPLY_CHARS, parse_reply
 
 GOOD = '{"category": "beer can", "force_g": 270, "confidence": 0.8}'
 IMAGE = np.zeros((8, 8, 3), np.uint8)

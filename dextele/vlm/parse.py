@@ -17,9 +17,8 @@ import math
 import re
 from typing import Any, Optional
 
-import numpy as np
-
 from dextele.errors import VLMError
+from dextele.io import json_depth
 from dextele.vlm.base import ForceEstimate, GraspContext
 from dextele.vlm.prompt import REPLY_FIELDS
 
@@ -32,36 +31,11 @@ MAX_JSON_DEPTH = 32
 """Deepest nesting of ``[`` / ``{`` accepted in a reply or an HTTP body (the reply object is 1 deep, the
 OpenAI envelope 4)."""
 
-_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"?', re.DOTALL)  # an unterminated string runs to the end
-_BRACKET_STEP = np.zeros(256, dtype=np.int8)
-_BRACKET_STEP[[ord("["), ord("{")]] = 1
-_BRACKET_STEP[[ord("]"), ord("}")]] = -1
 
 
 def _excerpt(text: str, n: int = 120) -> str:
     flat = " ".join(text.split())
     return repr(flat if len(flat) <= n else flat[: n - 3] + "...")
-
-
-def json_depth(text: str) -> int:
-    """How deep ``[`` and ``{`` nest in ``text``, outside JSON strings, from its shallowest point.
-
-    Strings are skipped as JSON reads them from the start of ``text``; the depth counts from the lowest
-    running level, so stray closing brackets in prose before an object cannot hide the object's depth.
-    Linear in ``len(text)``.
-
-    Args:
-        text: JSON, or prose holding JSON.
-
-    Returns:
-        The largest nesting depth (0 without brackets).
-    """
-    skeleton = _STRING.sub("", text).encode("utf-8", "surrogatepass")
-    level = np.cumsum(_BRACKET_STEP[np.frombuffer(skeleton, dtype=np.uint8)], dtype=np.int64)
-    if level.size == 0:
-        return 0
-    floor = np.minimum.accumulate(np.minimum(level, 0))
-    return int((level - floor).max())
 
 
 def check_json_bounds(text: str, what: str, max_chars: Optional[int] = MAX_REPLY_CHARS) -> None:
