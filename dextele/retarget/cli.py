@@ -263,7 +263,11 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
             flat |= {"mpjpe_unlimited": m_raw["mpjpe"], "quat_unlimited": m_raw["quat"]}
             if clean is not None and name in clean:
                 m_clean = evaluate(clean[name], kin, q)
-                flat |= {"ve_clean": m_clean["ve"], "ae_clean": m_clean["ae"]}
+                flat |= {"ve_clean": m_clean["ve"], "ae_clean": m_clean["ae"], "mpjpe_clean": m_clean["mpjpe"],
+                         "quat_clean": m_clean["quat"]}
+                if raw is not None:
+                    m_clean_raw = evaluate(clean[name], kin, raw)
+                    flat |= {"mpjpe_clean_unlimited": m_clean_raw["mpjpe"], "quat_clean_unlimited": m_clean_raw["quat"]}
             flat |= {"lag_frames": sf["lag_frames"], "jerk": sf["jerk"]}
             for k, v in flat.items():
                 add(k, v, motion.T)
@@ -296,11 +300,14 @@ def print_table(table: dict) -> None:
             cells.append(f"{v:>10.1f}" if c == "frames_per_s" else f"{v:>10.4f}")
         click.echo(f"{method:<9}" + "".join(cells))
     if any("ve_clean" in row for row in table.values()):
-        click.echo("VE/AE above compare with the held-out clips as given, 2 mm point noise included; against the "
-                   "same clips without noise:")
+        click.echo("The metrics above compare with the held-out clips as given, 2 mm point noise included (VE/AE "
+                   "mostly measure it); against the same clips without noise:")
+        nan = float("nan")
         for method, row in table.items():
-            click.echo(f"{method:<9}  VE {row.get('ve_clean', float('nan')):.4f} m/s  "
-                       f"AE {row.get('ae_clean', float('nan')):.3f} m/s^2")
+            click.echo(f"{method:<9}  VE {row.get('ve_clean', nan):.4f} m/s  AE {row.get('ae_clean', nan):.3f} m/s^2  "
+                       f"MPJPE {row.get('mpjpe_clean', nan):.4f} m  Quat {row.get('quat_clean', nan):.4f} rad  "
+                       f"(method output before the limiter: MPJPE {row.get('mpjpe_clean_unlimited', nan):.4f}, "
+                       f"Quat {row.get('quat_clean_unlimited', nan):.4f})")
     limited = all(row.get("limited", True) for row in table.values())
     click.echo("motion safety (" + ("limiter on" if limited else "limiter OFF: research only") + "; counts are "
                "joint steps above the velocity / acceleration limits):")

@@ -21,9 +21,10 @@ One step, period ``dt = 1 / fps``, per joint, from the previous command ``q`` an
    ``q + v dt``.
 
 Streaming keeps one frame of state (``q``, ``v``, the last target) and looks at no future frame. Offline
-(:func:`smooth_trajectory`) runs the same limiter forward and backward in time over the unwrapped
-trajectory and averages the two: both passes respect every bound, the bounds are convex, so their mean
-does too, and the forward pass's lag and the backward pass's lead cancel.
+(:func:`smooth_trajectory`) knows the whole clip: it takes the trajectory nearest the method's output (least
+squares in joint space) that respects every bound (:func:`least_deviation`), then one causal pass makes the
+bounds exact. It does not lag, and where the method's output is jittery beyond the acceleration limit it
+keeps the mean path instead of chasing the jitter.
 """
 
 from __future__ import annotations
@@ -201,9 +202,12 @@ class MotionLimiter:
 
 def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
                       hold: np.ndarray | None = None) -> np.ndarray:
-    """Offline limiting: the mean of a forward and a backward limited pass over the unwrapped trajectory.
+    """Offline limiting: the trajectory nearest the method's (least squares) that respects every bound.
 
-    Each pass starts at its first frame's command (a trajectory file starts at its first pose).
+    Wrapping joints are unwrapped first; a held joint (its part missing, or a non-finite command) keeps its
+    last command (its first one before any). :func:`least_deviation` then solves the bounded least-squares
+    problem; one pass of the causal limiter, started at its first pose and velocity, makes the bounds exact
+    (it changes nothing where the solver has converged).
 
     Args:
         targets: [T, N] the method's trajectory (NaN = no command).
@@ -217,9 +221,104 @@ def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
     targets = unwrap(np.asarray(targets, dtype=float), limits)
     if len(targets) == 0:
         return targets
-    forward = MotionLimiter(limits, fps).run(targets, hold, wrap=False)
-    backward = MotionLimiter(limits, fps).run(targets[::-1], None if hold is None else hold[::-1], wrap=False)
-    return 0.5 * (forward + backward[::-1])
+    held = ~np.isfinite(targets) if hold is None else (~np.isfinite(targets) | hold)
+    filled = hold_filled(targets, held, limits.neutral)
+    x = least_deviation(filled, limits, fps)
+    limiter = MotionLimiter(limits, fps, start=x[0])
+    if len(x) > 1:  # moving as the solution does, so a feasible solution passes unchanged
+        limiter.set_state(x[0], (x[1] - x[0]) * fps)
+        limiter._last_target = x[0].copy()
+    return np.vstack([limiter.q[None], limiter.run(x[1:], wrap=False)])
+
+
+def hold_filled(targets: np.ndarray, held: np.ndarray, neutral: np.ndarray) -> np.ndarray:
+    """[T, N] with held entries replaced by the joint's last non-held value (its first one before any; the
+    neutral pose for a joint that has none)."""
+    out = targets.copy()
+    T = len(out)
+    ok = ~held & np.isfinite(out)
+    idx = np.where(ok, np.arange(T)[:, None], -1)
+    last = np.maximum.accumulate(idx, axis=0)  # index of the last good frame at or before t
+    first = np.where(ok.any(0), ok.argmax(0), -1)
+    last = np.where(last < 0, first[None, :], last)
+    cols = np.arange(out.shape[1])[None, :].repeat(T, 0)
+    have = last >= 0
+    out[have] = out[last[have], cols[have]]
+    out[~have] = np.broadcast_to(neutral, out.shape)[~have]
+    return out
+
+
+def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_iters: int = 2000,
+                    tol: float = 1e-4) -> np.ndarray:
+    """``argmin_q Σ (q − targets)²`` subject to the position, velocity and acceleration bounds, per joint.
+
+    ADMM on the splitting ``z = (Δq, Δ²q, q)`` with box constraints on ``z``. Each joint is scaled by its
+    acceleration step ``a_max dt²`` so that every joint shares one pentadiagonal system
+    ``(I + ρ (D1ᵀD1 + D2ᵀD2 + I)) x = ...``, factored once (banded Cholesky). Stops when no constraint is
+    violated by more than ``tol`` of its bound, or after ``max_iters`` (the caller's causal pass then makes
+    the bounds exact).
+
+    Args:
+        targets: [T, N] finite joint values.
+        limits: The bounds.
+        fps: Frame rate [1/s].
+        max_iters: Iteration cap.
+        tol: Relative constraint tolerance.
+
+    Returns:
+        [T, N].
+    """
+    import scipy.linalg
+
+    T, N = targets.shape
+    if T < 3:
+        return np.clip(targets, limits.lower, limits.upper)
+    dt = 1.0 / fps
+    scale = limits.max_acceleration * dt * dt  # per joint: |Δ²x| <= 1 after scaling
+    v_bound = limits.max_velocity * dt / scale
+    lo, hi = limits.lower / scale, limits.upper / scale
+    x_ref = targets / scale
+    rho = 1.0
+    bands = np.zeros((3, T))  # upper banded form of I + rho (D1'D1 + D2'D2 + I)
+    d1 = np.full(T, 2.0)
+    d1[[0, -1]] = 1.0
+    d2 = np.full(T, 6.0)
+    d2[[0, -1]] = 1.0
+    d2[[1, -2]] = 5.0
+    off1 = np.full(T - 1, -4.0)
+    off1[[0, -1]] = -2.0
+    bands[2] = 1.0 + rho * (1.0 + d1 + d2)
+    bands[1, 1:] = rho * (-1.0 + off1)
+    bands[0, 2:] = rho * 1.0
+    chol = scipy.linalg.cholesky_banded(bands)
+
+    def d1t(y):
+        out = np.zeros((T, N))
+        out[:-1] -= y
+        out[1:] += y
+        return out
+
+    def d2t(y):
+        out = np.zeros((T, N))
+        out[:-2] += y
+        out[1:-1] -= 2.0 * y
+        out[2:] += y
+        return out
+
+    x = x_ref.copy()
+    z1, z2, z3 = np.diff(x, axis=0), np.diff(x, n=2, axis=0), x.copy()
+    u1, u2, u3 = np.zeros_like(z1), np.zeros_like(z2), np.zeros_like(z3)
+    for _ in range(max_iters):
+        x = scipy.linalg.cho_solve_banded((chol, False), x_ref + rho * (d1t(z1 - u1) + d2t(z2 - u2) + z3 - u3))
+        dx, ddx = np.diff(x, axis=0), np.diff(x, n=2, axis=0)
+        z1, z2, z3 = np.clip(dx + u1, -v_bound, v_bound), np.clip(ddx + u2, -1.0, 1.0), np.clip(x + u3, lo, hi)
+        u1 += dx - z1
+        u2 += ddx - z2
+        u3 += x - z3
+        if (np.abs(dx) <= v_bound * (1 + tol)).all() and (np.abs(ddx) <= 1.0 + tol).all() \
+                and (x >= lo - tol).all() and (x <= hi + tol).all():
+            break
+    return x * scale
 
 
 def unwrap(targets: np.ndarray, limits: MotionLimits) -> np.ndarray:
