@@ -138,8 +138,12 @@ class MotionLimiter:
         n = self.limits.n
         self.q = np.full(n, np.nan) if q is None else np.clip(np.asarray(q, dtype=float), self.limits.lower,
                                                               self.limits.upper)
-        self.v = np.zeros(n) if v is None else np.clip(np.asarray(v, dtype=float), -self.limits.max_velocity,
-                                                       self.limits.max_velocity)
+        self.v = np.zeros(n)
+        if v is not None and q is not None:  # a velocity it can still brake from inside the limits
+            lim, a = self.limits, self.limits.max_acceleration
+            self.v = np.clip(np.asarray(v, dtype=float),
+                             np.maximum(-lim.max_velocity, -braking_speed(self.q - lim.lower, a, self.dt)),
+                             np.minimum(lim.max_velocity, braking_speed(lim.upper - self.q, a, self.dt)))
         self._last_target = np.full(n, np.nan)
 
     def step(self, target: np.ndarray, hold: np.ndarray | None = None, wrap: bool = True) -> np.ndarray:
