@@ -267,3 +267,29 @@ def test_limiter_is_causal(seed):
     b[20:] = rng.uniform(-3, 3, size=(10, 3))
     qa, qb = MotionLimiter(lim, FPS).run(a), MotionLimiter(lim, FPS).run(b)
     np.testing.assert_array_equal(qa[:20], qb[:20])
+
+
+def test_offline_is_the_least_squares_trajectory_within_the_bounds():
+    """A step of the target: the offline result is within the bounds, centred on the step (q[t] + q[T-1-t] = the
+    step's height, no lag) and nearer the target than the causal limiter's."""
+    lim = toy_limits()
+    T = 60
+    targets = np.zeros((T, 3))
+    targets[T // 2:] = [0.8, 3.0, 0.4]
+    offline = smooth_trajectory(targets, lim, FPS)
+    assert_within(offline, lim)
+    # (to the solver's tolerance: ADMM stops once the bounds hold to 1e-4 of themselves)
+    np.testing.assert_allclose(offline + offline[::-1], np.broadcast_to([0.8, 3.0, 0.4], (T, 3)), atol=1e-2)
+    causal = MotionLimiter(lim, FPS).run(targets)
+    assert np.sum((offline - targets) ** 2) < 0.7 * np.sum((causal - targets) ** 2)
+    assert safety_report(offline, targets, lim, FPS)["lag_frames"] == 0
+
+
+def test_hold_filled_keeps_the_last_tracked_value():
+    from dextele.retarget.limiter import hold_filled
+
+    x = np.array([[1.0, 5.0], [2.0, 6.0], [3.0, 7.0], [4.0, 8.0]])
+    held = np.array([[True, True], [False, True], [True, True], [False, True]])
+    out = hold_filled(x, held, neutral=np.array([0.0, 0.0]))
+    np.testing.assert_array_equal(out[:, 0], [2.0, 2.0, 2.0, 4.0])  # first tracked value before any
+    np.testing.assert_array_equal(out[:, 1], x[:, 1])  # never tracked: the method's own values

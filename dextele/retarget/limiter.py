@@ -9,13 +9,12 @@ One step, period ``dt = 1 / fps``, per joint, from the previous command ``q`` an
 1. **Target.** A joint of a part that is missing in the frame (lost tracking), or whose method output is
    not finite, holds: its target is ``q``. A joint whose range exceeds 2π takes, of the target's
    equivalents ``q* + 2πk`` inside its limits, the one nearest ``q``. The target is clipped to the limits.
-2. **Desired velocity.** ``v_t`` estimates the target's own velocity (its last step; 0 after a hold, or
-   when that step was itself faster than the limit, i.e. a jump). The command catches up with the target
+2. **Desired velocity.** ``v_t`` estimates the target's own velocity (its last step, clipped to ``±v_max``;
+   0 after a hold). The command catches up with the target
    at most as fast as it can still brake relative to it:
    ``v_des = v_t + clip(e / dt − v_t, ±b(|e|))``, ``e = q* − q``, where ``b(d)`` is the largest speed
-   from which steps that lose ``a_max dt`` each stop within ``d``:
-   ``b(d) = a_max dt (sqrt(1/4 + 2 d / (a_max dt²)) − 1/2)``. A target that moves within the limits is
-   passed through unchanged (``e = v_t dt``).
+   from which steps that lose ``a_max dt`` each stop within ``d`` (:func:`braking_speed`, exact for the
+   discrete steps). A target that moves within the limits is passed through unchanged (``e = v_t dt``).
 3. **Bounds.** ``v`` is clipped to ``[v − a_max dt, v + a_max dt]``, to ``±v_max``, and to
    ``[−b(q − lower), b(upper − q)]`` (it can always stop inside the position limits); the command is
    ``q + v dt``.
@@ -177,7 +176,7 @@ class MotionLimiter:
         tgt = np.clip(tgt, lim.lower, lim.upper)
 
         v_t = (tgt - self._last_target) / dt
-        v_t = np.where(np.isfinite(v_t) & (np.abs(v_t) <= lim.max_velocity * (1 + RATE_TOLERANCE)) & ~held, v_t, 0.0)
+        v_t = np.where(np.isfinite(v_t) & ~held, np.clip(v_t, -lim.max_velocity, lim.max_velocity), 0.0)
         e = tgt - q
         brake = braking_speed(np.abs(e), lim.max_acceleration, dt)
         v_des = v_t + np.clip(e / dt - v_t, -brake, brake)
@@ -236,11 +235,14 @@ def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
 
 
 def hold_filled(targets: np.ndarray, held: np.ndarray, neutral: np.ndarray) -> np.ndarray:
-    """[T, N] with held entries replaced by the joint's last non-held value (its first one before any; the
-    neutral pose for a joint that has none)."""
+    """[T, N] with held entries replaced by the joint's last non-held value (its first one before any). A
+    joint held in every frame (its part never tracked) keeps the method's own finite values, and takes the
+    neutral pose where it has none."""
     out = targets.copy()
     T = len(out)
-    ok = ~held & np.isfinite(out)
+    finite = np.isfinite(out)
+    ok = ~held & finite
+    ok = np.where(ok.any(0), ok, finite)  # never tracked: what the method gave
     idx = np.where(ok, np.arange(T)[:, None], -1)
     last = np.maximum.accumulate(idx, axis=0)  # index of the last good frame at or before t
     first = np.where(ok.any(0), ok.argmax(0), -1)
@@ -252,11 +254,12 @@ def hold_filled(targets: np.ndarray, held: np.ndarray, neutral: np.ndarray) -> n
     return out
 
 
-def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_iters: int = 2000,
+def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_iters: int = 3000,
                     tol: float = 1e-4) -> np.ndarray:
     """``argmin_q Σ (q − targets)²`` subject to the position, velocity and acceleration bounds, per joint.
 
-    ADMM on the splitting ``z = (Δq, Δ²q, q)`` with box constraints on ``z``. Each joint is scaled by its
+    ADMM (penalty ρ = 10, over-relaxation 1.6; a few hundred iterations on typical clips) on the splitting
+    ``z = (Δq, Δ²q, q)`` with box constraints on ``z``. Each joint is scaled by its
     acceleration step ``a_max dt²`` so that every joint shares one pentadiagonal system
     ``(I + ρ (D1ᵀD1 + D2ᵀD2 + I)) x = ...``, factored once (banded Cholesky). Stops when no constraint is
     violated by more than ``tol`` of its bound, or after ``max_iters`` (the caller's causal pass then makes
@@ -282,7 +285,7 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
     v_bound = limits.max_velocity * dt / scale
     lo, hi = limits.lower / scale, limits.upper / scale
     x_ref = targets / scale
-    rho = 1.0
+    rho, relax = 10.0, 1.6
     bands = np.zeros((3, T))  # upper banded form of I + rho (D1'D1 + D2'D2 + I)
     d1 = np.full(T, 2.0)
     d1[[0, -1]] = 1.0
@@ -315,10 +318,11 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
     for _ in range(max_iters):
         x = scipy.linalg.cho_solve_banded((chol, False), x_ref + rho * (d1t(z1 - u1) + d2t(z2 - u2) + z3 - u3))
         dx, ddx = np.diff(x, axis=0), np.diff(x, n=2, axis=0)
-        z1, z2, z3 = np.clip(dx + u1, -v_bound, v_bound), np.clip(ddx + u2, -1.0, 1.0), np.clip(x + u3, lo, hi)
-        u1 += dx - z1
-        u2 += ddx - z2
-        u3 += x - z3
+        h1, h2, h3 = relax * dx + (1 - relax) * z1, relax * ddx + (1 - relax) * z2, relax * x + (1 - relax) * z3
+        z1, z2, z3 = np.clip(h1 + u1, -v_bound, v_bound), np.clip(h2 + u2, -1.0, 1.0), np.clip(h3 + u3, lo, hi)
+        u1 += h1 - z1
+        u2 += h2 - z2
+        u3 += h3 - z3
         if (np.abs(dx) <= v_bound * (1 + tol)).all() and (np.abs(ddx) <= 1.0 + tol).all() \
                 and (x >= lo - tol).all() and (x <= hi + tol).all():
             break
