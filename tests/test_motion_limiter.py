@@ -293,3 +293,15 @@ def test_hold_filled_keeps_the_last_tracked_value():
     out = hold_filled(x, held, neutral=np.array([0.0, 0.0]))
     np.testing.assert_array_equal(out[:, 0], [2.0, 2.0, 2.0, 4.0])  # first tracked value before any
     np.testing.assert_array_equal(out[:, 1], x[:, 1])  # never tracked: the method's own values
+
+
+def test_lag_frames_hand_computed():
+    from dextele.retarget.limiter import lag_frames
+
+    lim = toy_limits()
+    t = np.arange(100)[:, None] / FPS
+    x = 0.3 * np.sin(2 * np.pi * 0.5 * t) * np.ones((1, 3))
+    assert lag_frames(x, x, lim) == 0
+    assert lag_frames(np.roll(x, 3, axis=0), x, lim) == 3  # trails by 3 frames
+    assert lag_frames(np.roll(x, -2, axis=0), x, lim) == -2
+    assert lag_frames(np.zeros((100, 3)), np.zeros((100, 3)), lim) == 0  # a still output: no lag

@@ -445,10 +445,12 @@ def angle_difference(a: np.ndarray, b: np.ndarray, limits: MotionLimits) -> np.n
 
 def lag_frames(limited: np.ndarray, unlimited: np.ndarray, limits: MotionLimits, max_lag: int = 15) -> int:
     """Shift k [frames] (−max_lag..max_lag) minimising the mean squared difference between
-    ``limited[t]`` and ``unlimited[t − k]``: how far the limited output trails the method's (0 when equal)."""
-    best, best_err = 0, np.inf
+    ``limited[t]`` and ``unlimited[t − k]``: how far the limited output trails the method's. Shifts are tried
+    from 0 outwards and a farther one must lower the error by 1 %, so an output that equals the method's, or
+    a still one, gives 0."""
     T = len(limited)
-    for k in range(-max_lag, max_lag + 1):
+    best, best_err = 0, np.inf
+    for k in sorted(range(-max_lag, max_lag + 1), key=abs):
         a = limited[max(k, 0): T + min(k, 0)]
         b = unlimited[max(-k, 0): T - max(k, 0)]
         d = angle_difference(a, b, limits)
@@ -456,7 +458,7 @@ def lag_frames(limited: np.ndarray, unlimited: np.ndarray, limits: MotionLimits,
         if ok.sum() == 0:
             continue
         err = float(np.mean(np.square(d[ok])))
-        if err < best_err - 1e-15:
+        if err < 0.99 * best_err - 1e-15:
             best, best_err = k, err
     return best
 
