@@ -247,8 +247,10 @@ def test_drip_feed_is_bounded_by_the_whole_deadline_not_per_read(hostile):
 
 
 def test_retries_stop_at_the_deadline(hostile):
+    """Ten retries with back-off do not outlast timeout_s: the call gives up either before a retry it has no
+    time for, or when the attempt in flight reaches the deadline (which one depends on the machine's load)."""
     start = time.monotonic()
-    with pytest.raises(VLMError, match="no time left for a retry within timeout_s 0.5 s"):
+    with pytest.raises(VLMError, match=r"no time left for a retry within timeout_s 0\.5 s|timed out after 0\.5 s"):
         backend(hostile, "ollama", "status-500", retries=10, backoff_s=0.15).ask(IMAGE, CTX)
     assert time.monotonic() - start < TIMEOUT_S + 0.5
 
