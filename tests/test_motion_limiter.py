@@ -150,7 +150,7 @@ def hostile_clip(seed: int):
     frame and a far-away arm."""
     from dextele.motion.synth import synthesize
 
-    m = synthesize(1.2, FPS, seed=seed)
+    m = synthesize(1.2, FPS, seed=seed % 100_000)
     rng = np.random.default_rng(seed)
     arrays = {k: v.copy() for k, v in m.arrays().items()}
     T = m.T
@@ -196,6 +196,20 @@ def test_every_method_output_obeys_the_limits_on_hostile_motion(yumi, method):
     rt.reset()  # resetting the method keeps the robot where it is: the next command ramps from there
     after = rt.step(clip.frame(0))
     assert_within(np.vstack([stream[-2:], after]), lim, clip.fps)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.integers(0, 2**31 - 1))
+def test_hostile_motion_property_for_ik_offline_and_streaming(yumi, seed):
+    """Hypothesis over hostile clips (which frames teleport, flip, vanish; which part is missing) through ik."""
+    from dextele.retarget.api import make_retargeter
+
+    lim = MotionLimits.from_robot(yumi)
+    clip = hostile_clip(seed)
+    rt = make_retargeter("ik", yumi, restarts=2)
+    assert_within(rt.retarget(clip), lim, clip.fps)
+    rt.reset()
+    assert_within(np.stack([rt.step(clip.frame(t)) for t in range(clip.T)]), lim, clip.fps)
 
 
 def test_limited_is_the_default_everywhere(yumi, tmp_path):
