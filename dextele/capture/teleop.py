@@ -79,7 +79,7 @@ class RetargetStage(Stage):
         q = np.asarray(self.retargeter.step(packet.data["motion"]), dtype=float).reshape(-1)
         if q.shape != (self.n_joints,):
             raise RetargetError(f"retargeter {type(self.retargeter).__name__}.step returned shape {q.shape}; "
-                             f"expected ({self.n_joints},)")
+                                f"expected ({self.n_joints},)")
         packet.data["q_retarget"] = q
         return packet
 

@@ -221,8 +221,9 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
         checkpoint: Checkpoint for the learned methods.
         trajectories: When given, filled with ``{method: {clip name: Trajectory}}`` (metrics embedded).
         limit: Follow every method with the motion limiter (``False``: research only).
-        clean: ``{clip name: Motion}`` noise-free versions of the clips; adds ``ve_clean`` and ``ae_clean``
-            (VE/AE against the clean motion: against the noisy input they mostly measure its noise).
+        clean: ``{clip name: Motion}`` noise-free versions of the clips; adds ``ve_clean``, ``ae_clean``,
+            ``mpjpe_clean``, ``quat_clean`` and (limited) ``*_clean_unlimited``: the metrics against the clean
+            motion (against the noisy input VE/AE mostly measure its noise).
 
     Returns:
         ``{method: row}``; a row holds the paper's metrics of the commands, ``mpjpe_unlimited`` and
