@@ -110,6 +110,7 @@ class _ArmSolver:
         self.f_shoulder, self.f_elbow, self.f_wrist = frames.shoulder, frames.elbow, frames.wrist
         self.R_wrist_hand = d.arms[side].R_wrist_hand
         self.neutral = robot.neutral[self.index]
+        self.max_velocity = robot.max_velocity[self.index]
         self.continuous = owner.continuous[self.index]
 
         self.solver = placo.KinematicsSolver(placo_robot)
@@ -177,9 +178,10 @@ class _ArmSolver:
             arm: [3, 3] shoulder, elbow, wrist targets [m], root frame.
             R_root_hand: [3, 3] target hand orientation, or None to drop the orientation task.
             q_prev: [n] previous frame's solution for the regularisation task, or None (cold start).
-            dt: Frame period [s]: with ``q_prev``, the joints' velocity limits are hard QP constraints, each
-                of the ``max_iterations`` iterations moving at most ``v_max dt / max_iterations``, so the
-                frame's step stays within ``v_max dt``. None: no rate constraint.
+            dt: Frame period [s]: with ``q_prev``, the joints' velocity limits are hard QP constraints; each
+                iteration may use what is left of the frame's budget ``v_max dt`` (the share left to the
+                joint that has used most of its own), so the frame's step stays within ``v_max dt``. None: no
+                rate constraint.
 
         Returns:
             The solution [n] (within limits) and its cost.
@@ -198,12 +200,16 @@ class _ArmSolver:
             self.t_prev.configure(f"{self.side}_previous", "soft", o["previous_weight"])
         rate = q_prev is not None and dt is not None and dt > 0
         self.solver.enable_velocity_limits(rate)
-        if rate:
-            self.solver.dt = dt / o["max_iterations"]
+        budget = self.max_velocity * dt if rate else None  # [rad] per joint for this frame
         self.set_q(q0)
         q = q0.copy()
         cost = self.cost(arm, R_root_wrist)
         for _ in range(o["max_iterations"]):
+            if rate:  # what is left of the frame's budget: the most-used joint's remaining share, for all
+                left = 1.0 - float(np.max(np.abs(q - q_prev) / budget))
+                if left <= 1e-6:
+                    break
+                self.solver.dt = left * dt
             self.t_elbow.target_world = self._elbow_target(arm)
             try:
                 self.solver.solve(True)
