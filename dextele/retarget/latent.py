@@ -246,3 +246,7 @@ class NLORetargeter(LatentRetargeter):
     """NLO baseline (Zhang et al. 2022): plain GCN encoder–decoder with latent optimisation."""
 
     name = method = "nlo"
+
+    def __init__(self, robot, checkpoint=None, **options):
+        # the baseline as published: no joint-rate term in its latent optimisation
+        super().__init__(robot, checkpoint=checkpoint, **({"rate_weight": 0.0} | options))
