@@ -1,9 +1,10 @@
-"""Hand-frame angular rate on the real clips of ../shared/data before and after conditioning (docs/conditioning.md).
+"""Hand-frame angular rate of real recordings before and after input conditioning (docs/conditioning.md).
 
-Run from the repository root: ``python docs/conditioning_real.py``. "Before" reads each clip with the
-readers' conditioning replaced by the identity.
+``python bench/conditioning_real.py FILE ...``: any files the readers take (MediaPipe landmark ``.npz``,
+hand pickles, BVH, ...). "Before" reads each file with the readers' conditioning replaced by the identity.
 """
 
+import sys
 from pathlib import Path
 from unittest import mock
 
@@ -14,10 +15,6 @@ from dextele.motion.conditioning import hand_angular_rate
 from dextele.motion.rotations import quat_to_matrix
 from dextele.motion.skeleton import hand_frames
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-CLIPS = ("landmarks/slp_test_video.npz", "landmarks/dexret_human_hand_video.npz",
-         "keypoints/dexret_human_joint_right.pkl", "keypoints/pyroki_dexycb_motion.pkl",
-         "keypoints/xsens_Walk-001.bvh")
 
 
 def rates(motion, side):
@@ -31,15 +28,15 @@ def rates(motion, side):
     return r[np.isfinite(r)]
 
 
-for clip in CLIPS:
+for clip in sys.argv[1:]:
     with mock.patch.object(readers, "condition_motion", lambda m, **_: m):
-        (before,) = readers.read_any(DATA / clip).values()
-    (after,) = readers.read_any(DATA / clip).values()
+        (before,) = readers.read_any(Path(clip)).values()
+    (after,) = readers.read_any(Path(clip)).values()
     record = after.meta["conditioning"]
     for side in ("left", "right"):
         a, b = rates(before, side), rates(after, side)
         if len(a) == 0:
             continue
         repaired = {r: f for r, f in ((r, record["frames"][r][side]) for r in record["frames"]) if f}
-        print(f"{clip:40s} {side:5s} p99 {np.percentile(a, 99):5.1f} -> {np.percentile(b, 99):5.1f}  "
+        print(f"{Path(clip).name:40s} {side:5s} p99 {np.percentile(a, 99):5.1f} -> {np.percentile(b, 99):5.1f}  "
               f"max {a.max():5.1f} -> {b.max():5.1f} rad/s  repaired {repaired or '-'}")
