@@ -141,7 +141,8 @@ class Registry:
         if existing is not None:
             raise PluginError(
                 f"{info.kind} {info.name!r} is provided twice: by {existing.origin} ({_where(existing)}) "
-                f"and by {info.origin} ({_where(info)}); remove or rename one"
+                f"and by {info.origin} ({_where(info)}); remove or rename one, or switch one off with "
+                f"DEXTELE_DISABLE_PLUGINS"
             )
         self.entries[info.kind][info.name] = info
 

@@ -181,6 +181,8 @@ URDF_CASES = {
                   "joint 'head_yaw': <limit lower='nan'> is not valid; expected 1 finite decimal number"),
     "inf origin": (('<origin xyz="0 0 0.4" rpy="0 0 0"/>', '<origin xyz="0 0 inf" rpy="0 0 0"/>'),
                    "joint 'head_yaw': <origin xyz='0 0 inf'> is not valid; expected 3 finite decimal numbers"),
+    "huge origin": (('<origin xyz="0 0 0.4" rpy="0 0 0"/>', '<origin xyz="0 0 1e308" rpy="0 0 0"/>'),
+                    "joint 'head_yaw': <origin xyz='0 0 1e308'> is out of range; expected magnitudes of at most 10000"),
     "two-number axis": (('<axis xyz="0 1 0"/>', '<axis xyz="0 1"/>'),
                         "joint 'l_sh_pitch': <axis xyz='0 1'> is not valid; expected 3 finite decimal numbers"),
     "revolute without limit": ((LIMIT, ""),

@@ -154,6 +154,13 @@ def _named(root: ET.Element, tag: str, fail) -> dict[str, ET.Element]:
     return out
 
 
+#: [m or rad] largest magnitude accepted for a kinematic number (origins, axes, position limits, mimic
+#: couplings): anything larger is a units or typing error, and it overflows the kinematics downstream
+MAX_KINEMATIC_MAGNITUDE = 1e4
+_KINEMATIC = {("origin", "xyz"), ("origin", "rpy"), ("axis", "xyz"), ("limit", "lower"), ("limit", "upper"),
+              ("mimic", "multiplier"), ("mimic", "offset")}
+
+
 def _check_numbers(element: ET.Element, where: str, fail) -> None:
     """Every numeric attribute below ``element`` (see ``_NUMERIC``) is present where required and finite."""
     for child in element.iter():
@@ -169,6 +176,9 @@ def _check_numbers(element: ET.Element, where: str, fail) -> None:
                     not all(abs(float(p)) < float("inf") for p in parts):
                 fail(where, f"<{child.tag} {attribute}={text!r}> is not valid; expected {count} finite decimal "
                             f"number{'s' if count > 1 else ''}")
+            if (child.tag, attribute) in _KINEMATIC and any(abs(float(p)) > MAX_KINEMATIC_MAGNITUDE for p in parts):
+                fail(where, f"<{child.tag} {attribute}={text!r}> is out of range; expected magnitudes of at most "
+                            f"{MAX_KINEMATIC_MAGNITUDE:g}")
 
 
 def _check_geometry(element: ET.Element, where: str, fail) -> None:
