@@ -1,6 +1,6 @@
 """MediaPipe landmark frames: left/right hand assignment, filtering, and the landmark array layout.
 
-The layout is that of ``../shared/data/landmarks/*.npz`` (and of ``dextele capture --landmarks-out``),
+The layout is that of ``dextele capture --landmarks-out`` (MediaPipe Holistic + Hands world landmarks),
 which the motion package's MediaPipe reader turns into DexTele motion v1:
 
 | key | shape | meaning |

@@ -5,7 +5,7 @@ each frame has two panels of the same size and the same camera: the robot on the
 the human skeleton mapped into the robot's root frame by :func:`dextele.motion.mapping.map_to_robot`
 (anchored at the robot's shoulders, scaled by the arm and hand length ratios: what the metrics compare).
 
-Trajectory file (``DESIGN.md``): ``robot`` (str), ``method`` (str), ``fps``, ``joint_names`` [N],
+Trajectory file (docs/retargeting.md): ``robot`` (str), ``method`` (str), ``fps``, ``joint_names`` [N],
 ``q`` [T, N] [rad | m], ``metrics`` (JSON string). Videos are ``.gif`` (Pillow) or ``.mp4`` (H.264 through
 imageio-ffmpeg, the ``sim`` extra), written atomically.
 """

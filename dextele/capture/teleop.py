@@ -2,7 +2,7 @@
 
 Every step is a :class:`~dextele.capture.pipeline.Stage`; :func:`build_stages` chains them for the chosen
 input, and :class:`SessionRecorder` is the sink that keeps what the session produced and writes it as a
-trajectory file (``DESIGN.md``: ``robot``, ``method``, ``fps``, ``joint_names``, ``q``, ``metrics``, plus
+trajectory file (docs/retargeting.md: ``robot``, ``method``, ``fps``, ``joint_names``, ``q``, ``metrics``, plus
 the session's own keys, see :meth:`SessionRecorder.save`).
 
 Inputs: a video file or a camera (through MediaPipe, the ``capture`` extra), or a motion file replayed

@@ -193,7 +193,7 @@ POSE_HAND = {"left": (15, 17, 19, 21), "right": (16, 18, 20, 22)}  # wrist, pink
 
 
 def read_mediapipe(path: os.PathLike | str, max_gap: int = 5, min_visibility: float = 0.5) -> Motion:
-    """Read MediaPipe world landmarks (the layout of ``shared/data/landmarks/*.npz``).
+    """Read MediaPipe world landmarks (the layout of ``dextele capture --landmarks-out``).
 
     Keys: ``pose_world_landmarks`` [T, 33, 3], ``pose_world_visibility`` [T, 33],
     ``left_/right_hand_world_landmarks`` [T, 21, 3] (hand-centred), ``fps``; NaN where nothing was detected.

@@ -6,7 +6,7 @@ Segment frames (columns of ``R_torso_segment`` are the segment's x, y, z axes in
   the shoulder–elbow–wrist plane); z = x × y.
 * forearm: x = unit(wrist - elbow); y = the same elbow axis; z = x × y. Elbow flexion is then a positive
   rotation about the shared y axis.
-* hand (fixed in AREAS.md): origin p0; x = unit(p9 - p0); y = unit(p5 - p17 without its x component);
+* hand (docs/frames.md): origin p0; x = unit(p9 - p0); y = unit(p5 - p17 without its x component);
   z = x × y (back of the hand for the right hand, the palm side for the left hand).
 """
 
