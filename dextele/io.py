@@ -10,13 +10,15 @@ import io
 import json
 import lzma
 import os
+import pickle
+import pickletools
 import re
 import tempfile
 import time
 import zipfile
 import zlib
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Mapping
 
 import numpy as np
 
@@ -146,6 +148,53 @@ _BRACKET_STEP[[ord("]"), ord("}")]] = -1
 #: what inflating a damaged or unsupported zip member raises
 _INFLATE_ERRORS = (zipfile.BadZipFile, zlib.error, lzma.LZMAError, EOFError, OSError, RuntimeError,
                    NotImplementedError, ValueError)
+
+
+try:
+    from numpy._core import numeric as _np_numeric
+except ImportError:  # numpy < 2
+    from numpy.core import numeric as _np_numeric
+
+#: the globals a pickled numpy array needs with pickle protocol 5 (numpy 2 and 1.x module names)
+NUMPY_BUFFER_GLOBALS = {
+    ("numpy", "dtype"): np.dtype,
+    ("numpy._core.numeric", "_frombuffer"): _np_numeric._frombuffer,
+    ("numpy.core.numeric", "_frombuffer"): _np_numeric._frombuffer,
+}
+
+
+class DisallowedGlobal(Exception):
+    """A pickle named a global outside its allow-list; the message is ``module.name``."""
+
+
+class _AllowListUnpickler(pickle.Unpickler):
+    """Resolves only the globals of an allow-list; anything else stops the load before it is called."""
+
+    def __init__(self, file, allowed: Mapping[tuple[str, str], object]):
+        super().__init__(file)
+        self._allowed = allowed
+
+    def find_class(self, module: str, name: str):
+        module = "builtins" if module == "__builtin__" else module  # protocol 0-2 pickles use Python 2's name
+        try:
+            return self._allowed[(module, name)]
+        except KeyError:
+            raise DisallowedGlobal(f"{module}.{name}") from None
+
+
+def unpickle_allowed(raw: bytes, allowed: Mapping[tuple[str, str], object]) -> object:
+    """Unpickle ``raw`` running no code from it: a global the pickle names resolves only through ``allowed``
+    (``(module, name) -> object``), so nothing else is imported or called. Memo indices a pickle of this
+    size cannot have are refused before loading (the C unpickler would allocate memory for them).
+
+    Raises:
+        DisallowedGlobal: a global outside ``allowed`` (its ``module.name``).
+        Exception: whatever a broken pickle raises (``pickle.UnpicklingError``, ``EOFError``, ...).
+    """
+    for n_ops, (op, arg, _) in enumerate(pickletools.genops(raw)):
+        if op.name in ("PUT", "BINPUT", "LONG_BINPUT") and int(arg) > n_ops:
+            raise pickle.UnpicklingError(f"memo index {arg} at opcode {n_ops}")
+    return _AllowListUnpickler(io.BytesIO(raw), allowed).load()
 
 
 def max_input_bytes(error: type[Exception]) -> int:

@@ -285,3 +285,33 @@ def test_cli_collect_fit_and_sim_plot(tmp_path):
                    "--plot", str(plot), "--json")
     assert sim.returncode == 0, sim.stderr
     assert json.loads(sim.stdout)["target_g"] == 270.0 and plot.stat().st_size > 1000
+
+
+class _Evil:
+    """Unpickling this runs ``os.system`` (the way a hostile pickle executes code)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_hostile_force_model_file_runs_no_code(tmp_path):
+    """A ``--model`` pickle naming any callable is refused with one line before anything is called."""
+    import pickle
+
+    from click.testing import CliRunner
+
+    from dextele.cli import cli
+
+    marker = tmp_path / "ran"
+    evil = tmp_path / "evil.pkl"
+    evil.write_bytes(pickle.dumps({"forest": _Evil(marker)}))
+    res = CliRunner().invoke(cli, ["grasp", "sim", "--object", "water bottle", "--policy", "mpc-rf",
+                                   "--model", str(evil)])
+    assert res.exit_code == 2, res.output
+    assert f"{evil}: not a DexTele force-model file (it refers to posix.system;" in res.output
+    assert len(res.output.strip().splitlines()) == 1 and not marker.exists()

@@ -19,7 +19,6 @@ before it is called, so a ``--model`` file from anywhere cannot execute anything
 
 from __future__ import annotations
 
-import io
 import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +27,7 @@ from typing import Any, Optional
 import numpy as np
 
 from dextele.errors import InputError, require
-from dextele.io import atomic_write_bytes
+from dextele.io import NUMPY_BUFFER_GLOBALS, DisallowedGlobal, atomic_write_bytes, unpickle_allowed
 
 FORMAT = "dextele-force-model-v2"
 MAX_MODEL_BYTES = 256 * 1024 * 1024
@@ -36,11 +35,6 @@ MAX_MODEL_BYTES = 256 * 1024 * 1024
 MAX_TREE_DEPTH = 256
 """Deepest forest accepted (``predict`` descends this many levels)."""
 
-_ARRAY_GLOBALS = frozenset({
-    ("numpy", "dtype"),
-    ("numpy._core.numeric", "_frombuffer"),  # numpy >= 2: arrays pickled with protocol 5
-    ("numpy.core.numeric", "_frombuffer"),   # numpy 1.x
-})
 
 
 class ForceModelError(InputError):
@@ -229,16 +223,6 @@ def builtin_model_path() -> Path:
 _CACHE: dict[str, ForceModels] = {}
 
 
-class _ArraysOnlyUnpickler(pickle.Unpickler):
-    """Unpickles dicts, lists, numbers, strings and numpy arrays; refuses every other global."""
-
-    def find_class(self, module: str, name: str) -> Any:
-        if (module, name) not in _ARRAY_GLOBALS:
-            raise pickle.UnpicklingError(f"it refers to {module}.{name}; only numpy arrays and plain values "
-                                         "are accepted")
-        return super().find_class(module, name)
-
-
 def _read_blob(path: Path) -> Any:
     try:
         size = path.stat().st_size
@@ -249,7 +233,10 @@ def _read_blob(path: Path) -> Any:
     except OSError as exc:
         raise ForceModelError(f"{path}: cannot read the force model: {exc.strerror}") from None
     try:
-        return _ArraysOnlyUnpickler(io.BytesIO(data)).load()
+        return unpickle_allowed(data, NUMPY_BUFFER_GLOBALS)  # protocol-5 numpy arrays and plain values only
+    except DisallowedGlobal as exc:
+        raise ForceModelError(f"{path}: not a DexTele force-model file (it refers to {exc}; only numpy arrays "
+                              "and plain values are accepted)") from None
     except Exception as exc:  # a broken or hostile pickle fails in many ways; every one is this error
         reason = str(exc).splitlines()[0] if str(exc) else ""
         raise ForceModelError(f"{path}: not a DexTele force-model file ({type(exc).__name__}: {reason[:200]})"

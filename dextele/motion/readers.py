@@ -8,10 +8,8 @@ no hand points exist, from the source's own wrist orientation).
 
 from __future__ import annotations
 
-import io
 import os
 import pickle
-import pickletools
 from pathlib import Path
 
 from typing import Mapping
@@ -19,7 +17,8 @@ from typing import Mapping
 import numpy as np
 
 from dextele.errors import MotionError, require
-from dextele.io import max_input_bytes, over_cap, read_npy, read_npz
+from dextele.io import (NUMPY_BUFFER_GLOBALS, DisallowedGlobal, max_input_bytes, over_cap, read_npy, read_npz,
+                        unpickle_allowed)
 from dextele.motion.conditioning import condition_motion, fill_gaps as _fill_gaps
 from dextele.motion.format import FPS_RANGE, SIDES, Motion, check_coordinates
 from dextele.motion.rotations import quat_to_matrix, rot_x, rot_y, rot_z
@@ -556,9 +555,9 @@ def _fps(value, path: Path | str, key: str = "fps") -> float:
 # Data-only pickles
 # --------------------------------------------------------------------------------------------------
 try:
-    from numpy._core import multiarray as _np_multiarray, numeric as _np_numeric
+    from numpy._core import multiarray as _np_multiarray
 except ImportError:  # numpy < 2
-    from numpy.core import multiarray as _np_multiarray, numeric as _np_numeric
+    from numpy.core import multiarray as _np_multiarray
 
 #: deepest nesting of containers accepted in a pickle (the datasets hold a dict of lists of arrays)
 MAX_PICKLE_DEPTH = 16
@@ -583,34 +582,17 @@ def _latin1(text, encoding):
 
 #: every global a motion pickle may name, and what it resolves to
 PICKLE_GLOBALS = {
+    **NUMPY_BUFFER_GLOBALS,
     ("numpy", "ndarray"): _NDARRAY,
-    ("numpy", "dtype"): np.dtype,
     ("numpy._core.multiarray", "_reconstruct"): _reconstruct,
     ("numpy.core.multiarray", "_reconstruct"): _reconstruct,
     ("numpy._core.multiarray", "scalar"): _np_multiarray.scalar,
     ("numpy.core.multiarray", "scalar"): _np_multiarray.scalar,
-    ("numpy._core.numeric", "_frombuffer"): _np_numeric._frombuffer,
-    ("numpy.core.numeric", "_frombuffer"): _np_numeric._frombuffer,
     ("_codecs", "encode"): _latin1,
     ("builtins", "set"): set,
     ("builtins", "frozenset"): frozenset,
     ("collections", "OrderedDict"): dict,
 }
-
-
-class _Disallowed(Exception):
-    """A pickle named a global outside :data:`PICKLE_GLOBALS`."""
-
-
-class _DataUnpickler(pickle.Unpickler):
-    """Resolves only :data:`PICKLE_GLOBALS`; anything else stops the load before it is called."""
-
-    def find_class(self, module: str, name: str):
-        module = "builtins" if module == "__builtin__" else module  # protocol 0-2 pickles use Python 2's name
-        try:
-            return PICKLE_GLOBALS[(module, name)]
-        except KeyError:
-            raise _Disallowed(f"{module}.{name}") from None
 
 
 def load_data_pickle(path: os.PathLike | str):
@@ -645,11 +627,8 @@ def load_data_pickle(path: os.PathLike | str):
         raise MotionError(f"{path}: cannot read ({exc.strerror or exc}); expected a pickle") from None
     expected = "expected a pickle of numpy arrays and built-in containers"
     try:
-        for n_ops, (op, arg, _) in enumerate(pickletools.genops(raw)):
-            if op.name in ("PUT", "BINPUT", "LONG_BINPUT") and int(arg) > n_ops:
-                raise pickle.UnpicklingError(f"memo index {arg} at opcode {n_ops}")
-        data = _DataUnpickler(io.BytesIO(raw)).load()
-    except _Disallowed as exc:
+        data = unpickle_allowed(raw, PICKLE_GLOBALS)
+    except DisallowedGlobal as exc:
         raise MotionError(f"{path}: pickle: disallowed global {exc}; expected only numpy arrays, numpy scalars "
                           f"and built-in containers (see docs/frames.md)") from None
     except Exception as exc:  # noqa: BLE001 - only allow-listed callables run, so any failure means "not data"
