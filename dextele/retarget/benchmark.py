@@ -7,6 +7,7 @@ in the same process, one torch thread (one CPU core), so their numbers compare.
 
 from __future__ import annotations
 
+import copy
 import time
 
 import numpy as np
@@ -44,17 +45,15 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
             rt.step(f)
         rt.reset()
         times, limiter_times = [], []
-        limiter = rt.stream_limiter
         for f in frames:
             start = time.perf_counter()
             rt.step(f)
             times.append(time.perf_counter() - start)
-            raw, hold = rt.last_unlimited, hold_mask(f, rt.limits)[0]
-            state = (limiter.q, limiter.v, limiter._last_target)
+            # the limiter alone, once more on the same input, on a copy (a step replaces its state arrays)
+            raw, hold, limiter = rt.last_unlimited, hold_mask(f, rt.limits)[0], copy.copy(rt.stream_limiter)
             start = time.perf_counter()
-            limiter.step(raw, hold)  # the limiter alone, on the same input and state
+            limiter.step(raw, hold)
             limiter_times.append(time.perf_counter() - start)
-            limiter.q, limiter.v, limiter._last_target = state
         start = time.perf_counter()
         rt.retarget(clip)
         offline = time.perf_counter() - start

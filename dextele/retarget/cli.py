@@ -232,10 +232,14 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
         ``jerk``, and ``frames_per_s``.
     """
     from dextele.metrics import evaluate
+    from dextele.motion.mapping import map_to_robot
     from dextele.trajectory import Trajectory
 
     kin = robot.kinematics()
     limits = MotionLimits.from_robot(robot)
+    # each clip mapped into the robot's frame once, for every method and both trajectories
+    targets = [map_to_robot(motion, kin) for _, motion in clips]
+    clean_targets = {name: map_to_robot(m, kin) for name, m in (clean or {}).items()}
     table = {}
     for method in methods:
         rt = make_retargeter(method, robot, checkpoint if method != "ik" else None, limit=limit)
@@ -247,27 +251,27 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
                 sums[key] = sums.get(key, 0.0) + value * weight
                 weights[key] = weights.get(key, 0) + weight
 
-        for name, motion in clips:
+        for i, (name, motion) in enumerate(clips):
             start = time.perf_counter()
             with progress_bar(motion.T, f"eval {method} {name}"):
                 q, raw = run_method(rt, motion, stream=False)
             seconds += time.perf_counter() - start
             frames += motion.T
-            m = evaluate(motion, kin, q)
+            m = evaluate(motion, kin, q, targets[i])
             m["safety"] = sf = safety_report(q, raw, limits, motion.fps)
             if trajectories is not None:
                 trajectories.setdefault(method, {})[name] = Trajectory(
                     robot=robot.name, method=method, fps=float(motion.fps),
                     joint_names=robot.descriptor.actuated_joints, q=q, metrics=m)
             flat = {k: m[k] for k in ("mpjpe", "quat", "ve", "ae")} | {f: v for f, v in m["finger"].items()}
-            m_raw = evaluate(motion, kin, raw) if raw is not None else m
+            m_raw = evaluate(motion, kin, raw, targets[i]) if raw is not None else m
             flat |= {"mpjpe_unlimited": m_raw["mpjpe"], "quat_unlimited": m_raw["quat"]}
             if clean is not None and name in clean:
-                m_clean = evaluate(clean[name], kin, q)
+                m_clean = evaluate(clean[name], kin, q, clean_targets[name])
                 flat |= {"ve_clean": m_clean["ve"], "ae_clean": m_clean["ae"], "mpjpe_clean": m_clean["mpjpe"],
                          "quat_clean": m_clean["quat"]}
                 if raw is not None:
-                    m_clean_raw = evaluate(clean[name], kin, raw)
+                    m_clean_raw = evaluate(clean[name], kin, raw, clean_targets[name])
                     flat |= {"mpjpe_clean_unlimited": m_clean_raw["mpjpe"], "quat_clean_unlimited": m_clean_raw["quat"]}
             flat |= {"lag_frames": sf["lag_frames"], "jerk": sf["jerk"]}
             for k, v in flat.items():

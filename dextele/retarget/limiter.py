@@ -131,9 +131,12 @@ class MotionLimiter:
         self.dt = 1.0 / float(fps)
         self.set_state(start)
 
-    def set_state(self, q: np.ndarray | None, v: np.ndarray | None = None) -> None:
+    def set_state(self, q: np.ndarray | None, v: np.ndarray | None = None,
+                  last_target: np.ndarray | None = None) -> None:
         """Set the robot's current command [N] and velocity [N] (default at rest); None: unknown (the next
-        target is taken as it is, or the neutral pose where it is not finite)."""
+        target is taken as it is, or the neutral pose where it is not finite). ``last_target`` [N] is the
+        target of the step that led there (the next step's target velocity is measured from it); None:
+        none, the next target is taken as still."""
         n = self.limits.n
         self.q = np.full(n, np.nan) if q is None else np.clip(np.asarray(q, dtype=float), self.limits.lower,
                                                               self.limits.upper)
@@ -143,7 +146,7 @@ class MotionLimiter:
             self.v = np.clip(np.asarray(v, dtype=float),
                              np.maximum(-lim.max_velocity, -braking_speed(self.q - lim.lower, a, self.dt)),
                              np.minimum(lim.max_velocity, braking_speed(lim.upper - self.q, a, self.dt)))
-        self._last_target = np.full(n, np.nan)
+        self._last_target = np.full(n, np.nan) if last_target is None else np.asarray(last_target, dtype=float)
 
     def step(self, target: np.ndarray, hold: np.ndarray | None = None, wrap: bool = True) -> np.ndarray:
         """One limited command.
@@ -227,10 +230,9 @@ def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
     held = ~np.isfinite(targets) if hold is None else (~np.isfinite(targets) | hold)
     filled = hold_filled(targets, held, limits.neutral)
     x = least_deviation(filled, limits, fps)
-    limiter = MotionLimiter(limits, fps, start=x[0])
-    if len(x) > 1:  # moving as the solution does, so a feasible solution passes unchanged
-        limiter.set_state(x[0], (x[1] - x[0]) * fps)
-        limiter._last_target = x[0].copy()
+    limiter = MotionLimiter(limits, fps)
+    # at the solution's first pose, moving as it does, so that a feasible solution passes unchanged
+    limiter.set_state(x[0], (x[1] - x[0]) * fps if len(x) > 1 else None, last_target=x[0])
     return np.vstack([limiter.q[None], limiter.run(x[1:], wrap=False)])
 
 

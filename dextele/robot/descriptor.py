@@ -21,6 +21,7 @@ Every error is one line: ``<file>: <field path>: <problem>; <valid choices or ex
 from __future__ import annotations
 
 import difflib
+import fnmatch
 from functools import cached_property
 from pathlib import Path
 from typing import Literal, Optional
@@ -165,8 +166,6 @@ class RateLimits(_Strict):
     def value_for(self, joint: str, fallback: float) -> float:
         """The limit of one joint: its own entry, else the first matching pattern, else ``default``, else
         ``fallback``; times ``scale``."""
-        import fnmatch
-
         if joint in self.joints:
             return self.joints[joint] * self.scale
         for pattern, value in self.joints.items():
@@ -717,8 +716,6 @@ def _check_mimic(fail, d: RobotDescriptor, info: "UrdfInfo") -> None:
 
 def _check_rate_limits(fail, d: RobotDescriptor, info: "UrdfInfo") -> None:
     """``max_velocity`` / ``max_acceleration`` keys name actuated or mimic joints, or patterns matching one."""
-    import fnmatch
-
     movable = d.actuated_joints + [m.joint for m in info.effective_mimic(d)]
     for key in ("max_velocity", "max_acceleration"):
         for name in getattr(d, key).joints:
