@@ -198,8 +198,7 @@ def robots_hand_frame(name, robot_paths, as_json) -> None:
     index knuckle; the robot's knuckles are its fingers' base links. Paste the printed values into
     robot.yaml when the current ones disagree.
     """
-    import numpy as np
-
+    from dextele.motion.rotations import rotation_angle
     from dextele.robot import load_robot
     from dextele.robot.descriptor import matrix_to_rpy
     from dextele.robot.kinematics import estimate_hand_rotation
@@ -210,10 +209,9 @@ def robots_hand_frame(name, robot_paths, as_json) -> None:
     for side in ("left", "right"):
         R = estimate_hand_rotation(kin, side)
         current = robot.descriptor.arms[side].R_wrist_hand
-        cos = np.clip((np.trace(current.T @ R) - 1) / 2, -1.0, 1.0)
         rows[side] = {"hand_rotation_rpy": [round(v, 6) for v in matrix_to_rpy(R)],
                       "current": list(robot.descriptor.arms[side].hand_rotation_rpy),
-                      "difference_rad": float(np.arccos(cos))}
+                      "difference_rad": float(rotation_angle(current, R))}
     if as_json:
         echo_json({"robot": robot.name, "arms": rows})
         return

@@ -42,7 +42,7 @@ import numpy as np
 
 from dextele.motion.filters import OneEuroFilter
 from dextele.motion.format import SIDES, Motion
-from dextele.motion.rotations import matrix_to_quat, quat_to_matrix
+from dextele.motion.rotations import matrix_to_quat, quat_to_matrix, rotation_angle
 from dextele.motion.skeleton import arm_frames, hand_frames, unit
 
 #: parent of each of the 21 hand points (MediaPipe order; the wrist 0 is the root)
@@ -127,12 +127,6 @@ def fill_gaps(x: np.ndarray, max_gap: int) -> np.ndarray:
             x[a + 1:b] = x[a] * (1 - w) + x[b] * w
     x[~np.isfinite(x).reshape(len(x), -1).all(-1)] = np.nan
     return x
-
-
-def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
-    """Angle [rad] of ``R_a^T R_b`` for rotations [..., 3, 3] (NaN where either is NaN)."""
-    c = (np.einsum("...ji,...ji->...", R_a, R_b) - 1.0) / 2.0
-    return np.arccos(np.clip(c, -1.0, 1.0))
 
 
 def hand_angular_rate(R_torso_hand: np.ndarray, fps: float) -> np.ndarray:

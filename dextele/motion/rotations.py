@@ -77,6 +77,12 @@ def quat_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     return 2 * np.arccos(np.clip(dot, 0.0, 1.0))
 
 
+def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """Angle [rad] of ``R_a^T R_b`` for rotations [..., 3, 3] (NaN where either is NaN)."""
+    c = (np.einsum("...ji,...ji->...", R_a, R_b) - 1.0) / 2.0
+    return np.arccos(np.clip(c, -1.0, 1.0))
+
+
 def rot_x(a: np.ndarray) -> np.ndarray:
     """[..., 3, 3] rotations about x by angles ``a`` [..] [rad]."""
     return _axis_rot(np.asarray(a, dtype=float), 0)

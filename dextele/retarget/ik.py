@@ -44,7 +44,7 @@ import numpy as np
 
 from dextele import hookimpl
 from dextele.errors import RetargetError, require
-from dextele.motion.rotations import quat_to_matrix
+from dextele.motion.rotations import quat_to_matrix, rotation_angle
 from dextele.motion.skeleton import hand_frames
 from dextele.progress import advance
 from dextele.retarget.base import Retargeter
@@ -164,8 +164,7 @@ class _ArmSolver:
         c += self.w_shoulder * np.sum((self._position(self.f_shoulder) - arm[0]) ** 2)
         if R_root_wrist is not None:
             R = self.robot.get_T_world_frame(self.f_wrist)[:3, :3]
-            cos_angle = np.clip((np.trace(R_root_wrist.T @ R) - 1.0) / 2.0, -1.0, 1.0)
-            c += self.w_ori * float(np.arccos(cos_angle) ** 2)
+            c += self.w_ori * float(rotation_angle(R_root_wrist, R) ** 2)
         return float(c)
 
     # ---- solve -------------------------------------------------------------------------------------
