@@ -9,6 +9,13 @@ class DexTeleError(Exception):
     """Root of all DexTele errors."""
 
 
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message, or its type name when the message is empty (for the
+    one-line errors that wrap a library's exception)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 class InputError(DexTeleError):
     """Bad user input: a file, field or value that does not meet its contract (CLI exit status 2)."""
 

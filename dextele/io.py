@@ -22,6 +22,7 @@ from typing import Iterator, Mapping
 
 import numpy as np
 
+from dextele.errors import first_line
 
 STALE_TEMP_AGE_S = 24 * 3600.0
 """A temporary file of an atomic write older than this [s] is a leftover even when its owner's pid is alive
@@ -249,7 +250,7 @@ def read_npz(path: os.PathLike | str, error: type[Exception], expected: str) -> 
                 with archive.open(info) as stream:
                     arrays[key] = read_npy_stream(stream, info.file_size, f"{path}: {key}", error, cap)
             except _INFLATE_ERRORS as exc:
-                raise error(f"{path}: {key}: cannot inflate ({_reason(exc)}); expected {expected}") from None
+                raise error(f"{path}: {key}: cannot inflate ({first_line(exc)}); expected {expected}") from None
     return arrays
 
 
@@ -281,7 +282,7 @@ def read_npy(path: os.PathLike | str, error: type[Exception], expected: str) -> 
     except FileNotFoundError:
         raise error(f"{path}: no such file; expected {expected}") from None
     except OSError as exc:
-        raise error(f"{path}: cannot read ({_reason(exc)}); expected {expected}") from None
+        raise error(f"{path}: cannot read ({first_line(exc)}); expected {expected}") from None
 
 
 def read_npy_stream(stream, size: int, where: str, error: type[Exception], cap: int) -> np.ndarray:
@@ -308,7 +309,7 @@ def read_npy_stream(stream, size: int, where: str, error: type[Exception], cap: 
         else:
             raise ValueError(f"format version {version[0]}.{version[1]}; only 1.0 and 2.0 are read")
     except (ValueError, TypeError) as exc:
-        raise error(f"{where}: not a readable .npy array ({_reason(exc)}); expected an array written by "
+        raise error(f"{where}: not a readable .npy array ({first_line(exc)}); expected an array written by "
                     f"numpy.save") from None
     if dtype.hasobject:
         raise error(f"{where}: dtype {dtype} holds Python objects (pickled); expected numbers or text")
@@ -389,15 +390,9 @@ def _not_a_zip(path: Path, exc: Exception) -> str:
         with open(path, "rb") as fh:
             head = fh.read(6)
     except OSError:
-        return _reason(exc)
+        return first_line(exc)
     if not head:
         return "the file is empty"
     if head == b"\x93NUMPY":
         return "it is a single .npy array, not a zip archive of them"
     return "not a zip archive"
-
-
-def _reason(exc: Exception) -> str:
-    """First line of an exception's message (or its type name)."""
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__

@@ -28,7 +28,7 @@ import pluggy
 import yaml
 
 from dextele import hookspecs
-from dextele.errors import DescriptorError, PluginError
+from dextele.errors import DescriptorError, PluginError, first_line
 
 ENTRY_POINT_GROUP = "dextele"
 ROBOT_PATH_ENV = "DEXTELE_ROBOT_PATH"
@@ -142,7 +142,7 @@ class Registry:
             raise PluginError(
                 f"{info.kind} {info.name!r} is provided twice: by {existing.origin} ({_where(existing)}) "
                 f"and by {info.origin} ({_where(info)}); remove or rename one, or switch one off with "
-                f"DEXTELE_DISABLE_PLUGINS"
+                f"{DISABLE_ENV}"
             )
         self.entries[info.kind][info.name] = info
 
@@ -222,7 +222,7 @@ def build_registry(robot_paths: Iterable[os.PathLike | str] = (), *, use_env: bo
         try:
             module = importlib.import_module(module_name)
         except Exception as exc:  # a broken built-in must name itself too
-            raise PluginError(f"registry.yaml: modules: cannot import {module_name!r}: {_first_line(exc)}; "
+            raise PluginError(f"registry.yaml: modules: cannot import {module_name!r}: {first_line(exc)}; "
                               f"{_switch_off_hint(module_name)}") from exc
         register(module, module_name, "builtin", module_name)
 
@@ -233,7 +233,7 @@ def build_registry(robot_paths: Iterable[os.PathLike | str] = (), *, use_env: bo
         try:
             obj = ep.load()
         except Exception as exc:  # a broken third-party plugin must name itself
-            raise PluginError(f"entry point {ep.name!r} of {dist}: cannot load {ep.value!r}: {_first_line(exc)}; "
+            raise PluginError(f"entry point {ep.name!r} of {dist}: cannot load {ep.value!r}: {first_line(exc)}; "
                               f"{_switch_off_hint(dist)}") from exc
         register(obj, f"ep:{dist}:{ep.name}", f"entry point {dist}", dist)
 
@@ -253,7 +253,7 @@ def build_registry(robot_paths: Iterable[os.PathLike | str] = (), *, use_env: bo
                 result = impl.function() or ()
                 items = [(None, Path(f)) for f in result] if kind == "robot" else list(dict(result).items())
             except Exception as exc:  # a hook that raises or returns the wrong type
-                raise PluginError(f"{origin}: {hook_name} failed: {_first_line(exc)}; "
+                raise PluginError(f"{origin}: {hook_name} failed: {first_line(exc)}; "
                                   f"{_switch_off_hint(switch_names[id(impl.plugin)])}") from exc
             for name, value in items:
                 if kind == "robot":
@@ -273,10 +273,6 @@ def _robot_name(folder: Path, off: frozenset[str]) -> str | None:
         return peek_robot_name(folder)
     except DescriptorError as exc:
         raise PluginError(f"{exc}; {_switch_off_hint(folder.name)}") from None
-
-
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
 @functools.lru_cache(maxsize=8)

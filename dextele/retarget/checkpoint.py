@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dextele.errors import CheckpointError
+from dextele.errors import CheckpointError, first_line
 from dextele.io import atomic_path
 
 FORMAT = "dextele-retarget-checkpoint-v1"
@@ -83,8 +83,7 @@ def load_checkpoint(path, kin=None, method: str | None = None) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # any unreadable file is the same user error
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path}: not a readable checkpoint ({first}); expected a .pt written by "
+        raise CheckpointError(f"{path}: not a readable checkpoint ({first_line(exc)}); expected a .pt written by "
                               f"'dextele train'") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         got = state.get("format") if isinstance(state, dict) else type(state).__name__

@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dextele import hookimpl
-from dextele.errors import RetargetError, require
+from dextele.errors import RetargetError, first_line, require
 from dextele.motion.rotations import quat_to_matrix, rotation_angle
 from dextele.motion.skeleton import hand_frames
 from dextele.progress import advance
@@ -213,8 +213,7 @@ class _ArmSolver:
             try:
                 self.solver.solve(True)
             except RuntimeError as exc:  # placo's QP failed (e.g. infeasible); no partial result to keep
-                reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-                raise RetargetError(f"ik: {self.side} arm: the QP solver failed ({reason}) for wrist target "
+                raise RetargetError(f"ik: {self.side} arm: the QP solver failed ({first_line(exc)}) for wrist target "
                                     f"{np.round(arm[2], 4).tolist()} m; expected reachable, finite targets") from None
             self.robot.update_kinematics()
             q_new = self.get_q()

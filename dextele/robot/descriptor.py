@@ -29,7 +29,7 @@ from typing import Literal, Optional
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from dextele.errors import DescriptorError
+from dextele.errors import DescriptorError, first_line
 from dextele.robot.robot_yaml import read_robot_yaml
 from dextele.robot.urdf_file import check_urdf
 
@@ -399,7 +399,7 @@ class UrdfInfo:
             urdf = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
                                       build_collision_scene_graph=False, load_collision_meshes=False)
         except Exception as exc:
-            raise DescriptorError(f"{path}: cannot parse URDF: {str(exc).splitlines()[0]}") from None
+            raise DescriptorError(f"{path}: cannot parse URDF: {first_line(exc)}") from None
         finally:
             log.disabled = was_disabled
         self._urdf = urdf

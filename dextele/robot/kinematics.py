@@ -18,7 +18,7 @@ import pinocchio as pin
 import torch
 from torch import nn
 
-from dextele.errors import DescriptorError, KinematicsError
+from dextele.errors import DescriptorError, KinematicsError, first_line
 from dextele.robot.descriptor import ARM_POINTS, SIDES, Robot
 
 _AXIS_OF_SHORTNAME = {"X": (1.0, 0.0, 0.0), "Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
@@ -60,7 +60,7 @@ class RobotKinematics:
             self.model = pin.buildReducedModel(full, lock, pin.neutral(full)) if lock else full
         except (RuntimeError, ValueError) as exc:
             raise DescriptorError(f"{robot.urdf_path}: Pinocchio cannot build a model: "
-                                  f"{str(exc).strip().splitlines()[0]}; expected a URDF that urdfdom parses") from None
+                                  f"{first_line(exc)}; expected a URDF that urdfdom parses") from None
         self.data = self.model.createData()
 
         index = {name: i for i, name in enumerate(self.joint_names)}

@@ -14,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from dextele.errors import DescriptorError
+from dextele.errors import DescriptorError, first_line
 
 #: [bytes] largest robot.yaml read (1 MiB); larger files are refused unread
 ROBOT_YAML_MAX_BYTES = 1 << 20
@@ -89,11 +89,11 @@ def read_robot_yaml(path: Path) -> Any:
         problem = exc.problem or exc.context or "invalid YAML"
         raise DescriptorError(f"{path}: {line}not valid YAML: {problem.splitlines()[0]}") from None
     except yaml.YAMLError as exc:
-        raise DescriptorError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
+        raise DescriptorError(f"{path}: not valid YAML: {first_line(exc)}") from None
     except RecursionError:
         raise DescriptorError(f"{path}: not valid YAML: nested too deeply; expected a flat descriptor") from None
     except ValueError as exc:  # e.g. an integer of more digits than Python converts
-        raise DescriptorError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
+        raise DescriptorError(f"{path}: not valid YAML: {first_line(exc)}") from None
 
 
 def read_bounded(path: Path, max_bytes: int, shown: str, what: str) -> bytes:
