@@ -26,12 +26,14 @@ from __future__ import annotations
 
 import os
 import xml.etree.ElementTree as ET
+from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
 from dextele.errors import InputError, require
 from dextele.robot import Robot
+from dextele.robot.urdf_file import mesh_free_root
 
 ROBOT_GROUP = 1
 """MuJoCo geom group of the robot's geoms (hide it with ``render(show_robot=False)``)."""
@@ -46,13 +48,7 @@ Segment = tuple[np.ndarray, np.ndarray, float, Sequence[float]]
 
 def _mesh_free_urdf(path: os.PathLike | str) -> str:
     """URDF text without mesh geometry, with MuJoCo compiler options that keep every link as a body."""
-    root = ET.parse(path).getroot()
-    for link in root.iter("link"):
-        for tag in ("visual", "collision"):
-            for element in list(link.findall(tag)):
-                geometry = element.find("geometry")
-                if geometry is None or geometry.find("mesh") is not None:
-                    link.remove(element)
+    root = mesh_free_root(Path(path))
     for element in root.findall("mujoco"):
         root.remove(element)
     mujoco_tag = ET.SubElement(root, "mujoco")

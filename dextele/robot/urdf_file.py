@@ -306,12 +306,20 @@ def check_meshes(urdf_path: Path, robot_folder: Path) -> None:
                         f"expected the file there, or its package folder on ROS_PACKAGE_PATH")
 
 
-def urdf_without_meshes(urdf_path: Path) -> str:
-    """The URDF's text with every ``<visual>`` and ``<collision>`` that holds a mesh removed."""
+def mesh_free_root(urdf_path: Path) -> ET.Element:
+    """The URDF's root element (read as :func:`parse_urdf_xml` reads it) with every ``<visual>`` and
+    ``<collision>`` that holds a mesh, or no geometry, removed: what kinematics and primitive rendering
+    need, with no mesh file to resolve."""
     root = parse_urdf_xml(urdf_path)
     for link in root.iter("link"):
         for tag in ("visual", "collision"):
             for element in link.findall(tag):
-                if element.find("geometry/mesh") is not None:
+                geometry = element.find("geometry")
+                if geometry is None or geometry.find("mesh") is not None:
                     link.remove(element)
-    return ET.tostring(root, encoding="unicode")
+    return root
+
+
+def urdf_without_meshes(urdf_path: Path) -> str:
+    """The text of :func:`mesh_free_root`."""
+    return ET.tostring(mesh_free_root(urdf_path), encoding="unicode")
