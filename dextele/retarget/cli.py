@@ -211,7 +211,7 @@ SAFETY_COUNTS = ("steps", "raw_velocity_violations", "raw_acceleration_violation
 
 
 def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict | None = None, limit: bool = True,
-                     clean: dict | None = None) -> dict:
+                     clean: dict | None = None, streaming: bool = False) -> dict:
     """Frame-weighted mean metrics per method over clips ``[(name, Motion)]``, with the motion-safety columns.
 
     Args:
@@ -224,6 +224,7 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
         clean: ``{clip name: Motion}`` noise-free versions of the clips; adds ``ve_clean``, ``ae_clean``,
             ``mpjpe_clean``, ``quat_clean`` and (limited) ``*_clean_unlimited``: the metrics against the clean
             motion (against the noisy input VE/AE mostly measure its noise).
+        streaming: Run each method frame by frame (``step()``, the path ``teleop`` takes) instead of offline.
 
     Returns:
         ``{method: row}``; a row holds the paper's metrics of the commands, ``mpjpe_unlimited`` and
@@ -254,7 +255,7 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
         for i, (name, motion) in enumerate(clips):
             start = time.perf_counter()
             with progress_bar(motion.T, f"eval {method} {name}"):
-                q, raw = run_method(rt, motion, stream=False)
+                q, raw = run_method(rt, motion, stream=streaming)
             seconds += time.perf_counter() - start
             frames += motion.T
             m = evaluate(motion, kin, q, targets[i])
@@ -288,6 +289,7 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
         row["binds_pct"] = 100.0 * safety.pop("binds") / max(1, safety["steps"])
         row |= {"raw_max_jump": safety["raw_max_jump"], "max_jump": safety["max_jump"], "limited": limit}
         row["frames_per_s"] = frames / seconds if seconds > 0 else float("nan")
+        row["mode"] = "streaming" if streaming else "offline"
         table[method] = row
     return table
 
@@ -338,9 +340,12 @@ def print_table(table: dict) -> None:
 @click.option("--clips", default=4, show_default=True, help="Held-out synthetic clips when --data is omitted.")
 @click.option("--seconds", default=8.0, show_default=True, help="Length of each held-out clip [s].")
 @click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads.")
+@click.option("--streaming", is_flag=True,
+              help="Run every method frame by frame (step(), the path teleop takes) instead of offline.")
 @no_limit_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds, threads, no_limit, as_json) -> None:
+def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds, threads, streaming, no_limit,
+             as_json) -> None:
     """Compare retargeting methods on the paper's metrics (MPJPE, Quat, VE, AE, finger angles)."""
     import torch
 
@@ -360,10 +365,11 @@ def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds,
     methods = list(methods) or get_registry().names("retarget_method")
     if checkpoint and len([m for m in methods if m != "ik"]) > 1:
         raise InputError("--checkpoint: given with several learned methods; expected one --method with it")
-    table = evaluate_methods(robot, motions, methods, checkpoint, limit=not no_limit, clean=clean)
+    table = evaluate_methods(robot, motions, methods, checkpoint, limit=not no_limit, clean=clean, streaming=streaming)
+    mode = "streaming" if streaming else "offline"
     if as_json:
         echo_json({"robot": robot.name, "data": source, "frames": int(sum(m.T for _, m in motions)),
-                   "methods": table})
+                   "mode": mode, "methods": table})
         return
-    click.echo(f"{robot.name}: {source}, {sum(m.T for _, m in motions)} frames")
+    click.echo(f"{robot.name}: {source}, {sum(m.T for _, m in motions)} frames, {mode}")
     print_table(table)

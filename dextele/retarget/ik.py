@@ -32,8 +32,13 @@ Each frame is solved on its own, warm-started from the previous frame's solution
 
 Missing data: a part (arm or hand of a side) whose targets are missing in a frame (NaN, see
 :class:`dextele.motion.Motion`) holds its **last valid solution**; before the first valid frame it holds
-the robot's **neutral pose** (:attr:`dextele.robot.Robot.neutral`). A missing hand orientation alone drops
-only the orientation task. The output is always within ``robot.limits``.
+the robot's **neutral pose** (:attr:`dextele.robot.Robot.neutral`). Arm and hand of a side are judged
+separately: the hand needs only that side's hand points (its residuals are in the hand frame), so it is
+retargeted whenever they are present, with or without the arm -- hand-only recordings (e.g. GRAB-style
+mocap, DexYCB) move the fingers while the arm holds. Without the arm the hand orientation comes from the
+hand points (:func:`~dextele.motion.skeleton.hand_frames`), as it does whenever the orientation is missing.
+A missing hand orientation alone drops only the arm's orientation task. The output is always within
+``robot.limits``.
 """
 
 from __future__ import annotations
@@ -566,12 +571,22 @@ def frame_targets(motion, kin) -> list[FrameTargets]:
         kin: The robot's kinematics.
 
     Returns:
-        T :class:`FrameTargets` from :func:`dextele.motion.mapping.map_to_robot`; parts that the mapping
-        marks invalid are left out (missing).
+        T :class:`FrameTargets` from :func:`dextele.motion.mapping.map_to_robot`; missing parts are left out.
+        A frame's hand points are given whenever the motion has that side's hand points, with or without
+        its arm: the mapping places them at the mapped wrist, which needs the arm, so without the arm they
+        are scaled the same way (``hand_scale``) and placed at the robot's neutral shoulder instead. The
+        hand solver uses only vectors between hand points, which the placement does not change; the hand
+        orientation then comes from the points (:func:`~dextele.motion.skeleton.hand_frames`).
     """
     from dextele.motion.mapping import map_to_robot
 
     mapped = map_to_robot(motion, kin)
+    hand_present = {side: motion.valid(f"{side}_hand") for side in SIDES}
+    hand_alone = {}  # hand points of frames without the arm, placed at the robot's neutral shoulder
+    for side in SIDES:
+        if (hand_present[side] & ~mapped.arm_valid[side]).any():
+            hand = motion.hand_pos(side)
+            hand_alone[side] = mapped.shoulder[side] + mapped.hand_scale[side] * (hand - hand[:, :1])
     frames = []
     for t in range(mapped.T):
         f = FrameTargets()
@@ -581,6 +596,8 @@ def frame_targets(motion, kin) -> list[FrameTargets]:
                 f.hand_quat[side] = mapped.hand_quat[side][t]
             if mapped.hand_valid[side][t]:
                 f.hand_pos[side] = mapped.hand_pos[side][t]
+            elif hand_present[side][t]:
+                f.hand_pos[side] = hand_alone[side][t]
         frames.append(f)
     return frames
 

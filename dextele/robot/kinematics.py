@@ -111,14 +111,17 @@ class RobotKinematics:
 
     def pin_configuration(self, q: np.ndarray) -> np.ndarray:
         """Pinocchio configuration vector (nq) for actuated ``q`` [N] (continuous joints as cos/sin)."""
+        if not hasattr(self, "_q_index"):
+            one, cs = [], []  # (model joint, idx_q) of one-coordinate joints and of cos/sin ones
+            for j in range(1, self.model.njoints):
+                jm = self.model.joints[j]
+                (one if jm.nq == 1 else cs).append((j - 1, jm.idx_q))
+            self._q_index = tuple(np.array(x, dtype=int).reshape(-1, 2) for x in (one, cs))
         theta = self.model_angles(q)
+        (j1, i1), (j2, i2) = self._q_index[0].T, self._q_index[1].T
         out = np.zeros(self.model.nq)
-        for j in range(1, self.model.njoints):
-            jm = self.model.joints[j]
-            if jm.nq == 1:
-                out[jm.idx_q] = theta[j - 1]
-            else:
-                out[jm.idx_q:jm.idx_q + 2] = np.cos(theta[j - 1]), np.sin(theta[j - 1])
+        out[i1] = theta[j1]
+        out[i2], out[i2 + 1] = np.cos(theta[j2]), np.sin(theta[j2])
         return out
 
     def pin_fk(self, q: np.ndarray, frames: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
