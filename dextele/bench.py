@@ -91,8 +91,9 @@ def bench_fk(robot_name, robot_paths, seconds, threads, as_json) -> None:
 @robot_path_option
 @click.option("--method", "methods", multiple=True, help="Methods (repeatable; default all registered).")
 @click.option("--seconds", default=4.0, show_default=True, help="Length of the synthetic clip [s].")
+@click.option("--untrained", is_flag=True, help="Also time the learned methods without a checkpoint.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-def bench_retarget_cmd(robot_name, robot_paths, methods, seconds, as_json) -> None:
+def bench_retarget_cmd(robot_name, robot_paths, methods, seconds, untrained, as_json) -> None:
     """Streaming p50/p95 ms per frame (both arms + both hands, motion limiter included; its own cost apart) and
     offline frames/s per method, one core."""
     from dextele.plugins import get_registry
@@ -101,7 +102,7 @@ def bench_retarget_cmd(robot_name, robot_paths, methods, seconds, as_json) -> No
 
     robot = load_robot(robot_name, robot_paths)
     methods = list(methods) or get_registry(robot_paths).names("retarget_method")
-    res = bench_retarget(robot, methods, seconds)
+    res = bench_retarget(robot, methods, seconds, untrained=untrained)
     base = res["methods"].get("ik")
     for row in res["methods"].values():
         if base:
@@ -112,6 +113,6 @@ def bench_retarget_cmd(robot_name, robot_paths, methods, seconds, as_json) -> No
     click.echo(f"robot {res['robot']}: {res['frames']} frames, torch threads {res['torch_threads']}")
     for name, row in res["methods"].items():
         ratio = f"  ({row['stream_p50_vs_ik']:.2f}x ik)" if base else ""
-        click.echo(f"  {name:<8} stream p50 {row['stream_p50_ms']:7.2f} ms  p95 {row['stream_p95_ms']:7.2f} ms"
+        click.echo(f"  {name:<18} stream p50 {row['stream_p50_ms']:7.2f} ms  p95 {row['stream_p95_ms']:7.2f} ms"
                    f"{ratio}   limiter p50 {row['limiter_p50_ms']:.3f} ms   offline {row['offline_frames_per_s']:8.1f} "
                    f"frames/s")

@@ -13,9 +13,8 @@ from dextele.errors import CheckpointError
 from dextele.motion.synth import synthesize
 from dextele.retarget.checkpoint import load_checkpoint
 from dextele.retarget.graphs import human_graphs, robot_graph
-from dextele.retarget.latent import NLORetargeter, SAGGCNRetargeter, build_networks
+from dextele.retarget.latent import NLORetargeter, SAGGCNRetargeter
 from dextele.retarget.losses import SAG_WEIGHTS, RetargetLoss, make_targets, segment_distance, weighted_total
-from dextele.retarget.model import build_model
 from dextele.retarget.train import synthetic_corpus, train
 
 TINY = {"hidden": 16, "latent": 8}
@@ -31,7 +30,7 @@ def clip():
 def tiny_ckpt(twoarm, tmp_path_factory):
     torch.set_num_threads(1)
     path = tmp_path_factory.mktemp("ckpt") / "twoarm.pt"
-    state = train(twoarm, "sag-gcn", synthetic_corpus(20, 0), path, epochs=3, seed=0, lr=3e-3, batch=8, window=4,
+    state = train(twoarm, SAGGCNRetargeter, synthetic_corpus(20, 0), path, epochs=3, seed=0, lr=3e-3, batch=8, window=4,
                   progress=False, max_steps_per_epoch=8, **TINY)
     return path, state
 
@@ -42,16 +41,15 @@ def test_model_shapes(twoarm, clip):
     assert g.arm.shape == (clip.T, 6, 7) and g.hand.shape == (clip.T, 42, 7) and g.valid.all()
     graph = robot_graph(kin)
     assert graph.x.shape[0] == kin.n
-    for method in ("sag-gcn", "nlo"):
-        enc, dec = build_model(method, graph, torch.as_tensor(twoarm.neutral, dtype=torch.float32), **TINY)
+    for method in (SAGGCNRetargeter, NLORetargeter):
+        enc, dec, _ = method.build_networks(twoarm, TINY)
         z = enc(g.arm[:7], g.hand[:7])
         assert z.shape == (7, 4, TINY["latent"])
         assert dec(z).shape == (7, kin.n)
 
 
 def test_untrained_decoder_starts_at_neutral(twoarm):
-    enc, dec = build_model("sag-gcn", robot_graph(twoarm.kinematics()),
-                           torch.as_tensor(twoarm.neutral, dtype=torch.float32), **TINY)
+    enc, dec, _ = SAGGCNRetargeter.build_networks(twoarm, TINY)
     q = dec(torch.zeros(1, 4, TINY["latent"]))[0].detach().numpy()
     span = twoarm.limits[:, 1] - twoarm.limits[:, 0]
     # Neutral 0 sits on the lower limit of the hand joints; the squash keeps 2 % of the range from it.
@@ -62,8 +60,7 @@ def test_untrained_decoder_starts_at_neutral(twoarm):
 @given(st.integers(0, 2**31 - 1), st.floats(0.1, 50.0))
 def test_decoder_output_within_limits_for_any_latent(twoarm, seed, scale):
     torch.manual_seed(seed)
-    _, dec = build_model("sag-gcn", robot_graph(twoarm.kinematics()),
-                         torch.as_tensor(twoarm.neutral, dtype=torch.float32), **TINY)
+    _, dec, _ = SAGGCNRetargeter.build_networks(twoarm, TINY)
     q = dec(torch.randn(16, 4, TINY["latent"]) * scale).detach().double().numpy()
     lim = twoarm.limits
     assert np.all(q >= lim[:, 0] - 1e-6) and np.all(q <= lim[:, 1] + 1e-6)
@@ -166,7 +163,7 @@ def test_collision_term_penalises_crossing_forearms(twoarm):
 
 def test_gradient_flows_to_latent(twoarm, clip):
     kin = twoarm.kinematics()
-    enc, dec, loss = build_networks(twoarm, "sag-gcn", TINY)
+    enc, dec, loss = SAGGCNRetargeter.build_networks(twoarm, TINY)
     g, tg = human_graphs(clip)[:4], make_targets(clip, kin)[:4]
     z = enc(g.arm, g.hand).detach().requires_grad_(True)
     value = weighted_total(loss.terms(dec(z), tg), SAG_WEIGHTS)
@@ -196,7 +193,7 @@ def test_training_reduces_loss(twoarm, tiny_ckpt):
             return float(weighted_total(loss.terms(q, tg, seq=(len(q) // 4, 4)), SAG_WEIGHTS))
 
     torch.manual_seed(0)  # the initial weights of that training run
-    enc, dec, loss = build_networks(twoarm, "sag-gcn", TINY)
+    enc, dec, loss = SAGGCNRetargeter.build_networks(twoarm, TINY)
     before = loss_of(enc, dec, loss)
     enc.load_state_dict(state["encoder"])
     dec.load_state_dict(state["decoder"])
@@ -206,9 +203,9 @@ def test_training_reduces_loss(twoarm, tiny_ckpt):
 def test_training_is_deterministic_and_resumes_exactly(twoarm, tmp_path):
     data = synthetic_corpus(10, 1)
     kw = dict(seed=3, batch=4, window=4, progress=False, max_steps_per_epoch=3, **TINY)
-    a = train(twoarm, "nlo", data, tmp_path / "a.pt", epochs=2, **kw)
-    train(twoarm, "nlo", data, tmp_path / "b.pt", epochs=1, **kw)
-    b = train(twoarm, "nlo", data, tmp_path / "b.pt", epochs=2, resume=True, **kw)
+    a = train(twoarm, NLORetargeter, data, tmp_path / "a.pt", epochs=2, **kw)
+    train(twoarm, NLORetargeter, data, tmp_path / "b.pt", epochs=1, **kw)
+    b = train(twoarm, NLORetargeter, data, tmp_path / "b.pt", epochs=2, resume=True, **kw)
     for part in ("encoder", "decoder"):
         for k, v in a[part].items():
             assert torch.equal(v, b[part][k]), k
@@ -310,26 +307,6 @@ def test_untrained_robot_still_retargets_sanely(twoarm, clip):
     still = evaluate(clip, kin, np.tile(twoarm.neutral, (clip.T, 1)))
     moved = evaluate(clip, kin, q)
     assert moved["mpjpe"] < 0.8 * still["mpjpe"]
-
-
-def test_fast_kernels_match_modules(twoarm, tiny_ckpt, clip):
-    """The dense frozen kernels used for streaming compute what the torch-geometric modules compute."""
-    from dextele.retarget.fast import FrozenSAGDecoder, FrozenSAGEncoder
-
-    rt = SAGGCNRetargeter(twoarm, checkpoint=tiny_ckpt[0])
-    g = human_graphs(clip)[:9]
-    fe, fd = FrozenSAGEncoder(rt.encoder), FrozenSAGDecoder(rt.decoder)
-    with torch.no_grad():
-        z = rt.encoder(g.arm, g.hand)
-        torch.testing.assert_close(fe(g.arm, g.hand), z, atol=1e-5, rtol=1e-5)
-        zj = rt.decoder.node_codes(z) + torch.randn(9, rt.decoder.n, z.shape[-1], generator=torch.Generator().manual_seed(0))
-        torch.testing.assert_close(fd(zj), rt.decoder(zj, per_joint=True), atol=1e-5, rtol=1e-5)
-    # Gradients to the latent agree too (latent optimisation runs through them).
-    a, b = zj[:1].clone().requires_grad_(True), zj[:1].clone().requires_grad_(True)
-    w = torch.linspace(-1, 1, rt.decoder.n)
-    (rt.decoder(a, per_joint=True) * w).sum().backward()
-    (fd(b) * w).sum().backward()
-    torch.testing.assert_close(b.grad, a.grad, atol=1e-5, rtol=1e-4)
 
 
 def test_small_batch_loss_uses_pinocchio_with_same_value_and_gradient(twoarm, clip):

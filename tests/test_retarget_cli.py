@@ -54,11 +54,12 @@ def test_retarget_bad_motion_exits_2_without_output(twoarm_dir, tmp_path, capsys
 
 
 def test_retarget_refuses_checkpoint_of_another_robot(motion_file, tmp_path, capsys, twoarm_dir):
+    from dextele.retarget.latent import SAGGCNRetargeter
     from dextele.retarget.train import synthetic_corpus, train
     from dextele.robot import load_robot
 
     yumi_ckpt = tmp_path / "yumi.pt"
-    train(load_robot("yumi"), "sag-gcn", synthetic_corpus(5, 0), yumi_ckpt, epochs=1, batch=2, window=4,
+    train(load_robot("yumi"), SAGGCNRetargeter, synthetic_corpus(5, 0), yumi_ckpt, epochs=1, batch=2, window=4,
           hidden=8, latent=4, progress=False, max_steps_per_epoch=1)
     traj = tmp_path / "out.npz"
     code, out, err = run(["retarget", str(motion_file), "--robot", str(twoarm_dir), "--checkpoint", str(yumi_ckpt),

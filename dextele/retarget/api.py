@@ -38,3 +38,28 @@ def make_retargeter(method: str, robot, checkpoint=None, limit: bool = True, sta
                       f"joint velocity and acceleration limits", stacklevel=2)
         return rt
     return LimitedRetargeter(rt, start=start)
+
+
+def trainable_methods() -> dict[str, type]:
+    """Registered methods that ``dextele train`` can train: ``{name: class}`` of the
+    :class:`~dextele.retarget.latent.LatentRetargeter` subclasses."""
+    from dextele.plugins import get_registry
+    from dextele.retarget.latent import LatentRetargeter
+
+    reg = get_registry()
+    out = {}
+    for name in reg.names("retarget_method"):
+        cls = reg.get("retarget_method", name).value
+        if isinstance(cls, type) and issubclass(cls, LatentRetargeter):
+            out[name] = cls
+    return out
+
+
+def trainable_method(name: str) -> type:
+    """The class of the trainable method ``name`` (:func:`trainable_methods`); InputError otherwise."""
+    from dextele.errors import InputError
+
+    methods = trainable_methods()
+    if name not in methods:
+        raise InputError(f"--method: {name!r} is not a trainable method; expected one of {', '.join(methods)}")
+    return methods[name]

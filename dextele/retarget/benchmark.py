@@ -13,7 +13,8 @@ import time
 import numpy as np
 
 
-def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warmup: int = 10, seed: int = 7) -> dict:
+def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warmup: int = 10, seed: int = 7,
+                   untrained: bool = False) -> dict:
     """Timings per method.
 
     Args:
@@ -23,6 +24,8 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
         fps: Its frame rate [Hz].
         warmup: Streaming frames run before timing.
         seed: Clip seed.
+        untrained: Also time every trainable method without a checkpoint (row ``<name>/untrained``): what a
+            robot nobody trained for gets.
 
     Returns:
         ``{"frames": T, "methods": {name: {"stream_p50_ms", "stream_p95_ms", "limiter_p50_ms",
@@ -38,8 +41,13 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
     clip = synthesize(seconds, fps, seed=seed, noise=0.002)
     frames = [clip.frame(t) for t in range(clip.T)]
     out = {"robot": robot.name, "frames": clip.T, "torch_threads": torch.get_num_threads(), "methods": {}}
-    for name in methods:
-        rt = make_retargeter(name, robot)
+    from dextele.retarget.api import trainable_methods
+
+    runs = [(name, name, {}) for name in methods]
+    if untrained:
+        runs += [(f"{name}/untrained", name, {"checkpoint": False}) for name in methods if name in trainable_methods()]
+    for label, name, options in runs:
+        rt = make_retargeter(name, robot, **options)
         rt.reset()
         for f in frames[:warmup]:
             rt.step(f)
@@ -58,7 +66,7 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
         rt.retarget(clip)
         offline = time.perf_counter() - start
         ms, lim_ms = 1e3 * np.asarray(times), 1e3 * np.asarray(limiter_times)
-        out["methods"][name] = {"stream_p50_ms": float(np.percentile(ms, 50)),
+        out["methods"][label] = {"stream_p50_ms": float(np.percentile(ms, 50)),
                                 "stream_p95_ms": float(np.percentile(ms, 95)),
                                 "limiter_p50_ms": float(np.percentile(lim_ms, 50)),
                                 "limiter_p95_ms": float(np.percentile(lim_ms, 95)),

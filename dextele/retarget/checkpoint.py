@@ -3,7 +3,7 @@
 A checkpoint is a ``torch.save`` dictionary (loaded with ``weights_only=True``)::
 
     format      "dextele-retarget-checkpoint-v1"
-    method      "sag-gcn" | "nlo"
+    method      the method's registered name ("sag-gcn", "nlo")
     robot       robot name
     robot_hash  sha256 of the kinematic description (see :func:`kinematic_hash`)
     config      {"hidden": int, "latent": int}
@@ -47,12 +47,10 @@ def kinematic_hash(kin) -> str:
     return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()
 
 
-def bundled_checkpoint(robot_name: str, method: str) -> Path | None:
-    """The checkpoint shipped in ``dextele/data/checkpoints/`` for a robot and method, if any.
-
-    File names: ``<robot>.pt`` (sag-gcn) and ``<robot>-nlo.pt`` (nlo).
-    """
-    name = f"{robot_name}.pt" if method == "sag-gcn" else f"{robot_name}-{method}.pt"
+def bundled_checkpoint(name: str) -> Path | None:
+    """The checkpoint file ``name`` shipped in ``dextele/data/checkpoints/``, if any (a method names its
+    files: :meth:`~dextele.retarget.latent.LatentRetargeter.checkpoint_file`, e.g. ``yumi.pt`` for sag-gcn,
+    ``yumi-nlo.pt`` for nlo)."""
     path = Path(str(resources.files("dextele").joinpath("data", "checkpoints", name)))
     return path if path.is_file() else None
 

@@ -62,7 +62,8 @@ def load_clips(paths) -> list[tuple[str, object]]:
               help="Human motion files (repeatable); default: a synthetic corpus.")
 @click.option("--synth-seconds", type=float, default=None,
               help="Seconds of synthetic motion to train on (default 600 when --data is omitted).")
-@click.option("--method", type=click.Choice(["sag-gcn", "nlo"]), default="sag-gcn", show_default=True)
+@click.option("--method", default="sag-gcn", show_default=True,
+              help="A trainable registered method (sag-gcn, nlo or a third party's encoder-decoder).")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Checkpoint to write (.pt).")
 @click.option("--epochs", default=20, show_default=True, help="Epochs (passes over the data).")
 @click.option("--seed", default=0, show_default=True, help="Random seed (initialisation, shuffling, synthetic data).")
@@ -83,9 +84,11 @@ def train_cmd(robot_name, robot_paths, data, synth_seconds, method, output, epoc
     """Train a retargeting model for one robot on human motion alone (no paired robot data)."""
     import torch
 
+    from dextele.retarget.api import trainable_method
     from dextele.retarget.train import synthetic_corpus, train
 
     torch.set_num_threads(threads)
+    method_cls = trainable_method(method)
     motions, labels = [], []
     if data:
         clips = load_clips(data)  # before the robot: bad data is refused without loading it
@@ -97,7 +100,7 @@ def train_cmd(robot_name, robot_paths, data, synth_seconds, method, output, epoc
         motions += synthetic_corpus(seconds, seed)
         labels.append(f"synthetic {seconds:g} s seed {seed}")
     start = time.perf_counter()
-    state = train(robot, method, motions, Path(output), epochs=epochs, seed=seed, lr=lr, window=window,
+    state = train(robot, method_cls, motions, Path(output), epochs=epochs, seed=seed, lr=lr, window=window,
                   batch=batch, hidden=hidden, latent=latent, resume=resume,
                   encoder_from=Path(encoder_from) if encoder_from else None, data_label="; ".join(labels),
                   progress=not quiet, max_steps_per_epoch=steps_per_epoch)

@@ -29,10 +29,16 @@ from dextele.progress import advance
 from dextele.retarget.base import Retargeter
 from dextele.retarget.checkpoint import bundled_checkpoint, load_checkpoint
 from dextele.retarget.graphs import human_graphs, robot_graph
-from dextele.retarget.losses import LOSS_WEIGHTS, RetargetLoss, make_targets, weighted_total
-from dextele.retarget.model import build_model
+from dextele.retarget.losses import NLO_WEIGHTS, SAG_WEIGHTS, RetargetLoss, make_targets, weighted_total
+from dextele.retarget.model import GCNDecoder, GCNEncoder, SAGDecoder, SAGEncoder
 
 DEFAULTS = {
+    "refine": "gauss-newton",  # after decoding: Gauss-Newton in joint space (v2), or "latent-adam" (v1, the paper's)
+    "gn_iters": 2,          # gauss-newton: steps per frame, from the better of the two starts
+    "gn_cold_iters": 10,    # gauss-newton: steps on a frame without a previous solution (first frame, after reset)
+    "prior": 0.1,           # gauss-newton: pull towards the decoded pose [1/rad^2]
+    "gn_weights": {},       # gauss-newton: loss-term weights overriding the method's
+    "gn_starts": "both",    # gauss-newton: refine both starts ("both") or the better one ("best")
     "iters": 300,           # offline latent iterations
     "lr": 0.1,              # Adam step on the latent (offline)
     "patience": 20,         # early stop: iterations without a relative gain > tol
@@ -49,38 +55,76 @@ DEFAULTS = {
 
 
 class LatentRetargeter(Retargeter):
-    """Encoder–decoder retargeting with latent optimisation (subclasses fix the method).
+    """Encoder–decoder retargeting with latent optimisation. A subclass is one method: it owns its
+    architecture, loss terms and weights, checkpoint file name and option defaults; shared code (training,
+    checkpoints, the CLI) asks the class, never its name.
 
     Args:
         robot: The robot.
-        checkpoint: A checkpoint path; default the bundled one for this robot, else an untrained model.
+        checkpoint: A checkpoint path; default the bundled one for this robot, else an untrained model
+            (``False``: untrained even when a checkpoint is bundled).
         **options: Any key of :data:`DEFAULTS`.
     """
 
-    method = ""
+    name = ""
+    architecture: tuple[type, type] = ()  # (encoder class, decoder class)
+    weights: dict[str, float] = {}  # loss weights: training and latent-adam refinement
+    refine_weights: dict[str, float] = {}  # loss weights of the Gauss-Newton refinement
+    option_defaults: dict = {}  # this method's values for keys of DEFAULTS
+
+    @classmethod
+    def checkpoint_file(cls, robot_name: str) -> str:
+        """File name of this method's checkpoint for a robot (bundled ones in ``dextele/data/checkpoints``)."""
+        return f"{robot_name}-{cls.name}.pt"
+
+    @classmethod
+    def build_networks(cls, robot, config: dict, collision: bool = True):
+        """Encoder, decoder and loss module of this method for ``robot`` (sizes from ``config``)."""
+        kin = robot.kinematics()
+        enc_cls, dec_cls = cls.architecture
+        neutral = torch.as_tensor(robot.neutral, dtype=torch.float32)
+        return (enc_cls(config["hidden"], config["latent"]),
+                dec_cls(robot_graph(kin), neutral, config["hidden"], config["latent"]),
+                RetargetLoss(kin, collision=collision))
+
+    @staticmethod
+    def loss_terms(loss: RetargetLoss, q, tg, seq=None, prev=None, state=None) -> dict:
+        """This method's unweighted loss terms (:meth:`RetargetLoss.terms` signature)."""
+        raise NotImplementedError
 
     def __init__(self, robot, checkpoint=None, **options):
         unknown = set(options) - set(DEFAULTS)
         if unknown:
-            raise RetargetError(f"{self.method}: unknown option {sorted(unknown)[0]!r}; available: {', '.join(DEFAULTS)}")
+            raise RetargetError(f"{self.name}: unknown option {sorted(unknown)[0]!r}; available: {', '.join(DEFAULTS)}")
         super().__init__(robot, checkpoint=checkpoint, **options)
-        self.cfg = DEFAULTS | options
+        self.cfg = DEFAULTS | self.option_defaults | options
         self.kin = robot.kinematics()
-        path = checkpoint if checkpoint is not None else bundled_checkpoint(robot.name, self.method)
-        state = load_checkpoint(path, self.kin, self.method) if path is not None else None
+        if checkpoint is False:  # explicitly untrained (what a robot without a checkpoint gets)
+            path = None
+        else:
+            path = checkpoint if checkpoint is not None else bundled_checkpoint(self.checkpoint_file(robot.name))
+        state = load_checkpoint(path, self.kin, self.name) if path is not None else None
         self.checkpoint_path = path
         self.trained = state is not None
         config = state["config"] if state else {"hidden": 64, "latent": 32}
-        self.encoder, self.decoder, self.loss = build_networks(robot, self.method, config, self.cfg["collision"])
+        with torch.random.fork_rng():  # an untrained model is the same every time (seed 0)
+            torch.manual_seed(0)
+            self.encoder, self.decoder, self.loss = self.build_networks(robot, config, self.cfg["collision"])
         if state:
             self.encoder.load_state_dict(state["encoder"])
             self.decoder.load_state_dict(state["decoder"])
-        self.weights = LOSS_WEIGHTS[self.method]
         for p in (*self.encoder.parameters(), *self.decoder.parameters()):
             p.requires_grad_(False)
         self.encoder.eval()
         self.decoder.eval()
-        self._kernels = None
+        if self.cfg["refine"] not in ("gauss-newton", "latent-adam"):
+            raise RetargetError(f"{self.name}: refine: got {self.cfg['refine']!r}; expected 'gauss-newton' or 'latent-adam'")
+        self.refiner = None
+        if self.cfg["refine"] == "gauss-newton":
+            from dextele.retarget.refine import GaussNewtonRefiner
+
+            self.refiner = GaussNewtonRefiner(self.loss, self.kin, self.refine_weights | self.cfg["gn_weights"],
+                                              prior=self.cfg["prior"])
         self.neutral = torch.as_tensor(robot.neutral, dtype=torch.float32)
         self.max_velocity = torch.as_tensor(robot.max_velocity, dtype=torch.float32)
         self.slices = robot.descriptor.joint_slices()
@@ -103,7 +147,7 @@ class LatentRetargeter(Retargeter):
         return np.clip(q.detach().double().numpy(), lim[:, 0], lim[:, 1])
 
     def _loss(self, q, tg, prev=None, state=None):
-        terms = self.loss.terms(q, tg, prev=prev, method=self.method, state=state)
+        terms = self.loss_terms(self.loss, q, tg, prev=prev, state=state)
         return weighted_total(terms, self.weights), terms
 
     # ---- offline -----------------------------------------------------------------------------------
@@ -111,6 +155,8 @@ class LatentRetargeter(Retargeter):
         """Retarget a whole clip (see the module docstring); returns q [T, N] within the limits."""
         if motion.T < 1:
             raise MotionError("retarget: motion has no frames; expected T >= 1")
+        if self.refiner is not None:
+            return self._retarget_gauss_newton(motion)
         graphs, tg = human_graphs(motion), make_targets(motion, self.kin)
         iters = self.cfg["iters"] if self.trained else max(self.cfg["iters"], self.cfg["untrained_iters"])
         out, prev, prev_q = [], None, None
@@ -127,6 +173,53 @@ class LatentRetargeter(Retargeter):
             out.append(self._hold_missing(q, t))
             advance(b - a)
         return self._finish(torch.cat(out))
+
+    def _retarget_gauss_newton(self, motion) -> np.ndarray:
+        """Offline v2: decode every frame in batches, then track the clip frame by frame with the
+        Gauss–Newton refiner (the same per-frame solve as :meth:`step`, so offline and streaming agree)."""
+        graphs, tg = human_graphs(motion), make_targets(motion, self.kin)
+        q_dec = []
+        with torch.no_grad():
+            for a in range(0, motion.T, self.cfg["chunk"]):
+                g = graphs[a:a + self.cfg["chunk"]]
+                q_dec.append(self.decoder(self.encoder(g.arm, g.hand)))
+        q_dec = torch.cat(q_dec).double().numpy()
+        params = self.refiner.pack(tg)
+        out = np.empty_like(q_dec)
+        track = None
+        for t in range(motion.T):
+            out[t], track = self._track_frame(q_dec[t], params[:, t], track)
+            if t % 64 == 63 or t == motion.T - 1:
+                advance(64 if t % 64 == 63 else motion.T % 64)
+        q = self._hold_missing(torch.from_numpy(out).float(), tg)
+        return self._finish(q)
+
+    def _track_frame(self, q_dec: np.ndarray, params: np.ndarray, track):
+        """One frame of the Gauss–Newton tracker: ``(q [N], state for the next frame)``.
+
+        ``params`` [P] is the frame's :meth:`~dextele.retarget.refine.GaussNewtonRefiner.pack` column without
+        the previous frame; ``track`` the previous frame's state or None. There are two starts,
+        the previous solution (warm: continuity, no branch switch) and the decoded pose (the network's answer:
+        recovers from a local minimum the warm start is stuck in): both are evaluated and the one of lower cost
+        is refined."""
+        ref, p = self.refiner, params.copy()
+        if track is None:
+            q, cost = ref.refine(q_dec[None], p[:, None], self.cfg["gn_cold_iters"])
+        else:
+            p[ref.prev_slice] = track["prev"]
+            p = p[:, None]
+            q_dec = q_dec[None]
+            both = ref.state(np.clip(np.stack([track["q"], q_dec[0]]), ref.lo, ref.hi), np.repeat(q_dec, 2, 0),
+                             np.repeat(p, 2, axis=1))
+            if self.cfg["gn_starts"] == "both":
+                q, cost = ref.refine(np.repeat(q_dec, 2, 0), np.repeat(p, 2, axis=1), self.cfg["gn_iters"], start=both)
+            else:
+                k = int(np.argmin(both["cost"]))
+                q, cost = ref.refine(q_dec, p, self.cfg["gn_iters"], start={n: v[k:k + 1] for n, v in both.items()})
+        k = int(np.argmin(cost))
+        arm = ref.last_arm[k]  # [2, 3, 3] robot arm points
+        prev = ref.prev_columns(arm, params)
+        return q[k], {"q": q[k], "prev": prev}
 
     def optimise(self, z0: torch.Tensor, tg, iters: int, lr: float, prev=None, rate=None) -> torch.Tensor:
         """Adam on the latent codes ``z0`` [B, N, Z] (per joint) or [B, 4, Z] (per part) for at most ``iters`` iterations (early stop after
@@ -177,26 +270,20 @@ class LatentRetargeter(Retargeter):
     def reset(self) -> None:
         """Forget the previous frame (the next :meth:`step` starts from the encoder alone)."""
         self._z_prev = self._e_prev = self._prev = self._z = self._opt = None
-
-    def _stream_kernels(self):
-        """Encoder ``(arm, hand) -> z`` and per-joint decoder ``z -> q`` used at batch 1: the dense frozen
-        kernels of :mod:`dextele.retarget.fast` for SAG-GCN (same outputs, a third of the ops), else the
-        modules."""
-        if self._kernels is None:
-            if self.method == "sag-gcn":
-                from dextele.retarget.fast import FrozenSAGDecoder, FrozenSAGEncoder
-
-                self._kernels = (FrozenSAGEncoder(self.encoder), FrozenSAGDecoder(self.decoder))
-            else:
-                self._kernels = (self.encoder, lambda z: self.decoder(z, per_joint=True))
-        return self._kernels
+        self._track = None
 
     def step(self, frame) -> np.ndarray:
         """Retarget one frame (a one-frame Motion), warm-started from the previous call; returns q [N]."""
         if frame.T != 1:
             raise MotionError(f"step: frame has {frame.T} frames; expected a one-frame Motion (motion.frame(t))")
         tg = make_targets(frame, self.kin)
-        encode, decode = self._stream_kernels()
+        if self.refiner is not None:
+            g = human_graphs(frame)
+            with torch.no_grad():
+                q_dec = self.decoder(self.encoder(g.arm, g.hand))[0].double().numpy()
+            q, self._track = self._track_frame(q_dec, self.refiner.pack(tg)[:, 0], self._track)
+            return self._finish(self._hold_missing(torch.from_numpy(q[None]).float(), tg))[0]
+        encode, decode = self.encoder, lambda z: self.decoder(z, per_joint=True)
         e = None
         if self._z_prev is None or self.cfg["stream_encoder_delta"]:
             g = human_graphs(frame)
@@ -227,26 +314,39 @@ class LatentRetargeter(Retargeter):
         return self._finish(self._hold_missing(q, tg))[0]
 
 
-def build_networks(robot, method: str, config: dict, collision: bool = True):
-    """Encoder, decoder and loss module of ``method`` for ``robot`` (architecture from ``config``)."""
-    kin = robot.kinematics()
-    graph = robot_graph(kin)
-    enc, dec = build_model(method, graph, torch.as_tensor(robot.neutral, dtype=torch.float32),
-                           hidden=config["hidden"], latent=config["latent"])
-    return enc, dec, RetargetLoss(kin, collision=collision)
-
-
 class SAGGCNRetargeter(LatentRetargeter):
-    """SAG-GCN: dual-stream spatial attention gated GCN with latent optimisation (the paper's method)."""
+    """SAG-GCN: dual-stream spatial attention gated GCN encoder–decoder, trained on the paper's loss, with
+    Gauss–Newton refinement of the decoded pose (v2; ``refine="latent-adam"``: the paper's latent
+    optimisation).
 
-    name = method = "sag-gcn"
+    The refinement weights depart from the paper's loss where it traded the wrist orientation away on 5–6-DOF
+    arms (docs/retargeting.md, "SAG-GCN v2"): orientation 300 instead of 100, arm-plane normal 100 instead
+    of 1000, and a shoulder-position term (300) for robots whose shoulder frame moves with the first joints.
+    """
+
+    name = "sag-gcn"
+    architecture = (SAGEncoder, SAGDecoder)
+    weights = SAG_WEIGHTS
+    refine_weights = SAG_WEIGHTS | {"ori": 300.0, "norm": 100.0, "shoulder": 300.0}
+
+    @classmethod
+    def checkpoint_file(cls, robot_name: str) -> str:
+        return f"{robot_name}.pt"  # the project's main method: the robot's checkpoint
+
+    @staticmethod
+    def loss_terms(loss, q, tg, seq=None, prev=None, state=None) -> dict:
+        return loss.terms(q, tg, seq=seq, prev=prev, state=state)
 
 
 class NLORetargeter(LatentRetargeter):
     """NLO baseline (Zhang et al. 2022): plain GCN encoder–decoder with latent optimisation."""
 
-    name = method = "nlo"
+    name = "nlo"
+    architecture = (GCNEncoder, GCNDecoder)
+    weights = NLO_WEIGHTS
+    # the baseline as published: latent Adam, no joint-rate term
+    option_defaults = {"refine": "latent-adam", "rate_weight": 0.0}
 
-    def __init__(self, robot, checkpoint=None, **options):
-        # the baseline as published: no joint-rate term in its latent optimisation
-        super().__init__(robot, checkpoint=checkpoint, **({"rate_weight": 0.0} | options))
+    @staticmethod
+    def loss_terms(loss, q, tg, seq=None, prev=None, state=None) -> dict:
+        return loss.nlo_terms(q, tg, state=state)

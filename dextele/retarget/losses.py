@@ -46,7 +46,6 @@ from dextele.robot.kinematics import PinocchioFK, TorchFK
 SAG_WEIGHTS = {"ee": 1000.0, "ori": 100.0, "norm": 1000.0, "d": 1000.0, "fin1": 100.0, "fin2": 100.0,
                "col": 1000.0}
 NLO_WEIGHTS = {"nlo_ee": 1000.0, "nlo_vec": 100.0, "nlo_rot": 100.0, "nlo_fin": 100.0, "col": 1000.0}
-LOSS_WEIGHTS = {"sag-gcn": SAG_WEIGHTS, "nlo": NLO_WEIGHTS}  # per method: training and latent optimisation
 COLLISION_MARGIN = 0.01  # [m]
 SMALL_BATCH = 2  # batches up to this size run the FK with Pinocchio (PinocchioFK), larger ones with TorchFK
 
@@ -255,9 +254,9 @@ class RetargetLoss(nn.Module):
 
     # ---- the terms ------------------------------------------------------------------------------
     def terms(self, q: torch.Tensor, tg: Targets, seq: tuple[int, int] | None = None,
-              prev: tuple[dict, Targets] | None = None, method: str = "sag-gcn",
-              state: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
-        """Loss terms of ``q`` [B, N] against targets of the same B frames.
+              prev: tuple[dict, Targets] | None = None, state: dict[str, torch.Tensor] | None = None
+              ) -> dict[str, torch.Tensor]:
+        """SAG-GCN loss terms of ``q`` [B, N] against targets of the same B frames.
 
         Args:
             q: Joint values [B, N].
@@ -265,18 +264,17 @@ class RetargetLoss(nn.Module):
             seq: ``(S, W)`` when the B = S·W frames are S windows of W consecutive frames (dynamics term
                 within each window); None: the B frames are consecutive frames of one clip.
             prev: Robot state and targets of the frame before the first one (streaming dynamics term).
-            method: ``sag-gcn`` or ``nlo`` (which terms).
             state: ``robot_state(q)`` when the caller already has it (it is computed otherwise).
 
         Returns:
-            ``{name: scalar}`` unweighted terms.
+            ``{name: scalar}`` unweighted terms: those of the module docstring, and ``shoulder``
+            (‖p_shoulder − p̂_shoulder‖², zero weight in the paper's loss).
         """
         st = self.robot_state(q) if state is None else state
-        if method == "nlo":
-            return self._nlo_terms(st, tg)
         arm, av = st["arm"], tg.arm_valid
         wa = _mean_weights(av)  # [B, 2]: masked means as weighted sums (fewer ops than _masked_mean)
-        out = {"ee": (((arm[:, :, 2] - tg.arm[:, :, 2]) ** 2).sum(-1) * wa).sum()}
+        out = {"ee": (((arm[:, :, 2] - tg.arm[:, :, 2]) ** 2).sum(-1) * wa).sum(),
+               "shoulder": (((arm[:, :, 0] - tg.arm[:, :, 0]) ** 2).sum(-1) * wa).sum()}
         out["ori"] = (((st["hand_rot"] - tg.hand_rot) ** 2).sum((-1, -2)) * wa).sum()
         out["norm"] = (((_plane_normal(arm) - _plane_normal(tg.arm)) ** 2).sum(-1) * wa).sum()
         out["d"] = self._dynamics(arm, tg, seq, prev)
@@ -311,7 +309,11 @@ class RetargetLoss(nn.Module):
             both = ok[1:] & ok[:-1]
         return _masked_mean((dv ** 2).sum(-1).mean(-1), both)
 
-    def _nlo_terms(self, st, tg: Targets) -> dict[str, torch.Tensor]:
+    def nlo_terms(self, q: torch.Tensor, tg: Targets, seq=None, prev=None,
+                  state: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """NLO baseline terms of ``q`` [B, N] (``seq`` and ``prev`` are accepted and unused: NLO has no
+        dynamics term)."""
+        st = self.robot_state(q) if state is None else state
         arm, av = st["arm"], tg.arm_valid
         length = (tg.arm[:, :, 1] - tg.arm[:, :, 0]).norm(dim=-1) + (tg.arm[:, :, 2] - tg.arm[:, :, 1]).norm(dim=-1)
         err = (arm[:, :, 2] - tg.arm[:, :, 2]) / length.clamp(min=1e-3)[..., None]

@@ -22,8 +22,7 @@ from tqdm import tqdm
 from dextele.errors import CheckpointError, InputError, MotionError
 from dextele.retarget.checkpoint import FORMAT, kinematic_hash, load_checkpoint, save_checkpoint
 from dextele.retarget.graphs import HumanGraphs, human_graphs
-from dextele.retarget.latent import build_networks
-from dextele.retarget.losses import LOSS_WEIGHTS, Targets, make_targets, weighted_total
+from dextele.retarget.losses import Targets, make_targets, weighted_total
 
 
 class Corpus:
@@ -54,7 +53,7 @@ class Corpus:
         return self.graphs[idx], self.targets[idx]
 
 
-def train(robot, method: str, motions, out: Path, epochs: int = 20, seed: int = 0, lr: float = 1e-3,
+def train(robot, method, motions, out: Path, epochs: int = 20, seed: int = 0, lr: float = 1e-3,
           window: int = 8, batch: int = 32, hidden: int = 64, latent: int = 32, resume: bool = False,
           encoder_from: Path | None = None, data_label: str = "", progress: bool = True,
           max_steps_per_epoch: int | None = None) -> dict:
@@ -62,7 +61,8 @@ def train(robot, method: str, motions, out: Path, epochs: int = 20, seed: int = 
 
     Args:
         robot: The robot.
-        method: ``sag-gcn`` or ``nlo``.
+        method: The method's class (a :class:`~dextele.retarget.latent.LatentRetargeter` subclass, e.g.
+            ``SAGGCNRetargeter``): its architecture, loss terms and weights.
         motions: Training clips (:class:`dextele.motion.Motion`).
         out: Checkpoint path.
         epochs: Total epochs.
@@ -95,15 +95,15 @@ def train(robot, method: str, motions, out: Path, epochs: int = 20, seed: int = 
     kin = robot.kinematics()
     torch.manual_seed(seed)
     config = {"hidden": hidden, "latent": latent}
-    encoder, decoder, loss_mod = build_networks(robot, method, config)
-    weights = LOSS_WEIGHTS[method]
+    encoder, decoder, loss_mod = method.build_networks(robot, config)
+    weights = method.weights
     params = [*encoder.parameters(), *decoder.parameters()]
     opt = torch.optim.Adam(params, lr=lr)
     settings = {"seed": seed, "lr": lr, "window": window, "batch": batch, "data": data_label}
     history: list[float] = []
     start_epoch = 0
     if resume and out.exists():
-        state = load_checkpoint(out, kin, method)
+        state = load_checkpoint(out, kin, method.name)
         old = {k: state["train"].get(k) for k in settings}
         if old != settings or state["config"] != config:
             raise CheckpointError(f"{out}: train: settings {old | state['config']} differ from this run's "
@@ -114,7 +114,7 @@ def train(robot, method: str, motions, out: Path, epochs: int = 20, seed: int = 
             opt.load_state_dict(state["optimizer"])
         start_epoch, history = state["train"]["epoch"], list(state["train"]["history"])
     elif encoder_from is not None:
-        donor = load_checkpoint(encoder_from, None, method)
+        donor = load_checkpoint(encoder_from, None, method.name)
         if donor["config"] != config:
             raise CheckpointError(f"{encoder_from}: config: {donor['config']}; expected {config} to share the encoder")
         encoder.load_state_dict(donor["encoder"])
@@ -127,7 +127,7 @@ def train(robot, method: str, motions, out: Path, epochs: int = 20, seed: int = 
     decoder.train()
     state = None
     bar = tqdm(total=(epochs - start_epoch) * n_steps, disable=not progress, unit="step",
-               desc=f"train {method} {robot.name}")
+               desc=f"train {method.name} {robot.name}")
     for epoch in range(start_epoch, epochs):
         gen = torch.Generator().manual_seed(seed + epoch)
         order = corpus.starts[torch.randperm(len(corpus.starts), generator=gen)]
@@ -136,7 +136,7 @@ def train(robot, method: str, motions, out: Path, epochs: int = 20, seed: int = 
             starts = order[s * batch:(s + 1) * batch]
             g, tg = corpus.batch(starts)
             q = decoder(encoder(g.arm, g.hand))
-            terms = loss_mod.terms(q, tg, seq=(len(starts), window), method=method)
+            terms = method.loss_terms(loss_mod, q, tg, seq=(len(starts), window))
             loss = weighted_total(terms, weights)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -147,7 +147,7 @@ def train(robot, method: str, motions, out: Path, epochs: int = 20, seed: int = 
             bar.set_postfix(epoch=epoch + 1, loss=f"{float(loss.detach()):.3f}")
         history.append(total / n_steps)
         state = {
-            "format": FORMAT, "method": method, "robot": robot.name, "robot_hash": kinematic_hash(kin),
+            "format": FORMAT, "method": method.name, "robot": robot.name, "robot_hash": kinematic_hash(kin),
             "config": config, "encoder": encoder.state_dict(), "decoder": decoder.state_dict(),
             "train": settings | {"epoch": epoch + 1, "epochs": epochs, "frames": corpus.frames,
                                  "history": history},
@@ -156,7 +156,7 @@ def train(robot, method: str, motions, out: Path, epochs: int = 20, seed: int = 
         save_checkpoint(out, state)
     bar.close()
     if state is None:  # nothing left to do: the checkpoint already holds every epoch
-        state = load_checkpoint(out, kin, method)
+        state = load_checkpoint(out, kin, method.name)
     return state
 
 

@@ -1,0 +1,343 @@
+"""Gauss–Newton refinement of the decoded pose: the SAG-GCN loss minimised in joint coordinates.
+
+SAG-GCN v2 inference is amortised: the encoder–decoder maps a frame to a pose in one pass, and a few damped
+Gauss–Newton (Levenberg–Marquardt) steps then minimise the loss the network was trained on
+(:mod:`dextele.retarget.losses`), starting from that pose. The v1 inference (hundreds of Adam steps on the
+latent code per clip, one per streaming frame) reached a similar optimum at ~7 frames/s offline and a much
+worse one in streaming; a Gauss–Newton step uses the least-squares structure of every term, so a few steps
+suffice (docs/retargeting.md has the measurements).
+
+Per frame the cost is ``Σ_k w_k ‖r_k(q)‖² + μ ‖q − q_dec‖²``: the loss terms as residuals ``r_k`` with the
+method's weights, per valid side, and a prior ``μ`` towards the decoded pose ``q_dec``. The prior keeps the
+network's answer where the loss does not decide: on a redundant arm (7-DOF YuMi) it picks, among poses of
+equal loss, the one next to the network's. Residuals (a missing arm or hand drops its terms; the finger
+terms need the hand points only):
+
+* ``ee``: ``p_wrist − p̂_wrist``; ``ori``: the nine entries of ``R_hand − R̂_hand``;
+* ``norm``: the arm-plane normal ``n(s, e, w) − n̂``; ``shoulder``: ``p_shoulder − p̂_shoulder``; ``elbow``:
+  the upper-arm direction ``(e − s)/‖e − s‖`` against the human's (zero weight unless given);
+* ``d``: ``(x_t − x_{t−1}) − (x̂_t − x̂_{t−1})`` for the elbow and the wrist against the previous frame
+  (weight halved: the loss averages the two points);
+* ``fin1``: middle→tip unit direction in the hand frame; ``fin2``: the base–middle–tip angle (weights
+  divided by the number of fingers, as the loss averages them);
+* ``col``: ``max(0, r_a + r_b + margin − d_ab)`` per capsule pair of the descriptor's colliding groups.
+
+The residuals, the robot's forward kinematics (from the Pinocchio model: joint placements, axes, the mimic
+map) and the normal equations ``JᵀJ``, ``Jᵀr`` are one CasADi expression graph, differentiated exactly by
+CasADi and evaluated by its virtual machine (no Python per operation): ~0.15 ms per frame and step on one
+core. The collision hinge is the exception: its value and gradient vanish for pairs apart by more than
+their radii + margin, so the graph only gives the capsule end points, and the pairs that touch are
+differentiated with Pinocchio's frame Jacobians of their links (the closest points' sliding along the
+segments is second order).
+
+Each step solves ``(JᵀJ + (μ + λ) I) δ = −(Jᵀr + μ (q − q_dec))`` over the joints not held at a limit (a
+joint at a limit that the gradient pushes outward is held), clips into the limits and keeps the step only
+where the cost fell (``λ`` shrinks there and grows elsewhere).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dextele.retarget.losses import COLLISION_MARGIN
+
+TERMS = ("ee", "ori", "norm", "elbow", "shoulder", "d", "fin1", "fin2", "col")
+
+
+def _casadi():
+    import casadi
+
+    return casadi
+
+
+def _rodrigues(ca, axis: np.ndarray, theta):
+    """SX rotation about a unit ``axis`` by ``theta``."""
+    K = ca.SX(np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]]))
+    return ca.SX.eye(3) + ca.sin(theta) * K + (1 - ca.cos(theta)) * ca.mtimes(K, K)
+
+
+def _fk(ca, kin, q, frames: list[str]):
+    """SX positions and rotations of ``frames`` for actuated joints ``q`` (Pinocchio model, mimic map)."""
+    from dextele.robot.kinematics import TorchFK, _joint_axis_and_kind
+
+    model = kin.model
+    theta = ca.mtimes(ca.DM(kin.A), q) + ca.DM(kin.b)
+    R, p = {0: ca.SX.eye(3)}, {0: ca.SX.zeros(3)}
+    for j in range(1, model.njoints):
+        axis, kind = _joint_axis_and_kind(model.joints[j])
+        axis = axis / np.linalg.norm(axis)
+        pl = model.jointPlacements[j]
+        par = model.parents[j]
+        R_loc, p_loc = ca.DM(pl.rotation), ca.DM(pl.translation)
+        if kind == "prismatic":
+            p_loc = p_loc + ca.mtimes(ca.DM(pl.rotation), ca.DM(axis) * theta[j - 1])
+        else:
+            R_loc = ca.mtimes(R_loc, _rodrigues(ca, axis, theta[j - 1]))
+        R[j] = ca.mtimes(R[par], R_loc)
+        p[j] = p[par] + ca.mtimes(R[par], p_loc)
+    pos, rot = [], []
+    for name in frames:
+        fr = model.frames[TorchFK.frame_id(model, name)]
+        j = fr.parentJoint
+        pos.append(p[j] + ca.mtimes(R[j], ca.DM(fr.placement.translation)))
+        rot.append(ca.mtimes(R[j], ca.DM(fr.placement.rotation)))
+    return pos, rot
+
+
+def _norm(ca, v):
+    return ca.sqrt(ca.sumsqr(v) + 1e-18)
+
+
+def _plane_normal(ca, s, e, w):
+    a, b = e - s, w - e
+    return ca.cross(a, b) / ca.fmax(_norm(ca, a) * _norm(ca, b), 1e-9)
+
+
+def segment_closest(p1, q1, p2, q2):
+    """Closest points ``c1 = p1 + s (q1 − p1)`` and ``c2 = p2 + t (q2 − p2)`` of two segments (points
+    [..., 3]), their distance, ``s`` and ``t`` (the clamped solution of
+    :func:`dextele.retarget.losses.segment_distance`)."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a, e = np.maximum((d1 * d1).sum(-1), 1e-12), np.maximum((d2 * d2).sum(-1), 1e-12)
+    b, c, f = (d1 * d2).sum(-1), (d1 * r).sum(-1), (d2 * r).sum(-1)
+    denom = np.maximum(a * e - b * b, 1e-12)
+    s = np.clip((b * f - c * e) / denom, 0.0, 1.0)
+    t = np.clip((b * s + f) / e, 0.0, 1.0)
+    s = np.clip((b * t - c) / a, 0.0, 1.0)
+    c1, c2 = p1 + d1 * s[..., None], p2 + d2 * t[..., None]
+    return c1, c2, np.sqrt(((c1 - c2) ** 2).sum(-1) + 1e-12), s, t
+
+
+class GaussNewtonRefiner:
+    """Damped Gauss–Newton on the SAG-GCN loss terms from a starting pose (see the module docstring).
+
+    Args:
+        loss: The method's :class:`~dextele.retarget.losses.RetargetLoss` (frames, indices, capsules).
+        kin: The robot's kinematics.
+        weights: Loss-term weights (keys of :data:`TERMS`; a missing key: 0).
+        prior: ``μ``, the pull towards the decoded pose [1/rad²].
+        damping: Initial ``λ``.
+        max_step: Largest change of a joint in one step [rad | m].
+    """
+
+    def __init__(self, loss, kin, weights: dict, prior: float = 0.1, damping: float = 1e-3, max_step: float = 0.5):
+        self.n = kin.n
+        lim = kin.robot.limits
+        self.lo, self.hi = lim[:, 0].astype(float), lim[:, 1].astype(float)
+        self.w = {k: float(weights.get(k, 0.0)) for k in TERMS}
+        self.prior, self.damping, self.max_step = float(prior), float(damping), float(max_step)
+        self.n_fingers = len(loss.fingers)
+        self._build(loss, kin)
+        self._mapped: dict[int, object] = {}
+
+    # ---- the expression graph --------------------------------------------------------------------
+    def _build(self, loss, kin) -> None:
+        from dextele.robot.kinematics import PinocchioFK, TorchFK
+
+        ca = _casadi()
+        F = self.n_fingers
+        frames = list(loss.fk_small.frame_names)
+        q = ca.SX.sym("q", self.n)
+        # parameters of one frame, in the order of :meth:`pack`
+        sizes = {"arm": 18, "arm_valid": 2, "hand_rot": 18, "finger_dir": 6 * F, "finger_angle": 2 * F,
+                 "finger_valid": 2, "prev_arm": 12, "prev_hat": 12, "prev_valid": 2}
+        self._sizes = sizes
+        start = sum(v for k, v in sizes.items() if not k.startswith("prev"))
+        self.prev_slice = slice(start, start + 26)  # the previous frame's columns of a parameter vector
+        par = ca.SX.sym("p", sum(sizes.values()))
+        P, k = {}, 0
+        for name, size in sizes.items():
+            P[name], k = par[k:k + size], k + size
+        pos, rot = _fk(ca, kin, q, frames)
+        ai = loss.arm_idx.tolist()
+        R_wh = loss.R_wrist_hand.double().numpy()
+        sq = {t: float(np.sqrt(self.w[t])) for t in TERMS}
+        res, arm_out = [], []
+        for s in range(2):
+            sh, el, wr = (pos[i] for i in ai[s])
+            arm_out += [sh, el, wr]
+            tgt = [P["arm"][s * 9 + 3 * i:s * 9 + 3 * i + 3] for i in range(3)]
+            av = P["arm_valid"][s]
+            R_h = ca.mtimes(rot[ai[s][2]], ca.DM(R_wh[s]))
+            if sq["ee"]:
+                res.append(sq["ee"] * av * (wr - tgt[2]))
+            if sq["ori"]:
+                Rt = ca.reshape(P["hand_rot"][s * 9:(s + 1) * 9], 3, 3).T  # row-major target
+                res.append(sq["ori"] * av * ca.reshape(R_h - Rt, 9, 1))
+            if sq["norm"]:
+                res.append(sq["norm"] * av * (_plane_normal(ca, sh, el, wr) - _plane_normal(ca, *tgt)))
+            if sq["shoulder"]:
+                res.append(sq["shoulder"] * av * (sh - tgt[0]))
+            if sq["elbow"]:
+                u, uh = el - sh, tgt[1] - tgt[0]
+                res.append(sq["elbow"] * av * (u / _norm(ca, u) - uh / _norm(ca, uh)))
+            if sq["d"]:
+                pv = av * P["prev_valid"][s] * np.sqrt(0.5) * sq["d"]
+                for i, x in ((0, el), (1, wr)):
+                    x_prev = P["prev_arm"][s * 6 + 3 * i:s * 6 + 3 * i + 3]
+                    h_prev = P["prev_hat"][s * 6 + 3 * i:s * 6 + 3 * i + 3]
+                    res.append(pv * ((x - x_prev) - (tgt[i + 1] - h_prev)))
+            if F and (sq["fin1"] or sq["fin2"]):
+                fv = P["finger_valid"][s]
+                for f in range(F):
+                    b, m, t = (pos[i] for i in loss.finger_idx[s, f].tolist())
+                    if sq["fin1"]:
+                        u = (t - m) / _norm(ca, t - m)
+                        target = P["finger_dir"][(s * F + f) * 3:(s * F + f) * 3 + 3]
+                        res.append(sq["fin1"] / np.sqrt(F) * fv * (ca.mtimes(R_h.T, u) - target))
+                    if sq["fin2"]:
+                        u, v = b - m, t - m
+                        cos = ca.dot(u, v) / ca.fmax(_norm(ca, u) * _norm(ca, v), 1e-9)
+                        ang = ca.acos(ca.fmin(ca.fmax(cos, -1 + 1e-6), 1 - 1e-6))
+                        res.append(sq["fin2"] / np.sqrt(F) * fv * (ang - P["finger_angle"][s * F + f]))
+        caps = []
+        self.has_collision = bool(sq["col"] and loss.has_collision)
+        if self.has_collision:  # capsule end points out; the hinge is added per active pair (_collision)
+            for f, a, b in zip(loss.cap_frame.tolist(), loss.cap_a.double().numpy(), loss.cap_b.double().numpy()):
+                caps += [pos[f] + ca.mtimes(rot[f], ca.DM(a)), pos[f] + ca.mtimes(rot[f], ca.DM(b))]
+            self._kin = kin
+            self._cap_fid = [TorchFK.frame_id(kin.model, frames[f]) for f in loss.cap_frame.tolist()]
+            self._A_v = PinocchioFK(kin, frames[:1])._A_v  # d model velocity / d actuated q
+            self._pairs = loss.pairs.numpy()
+            self._radius = loss.cap_r.double().numpy()
+            self._n_caps = len(loss.cap_frame)
+            # bounding spheres of the capsules: a pair whose spheres are apart cannot touch
+            half = np.linalg.norm(loss.cap_a.double().numpy() - loss.cap_b.double().numpy(), axis=1) / 2
+            i, j = self._pairs[:, 0], self._pairs[:, 1]
+            self._reach = half[i] + half[j] + self._radius[i] + self._radius[j] + COLLISION_MARGIN
+        r = ca.vertcat(*res)
+        J = ca.jacobian(r, q)
+        # one output column (one conversion per call): JᵀJ (column-major), Jᵀr, cost, arm and capsule points
+        out = ca.vertcat(ca.reshape(ca.mtimes(J.T, J), -1, 1), ca.mtimes(J.T, r), ca.sumsqr(r), *arm_out, *caps)
+        self._f = ca.Function("gauss_newton", [q, par], [out])
+
+    def _collision(self, q: np.ndarray, ends: np.ndarray):
+        """Normal equations and cost [B] of the capsule hinge. Only pairs closer than their radii + margin
+        count (value and gradient are zero for the others), so only they are differentiated, through
+        Pinocchio's frame Jacobians of their links. ``ends`` [B, C, 2, 3]: capsule end points."""
+        B = q.shape[0]
+        H, g, cost = np.zeros((B, self.n, self.n)), np.zeros((B, self.n)), np.zeros(B)
+        i, j = self._pairs[:, 0], self._pairs[:, 1]
+        centre = ends.mean(2)  # [B, C, 3]
+        near = ((centre[:, i] - centre[:, j]) ** 2).sum(-1) < self._reach ** 2  # [B, P] bounding spheres meet
+        w = self.w["col"]
+        for b in np.flatnonzero(near.any(1)):
+            cand = np.flatnonzero(near[b])
+            ia, ja = i[cand], j[cand]
+            c1, c2, dist, s1, s2 = segment_closest(ends[b, ia, 0], ends[b, ia, 1], ends[b, ja, 0], ends[b, ja, 1])
+            pen = self._radius[ia] + self._radius[ja] + COLLISION_MARGIN - dist
+            act = pen > 0
+            if not act.any():
+                continue
+            ia, ja, c1, c2, dist, s1, s2, r = ia[act], ja[act], c1[act], c2[act], dist[act], s1[act], s2[act], pen[act]
+            dc = self._point_jacobians(q[b], np.concatenate([ia, ja]), np.concatenate([c1, c2]))
+            dc1, dc2 = dc[:len(ia)], dc[len(ia):]  # [A, 3, N]: the closest points' Jacobians
+            nrm = (c1 - c2) / dist[:, None]  # [A, 3], from pair j towards pair i
+            Jr = -(nrm[:, :, None] * (dc1 - dc2)).sum(1)  # [A, N]: d pen / d q
+            H[b], g[b], cost[b] = w * Jr.T @ Jr, w * Jr.T @ r, w * (r * r).sum()
+        return H, g, cost
+
+    def _point_jacobians(self, q: np.ndarray, caps: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """[K, 3, N] Jacobians of points [K, 3] fixed to the links of capsules ``caps`` [K] at pose ``q`` [N]:
+        ``J_v − [c − p_link]× J_ω`` from Pinocchio's frame Jacobians of those links only."""
+        import pinocchio as pin
+
+        kin, model, data = self._kin, self._kin.model, self._kin.data
+        pin.computeJointJacobians(model, data, kin.pin_configuration(q))
+        pin.updateFramePlacements(model, data)
+        fids = [self._cap_fid[c] for c in caps]
+        unique = list(dict.fromkeys(fids))
+        row = {f: k for k, f in enumerate(unique)}
+        world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        J = np.stack([pin.getFrameJacobian(model, data, f, world) for f in unique]) @ self._A_v  # [U, 6, N]
+        origin = np.stack([data.oMf[f].translation for f in unique])
+        idx = np.array([row[f] for f in fids])
+        lever = points - origin[idx]  # [K, 3]
+        return J[idx, :3] - np.cross(lever[:, :, None], J[idx, 3:], axis=1)
+
+    def _function(self, B: int):
+        """The normal-equation function over B frames (CasADi map, cached per B)."""
+        if B == 1:
+            return self._f
+        if B not in self._mapped:
+            if len(self._mapped) > 8:
+                self._mapped.pop(next(iter(self._mapped)))
+            self._mapped[B] = self._f.map(B)
+        return self._mapped[B]
+
+    # ---- parameters ------------------------------------------------------------------------------
+    def pack(self, tg, prev_arm=None, prev_hat=None, prev_valid=None) -> np.ndarray:
+        """Parameter columns [P, B] of B frames' :class:`~dextele.retarget.losses.Targets`, with the previous
+        frame's robot elbow/wrist ``prev_arm`` [B, 2, 2, 3], their targets ``prev_hat`` and ``prev_valid``
+        [B, 2] (None: no dynamics term)."""
+        B = tg.T
+        f = lambda x: x.detach().double().numpy().reshape(B, -1)  # noqa: E731
+        if prev_arm is None:
+            prev_arm, prev_hat, prev_valid = np.zeros((B, 12)), np.zeros((B, 12)), np.zeros((B, 2))
+        cols = [f(tg.arm), f(tg.arm_valid.float()), f(tg.hand_rot), f(tg.finger_dir), f(tg.finger_angle),
+                f(tg.finger_valid.float()), np.reshape(prev_arm, (B, 12)), np.reshape(prev_hat, (B, 12)),
+                np.reshape(prev_valid, (B, 2)).astype(float)]
+        return np.concatenate(cols, axis=1).T
+
+    def prev_columns(self, arm: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """The :attr:`prev_slice` entries for the frame after one whose robot arm points are ``arm``
+        [2, 3, 3] and whose parameter vector is ``params`` [P]: its elbow/wrist, their targets, validity."""
+        hat = params[:18].reshape(2, 3, 3)[:, 1:]
+        return np.concatenate([arm[:, 1:].reshape(-1), hat.reshape(-1), params[18:20]])
+
+    def evaluate(self, q: np.ndarray, params: np.ndarray):
+        """``(JᵀJ [B, N, N], Jᵀr [B, N], cost [B] (data terms), arm points [B, 2, 3, 3])`` at ``q`` [B, N]."""
+        B = q.shape[0]
+        n = self.n
+        out = self._function(B)(q.T, params).full().T  # [B, n² + n + 1 + 18 (+ 6 C)]
+        H = out[:, :n * n].reshape(B, n, n)  # symmetric: column-major = row-major
+        g, c, arm = out[:, n * n:n * n + n], out[:, n * n + n], out[:, n * n + n + 1:n * n + n + 19]
+        if self.has_collision:
+            Hc, gc, cc = self._collision(q, out[:, n * n + n + 19:].reshape(B, self._n_caps, 2, 3))
+            H, g, c = H + Hc, g + gc, c + cc
+        return H, g, c, arm.reshape(B, 2, 3, 3)
+
+    # ---- the solve -------------------------------------------------------------------------------
+    def refine(self, q0: np.ndarray, params: np.ndarray, iters: int, q_start: np.ndarray | None = None,
+               start: dict | None = None):
+        """Refined poses [B, N] and their costs [B] from decoded poses ``q0`` [B, N] (the prior's anchor).
+
+        Args:
+            q0: Decoded poses.
+            params: :meth:`pack` of the B frames.
+            iters: Gauss–Newton steps.
+            q_start: Starting poses (default ``q0``).
+            start: :meth:`state` of the starting poses when already evaluated (then ``q_start`` is ignored).
+        """
+        q0 = np.asarray(q0, dtype=float)
+        if start is None:
+            q = np.clip(q0 if q_start is None else np.asarray(q_start, dtype=float), self.lo, self.hi)
+            start = self.state(q, q0, params)
+        B, N = q0.shape
+        eye = np.eye(N)
+        lam = np.full(B, self.damping)
+        best = {k: v.copy() for k, v in start.items()}
+        for _ in range(iters):
+            qb = best["q"]
+            H = best["H"] + (self.prior + lam)[:, None, None] * eye
+            g = best["g"] + self.prior * (qb - q0)
+            held = ((qb <= self.lo + 1e-9) & (g > 0)) | ((qb >= self.hi - 1e-9) & (g < 0))
+            if held.any():
+                free = (~held).astype(float)
+                H = H * free[:, :, None] * free[:, None, :] + eye * held[:, :, None]
+                g = g * free
+            step = np.clip(-np.linalg.solve(H, g[..., None])[..., 0], -self.max_step, self.max_step)
+            new = self.state(np.clip(qb + step, self.lo, self.hi), q0, params)
+            better = new["cost"] <= best["cost"]
+            lam = np.where(better, lam / 3.0, lam * 4.0)
+            for k in best:
+                best[k][better] = new[k][better]
+        self.last_arm = best["arm"]
+        return best["q"], best["cost"]
+
+    def state(self, q: np.ndarray, q0: np.ndarray, params: np.ndarray) -> dict:
+        """Poses ``q`` [B, N] (within the limits) evaluated: ``{"q", "H", "g", "cost", "arm"}`` (cost with the
+        prior towards ``q0``)."""
+        H, g, c, arm = self.evaluate(q, params)
+        dq = q - q0
+        return {"q": q.copy(), "H": H, "g": g, "cost": c + self.prior * (dq * dq).sum(1), "arm": arm}

@@ -1,0 +1,105 @@
+"""The Gauss–Newton refiner of SAG-GCN v2: its cost is the loss, its gradient the cost's, its steps descend."""
+
+import numpy as np
+import pytest
+import torch
+
+from dextele.motion.synth import synthesize
+from dextele.retarget.losses import SAG_WEIGHTS, RetargetLoss, make_targets
+from dextele.retarget.refine import GaussNewtonRefiner, segment_closest
+from dextele.robot import load_robot
+
+
+@pytest.fixture(scope="module", params=["yumi", "rmc-da"])
+def setup(request):
+    robot = load_robot(request.param)
+    kin = robot.kinematics()
+    loss = RetargetLoss(kin)
+    clip = synthesize(1.0, 30.0, seed=11, noise=0.0)
+    return robot, kin, loss, clip, make_targets(clip, kin)
+
+
+def _random_q(robot, rng, margin=0.05):
+    lo, hi = robot.limits[:, 0], robot.limits[:, 1]
+    return rng.uniform(lo + margin * (hi - lo), hi - margin * (hi - lo))
+
+
+def test_cost_equals_the_paper_loss(setup):
+    """With the paper's weights the refiner's data cost of a frame is the training loss of that frame (the
+    loss averages over the two sides, the refiner sums them), the dynamics term included."""
+    robot, kin, loss, clip, tg = setup
+    ref = GaussNewtonRefiner(loss, kin, SAG_WEIGHTS, prior=0.0)
+    rng = np.random.default_rng(0)
+    q = np.stack([_random_q(robot, rng), _random_q(robot, rng)])
+    # frame 1 after frame 0: the dynamics term against frame 0's robot arm and targets
+    terms = loss.terms(torch.tensor(q, dtype=torch.float32), tg[4:6])
+    terms1 = loss.terms(torch.tensor(q[1:], dtype=torch.float32), tg[5:6])
+    params = ref.pack(tg[4:6])
+    _, _, _, arm = ref.evaluate(q, params)
+    p1 = params[:, 1].copy()
+    p1[ref.prev_slice] = ref.prev_columns(arm[0], params[:, 0])
+    _, _, cost, _ = ref.evaluate(q[1:], p1[:, None])
+    expected = sum(SAG_WEIGHTS.get(k, 0.0) * float(v) for k, v in terms1.items() if k not in ("d", "col"))
+    expected += SAG_WEIGHTS["d"] * float(terms["d"])  # one step, as the two-frame loss computes it
+    expected = 2 * expected + SAG_WEIGHTS["col"] * float(terms1["col"])  # the loss does not average col
+    assert cost[0] == pytest.approx(expected, rel=1e-4)
+
+
+def test_gradient_matches_finite_differences(setup):
+    """``2 Jᵀr`` is the gradient of the data cost (central differences), collisions included."""
+    robot, kin, loss, clip, tg = setup
+    weights = SAG_WEIGHTS | {"shoulder": 300.0, "elbow": 100.0}
+    ref = GaussNewtonRefiner(loss, kin, weights, prior=0.0)
+    params = ref.pack(tg[7:8])
+    rng = np.random.default_rng(1)
+    checked_collision = False
+    for trial in range(40):
+        q = _random_q(robot, rng)[None]
+        _, g, cost, _ = ref.evaluate(q, params)
+        colliding = ref._collision(q, ref._function(1)(q.T, params).full().T[:, kin.n ** 2 + kin.n + 19:]
+                                   .reshape(1, ref._n_caps, 2, 3))[2][0] > 0
+        if trial > 2 and not colliding:
+            continue
+        h = 1e-6
+        fd = np.zeros(kin.n)
+        for j in range(kin.n):
+            e = np.zeros(kin.n)
+            e[j] = h
+            fd[j] = (ref.evaluate(q + e, params)[2][0] - ref.evaluate(q - e, params)[2][0]) / (2 * h)
+        np.testing.assert_allclose(2 * g[0], fd, rtol=2e-3, atol=2e-3 * max(1.0, np.abs(fd).max()))
+        checked_collision |= bool(colliding)
+        if checked_collision and trial > 2:
+            break
+    if robot.name == "yumi":  # its hands reach the other arm often; rmc-da's arms rarely meet at random
+        assert checked_collision, "no random pose with touching capsules to check the collision gradient"
+
+
+def test_refine_descends_and_stays_within_limits(setup):
+    robot, kin, loss, clip, tg = setup
+    ref = GaussNewtonRefiner(loss, kin, SAG_WEIGHTS, prior=0.1)
+    rng = np.random.default_rng(2)
+    q0 = np.stack([_random_q(robot, rng, 0.0) for _ in range(6)])
+    params = ref.pack(tg[:6])
+    start = ref.state(q0, q0, params)["cost"]
+    costs = [start]
+    q = q0
+    for iters in (1, 3, 10):
+        q, cost = ref.refine(q0, params, iters)
+        costs.append(cost)
+        assert np.all(q >= robot.limits[:, 0] - 1e-12) and np.all(q <= robot.limits[:, 1] + 1e-12)
+    costs = np.array(costs)
+    assert np.all(np.diff(costs, axis=0) <= 1e-9 * costs[:-1])  # never worse with more steps
+    assert np.all(costs[-1] < 0.75 * costs[0]) and costs[-1].sum() < 0.4 * costs[0].sum()  # a real descent
+
+
+def test_segment_closest_against_brute_force():
+    rng = np.random.default_rng(3)
+    p1, q1, p2, q2 = rng.normal(size=(4, 200, 3))
+    c1, c2, d, s, t = segment_closest(p1, q1, p2, q2)
+    grid = np.linspace(0, 1, 201)
+    a = p1[:, None] + (q1 - p1)[:, None] * grid[None, :, None]  # [200, G, 3]
+    b = p2[:, None] + (q2 - p2)[:, None] * grid[None, :, None]
+    brute = np.linalg.norm(a[:, :, None] - b[:, None], axis=-1).min(axis=(1, 2))
+    assert np.all(d <= brute + 1e-9) and np.all(d >= brute - 0.02)
+    np.testing.assert_allclose(c1, p1 + (q1 - p1) * s[:, None])
+    np.testing.assert_allclose(np.linalg.norm(c1 - c2, axis=-1), d, atol=1e-6)
