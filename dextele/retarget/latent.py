@@ -117,6 +117,8 @@ class LatentRetargeter(Retargeter):
             p.requires_grad_(False)
         self.encoder.eval()
         self.decoder.eval()
+        if self.cfg["gn_starts"] not in ("both", "best"):
+            raise RetargetError(f"{self.name}: gn_starts: got {self.cfg['gn_starts']!r}; expected 'both' or 'best'")
         if self.cfg["refine"] not in ("gauss-newton", "latent-adam"):
             raise RetargetError(f"{self.name}: refine: got {self.cfg['refine']!r}; expected 'gauss-newton' or 'latent-adam'")
         self.refiner = None
