@@ -9,7 +9,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dextele.errors import CheckpointError
+from dextele.errors import CheckpointError, RetargetError
 from dextele.motion.synth import synthesize
 from dextele.retarget.checkpoint import load_checkpoint
 from dextele.retarget.graphs import human_graphs, robot_graph
@@ -259,13 +259,33 @@ def test_latent_optimisation_improves_on_the_encoder(twoarm, tiny_ckpt, clip):
     assert after < 0.9 * before
 
 
-def test_streaming_matches_offline(twoarm, tiny_ckpt, clip):
+def test_streaming_is_the_offline_path(twoarm, tiny_ckpt, clip):
+    """v2: offline runs the same per-frame tracker as streaming (only the encoder batches); what differs is
+    the human's scale, estimated per frame in streaming and over the clip offline. The two agree closely."""
     from dextele.metrics import evaluate
 
     path, _ = tiny_ckpt
     kin = twoarm.kinematics()
-    offline = SAGGCNRetargeter(twoarm, checkpoint=path, iters=30).retarget(clip)
-    rt = SAGGCNRetargeter(twoarm, checkpoint=path, stream_iters=8)
+    offline = SAGGCNRetargeter(twoarm, checkpoint=path).retarget(clip)
+    rt = SAGGCNRetargeter(twoarm, checkpoint=path)
+    stream = np.stack([rt.step(clip.frame(t)) for t in range(clip.T)])
+    m_off, m_str = evaluate(clip, kin, offline), evaluate(clip, kin, stream)
+    assert abs(m_str["mpjpe"] - m_off["mpjpe"]) < 0.15 * m_off["mpjpe"]
+    assert abs(m_str["quat"] - m_off["quat"]) < 0.15 * m_off["quat"] + 0.01
+    for f, v in m_off["finger"].items():
+        assert abs(m_str["finger"][f] - v) < 0.15 * v + 0.01, f
+    rt.reset()
+    assert rt._track is None
+    np.testing.assert_allclose(rt.step(clip.frame(0)), stream[0])  # a reset starts cold again
+
+
+def test_latent_adam_streaming_matches_offline(twoarm, tiny_ckpt, clip):
+    from dextele.metrics import evaluate
+
+    path, _ = tiny_ckpt
+    kin = twoarm.kinematics()
+    offline = SAGGCNRetargeter(twoarm, checkpoint=path, refine="latent-adam", iters=30).retarget(clip)
+    rt = SAGGCNRetargeter(twoarm, checkpoint=path, refine="latent-adam", stream_iters=8)
     stream = np.stack([rt.step(clip.frame(t)) for t in range(clip.T)])
     m_off, m_str = evaluate(clip, kin, offline), evaluate(clip, kin, stream)
     # The problem is redundant, so the two need not pick the same joint values; what both track must agree:
@@ -276,6 +296,32 @@ def test_streaming_matches_offline(twoarm, tiny_ckpt, clip):
         assert m_str["finger"][f] < v + 0.05, f
     rt.reset()
     assert rt._z_prev is None
+
+
+@pytest.mark.parametrize("rate_box", ["arms", "all"])
+def test_refined_arms_stay_within_one_frames_reach(twoarm, tiny_ckpt, rate_box):
+    """The method's own output (before the motion limiter) moves the boxed joints within their velocity and
+    acceleration limits from frame to frame, even on a clip faster than the robot."""
+    from dextele.retarget.limiter import MotionLimits
+
+    path, _ = tiny_ckpt
+    fast = synthesize(6.0, 10.0, seed=9, noise=0.002).replace(fps=30.0)  # the motion of 6 s played in 2 s
+    lim = MotionLimits.from_robot(twoarm)
+    rt = SAGGCNRetargeter(twoarm, checkpoint=path, rate_box=rate_box)
+    q = rt.retarget(fast)
+    v = np.diff(q, axis=0) * fast.fps
+    a = np.diff(v, axis=0) * fast.fps
+    boxed = rt._arm_mask if rate_box == "arms" else np.ones(q.shape[1], dtype=bool)
+    assert (np.abs(v[:, boxed]) <= lim.max_velocity[boxed] * (1 + 1e-6) + 1e-9).all()
+    assert (np.abs(a[1:, boxed]) <= lim.max_acceleration[boxed] * (1 + 1e-6) + 1e-6).all()
+    unboxed = SAGGCNRetargeter(twoarm, checkpoint=path, rate_box="none").retarget(fast)
+    assert (np.abs(np.diff(unboxed, axis=0)[:, boxed]) * fast.fps > lim.max_velocity[boxed] * 1.01).any()
+
+
+def test_gauss_newton_options_are_checked(twoarm):
+    for bad in ({"rate_box": "legs"}, {"gn_starts": "all"}, {"refine": "lbfgs"}):
+        with pytest.raises(RetargetError, match=list(bad)[0]):
+            SAGGCNRetargeter(twoarm, checkpoint=False, **bad)
 
 
 def test_missing_parts_hold_the_neutral_pose(twoarm, tiny_ckpt, clip):

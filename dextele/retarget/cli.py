@@ -124,8 +124,8 @@ def run_method(rt, motion, stream: bool) -> tuple[np.ndarray, np.ndarray | None]
     output before the motion limiter (None when ``rt`` is not limited)."""
     from dextele.retarget.limiter import LimitedRetargeter
 
-    if stream:
-        rt.reset()
+    if stream:  # each clip a new session: the method's and the limiter's state forgotten
+        getattr(rt, "restart", rt.reset)()
         q, raw = [], []
         for t in range(motion.T):
             q.append(rt.step(motion.frame(t)))

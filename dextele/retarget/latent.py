@@ -1,22 +1,31 @@
-"""Inference by latent optimisation: encode → optimise the latent code (Adam) → decode.
+"""Encoder–decoder retargeting (SAG-GCN, NLO) and its inference.
 
-:class:`LatentRetargeter` is shared by SAG-GCN and the NLO baseline (they differ in architecture and
-loss terms). Offline (:meth:`~LatentRetargeter.retarget`) optimises the latent codes of a whole clip at
-once (in chunks of ``chunk`` frames), with the dynamics term across frames; streaming
-(:meth:`~LatentRetargeter.step`) runs a few iterations per frame, warm-started from the previous frame's
-optimised latent: ``z_init = E(x_t) + (z_{t−1} − E(x_{t−1}))``. The optimised latent is one code per robot
-joint (:meth:`~dextele.retarget.model.SAGDecoder.node_codes`: the encoder's code of the joint's part, then
-moved independently), which conditions the optimisation far better than one code per part (the encoder gives the motion, the previous
-optimisation its correction), with the dynamics term against the previous frame.
+:class:`LatentRetargeter` is shared by SAG-GCN and the NLO baseline; a subclass is one method and owns its
+architecture, loss terms, weights, checkpoint file name and option defaults.
+
+**SAG-GCN v2 inference** (``refine="gauss-newton"``, the default for sag-gcn): the encoder–decoder maps
+each frame to a pose in one pass (amortised), and :class:`~dextele.retarget.refine.GaussNewtonRefiner`
+minimises the loss from there in joint coordinates, frame by frame and in order, offline and streaming
+alike (:meth:`LatentRetargeter._track_frame`): two starts, the previous frame's solution and the decoded
+pose, two damped Gauss–Newton steps each, a prior towards the decoded pose, the dynamics term against the
+previous frame, and the arm joints kept within what the robot can reach in one frame (its velocity,
+acceleration and braking bounds). Offline differs from streaming only in that the encoder runs on the
+whole clip at once and the motion limiter that follows is zero-phase.
+
+**v1 inference** (``refine="latent-adam"``, the paper's latent optimisation; NLO's default): encode → Adam
+on the latent → decode. Offline optimises the latent codes of a whole clip at once (in chunks of ``chunk``
+frames) with the dynamics term across frames; streaming runs ``stream_iters`` Adam steps per frame,
+warm-started ``z_init = E(x_t) + (z_{t−1} − E(x_{t−1}))``. The optimised latent is one code per robot joint
+(:meth:`~dextele.retarget.model.SAGDecoder.node_codes`).
 
 Missing data: a part missing in a frame (NaN in the motion) is retargeted from what is present (its loss
 terms are masked out; fingers only need the hand points, so a hand whose arm is missing still moves its
-fingers) and its joints are held at the robot's neutral pose (``robot.neutral``, the descriptor's
-``neutral:`` values, else 0 clipped into the limits).
+fingers) and its joints are held at the robot's neutral pose (``robot.neutral``) in the method's output;
+the motion limiter then holds the part's last command instead.
 
-Without a checkpoint (a robot never trained for), the encoder and decoder are randomly initialised (seed
-0); the decoder starts at the neutral pose and latent optimisation alone moves the robot, with more
-iterations (``untrained_iters``).
+Without a checkpoint (a robot never trained for) the encoder and decoder are initialised with seed 0; the
+decoder starts at the neutral pose, and the refinement (v2) or latent optimisation with more iterations
+(``untrained_iters``, v1) moves the robot.
 """
 
 from __future__ import annotations
@@ -29,16 +38,19 @@ from dextele.progress import advance
 from dextele.retarget.base import Retargeter
 from dextele.retarget.checkpoint import bundled_checkpoint, load_checkpoint
 from dextele.retarget.graphs import human_graphs, robot_graph
+from dextele.retarget.limiter import MotionLimits, velocity_bounds
 from dextele.retarget.losses import NLO_WEIGHTS, SAG_WEIGHTS, RetargetLoss, make_targets, weighted_total
 from dextele.retarget.model import GCNDecoder, GCNEncoder, SAGDecoder, SAGEncoder
 
 DEFAULTS = {
     "refine": "gauss-newton",  # after decoding: Gauss-Newton in joint space (v2), or "latent-adam" (v1, the paper's)
-    "gn_iters": 2,          # gauss-newton: steps per frame, from the better of the two starts
+    "gn_iters": 2,          # gauss-newton: steps per frame
     "gn_cold_iters": 10,    # gauss-newton: steps on a frame without a previous solution (first frame, after reset)
-    "prior": 0.1,           # gauss-newton: pull towards the decoded pose [1/rad^2]
+    "prior": 1.0,           # gauss-newton: pull towards the decoded pose [1/rad^2]
     "gn_weights": {},       # gauss-newton: loss-term weights overriding the method's
-    "gn_starts": "both",    # gauss-newton: refine both starts ("both") or the better one ("best")
+    "gn_starts": "both",    # gauss-newton: refine both starts, previous solution and decoded pose ("best": the better)
+    "rate_box": "arms",     # gauss-newton: joints kept within one frame's velocity/acceleration reach ("all", "none")
+    # latent-adam (v1) and training-time options
     "iters": 300,           # offline latent iterations
     "lr": 0.1,              # Adam step on the latent (offline)
     "patience": 20,         # early stop: iterations without a relative gain > tol
@@ -117,6 +129,8 @@ class LatentRetargeter(Retargeter):
             p.requires_grad_(False)
         self.encoder.eval()
         self.decoder.eval()
+        if self.cfg["rate_box"] not in ("arms", "all", "none"):
+            raise RetargetError(f"{self.name}: rate_box: got {self.cfg['rate_box']!r}; expected 'arms', 'all' or 'none'")
         if self.cfg["gn_starts"] not in ("both", "best"):
             raise RetargetError(f"{self.name}: gn_starts: got {self.cfg['gn_starts']!r}; expected 'both' or 'best'")
         if self.cfg["refine"] not in ("gauss-newton", "latent-adam"):
@@ -129,7 +143,11 @@ class LatentRetargeter(Retargeter):
                                               prior=self.cfg["prior"])
         self.neutral = torch.as_tensor(robot.neutral, dtype=torch.float32)
         self.max_velocity = torch.as_tensor(robot.max_velocity, dtype=torch.float32)
+        self.motion_limits = MotionLimits.from_robot(robot)
         self.slices = robot.descriptor.joint_slices()
+        self._arm_mask = np.zeros(self.kin.n, dtype=bool)
+        for part in ("left_arm", "right_arm"):
+            self._arm_mask[self.slices[part]] = True
         self.reset()
 
     # ---- helpers ------------------------------------------------------------------------------------
@@ -141,7 +159,7 @@ class LatentRetargeter(Retargeter):
         for part, sl in self.slices.items():
             if sl.stop > sl.start:
                 miss = ~present[part]
-                q[miss, sl] = self.neutral[sl]
+                q[miss, sl] = self.neutral[sl].to(q.dtype)
         return q
 
     def _finish(self, q: torch.Tensor) -> np.ndarray:
@@ -187,41 +205,63 @@ class LatentRetargeter(Retargeter):
                 q_dec.append(self.decoder(self.encoder(g.arm, g.hand)))
         q_dec = torch.cat(q_dec).double().numpy()
         params = self.refiner.pack(tg)
+        out = self._track_clip(q_dec, params, motion.fps)
+        return self._finish(self._hold_missing(torch.from_numpy(out), tg))
+
+    def _track_clip(self, q_dec: np.ndarray, params: np.ndarray, fps: float) -> np.ndarray:
+        """[T, N]: :meth:`_track_frame` over the frames of a clip, in order."""
         out = np.empty_like(q_dec)
         track = None
-        for t in range(motion.T):
-            out[t], track = self._track_frame(q_dec[t], params[:, t], track)
-            if t % 64 == 63 or t == motion.T - 1:
-                advance(64 if t % 64 == 63 else motion.T % 64)
-        q = self._hold_missing(torch.from_numpy(out).float(), tg)
-        return self._finish(q)
+        for t in range(len(q_dec)):
+            out[t], track = self._track_frame(q_dec[t], params[:, t], track, fps)
+            if t % 64 == 63 or t == len(q_dec) - 1:
+                advance(t % 64 + 1)
+        return out
 
-    def _track_frame(self, q_dec: np.ndarray, params: np.ndarray, track):
+    def _track_frame(self, q_dec: np.ndarray, params: np.ndarray, track, fps: float):
         """One frame of the Gauss–Newton tracker: ``(q [N], state for the next frame)``.
 
         ``params`` [P] is the frame's :meth:`~dextele.retarget.refine.GaussNewtonRefiner.pack` column without
-        the previous frame; ``track`` the previous frame's state or None. There are two starts,
-        the previous solution (warm: continuity, no branch switch) and the decoded pose (the network's answer:
-        recovers from a local minimum the warm start is stuck in): both are evaluated and the one of lower cost
-        is refined."""
+        the previous frame; ``track`` the previous frame's state or None. There are two starts, the previous
+        solution (warm: continuity, no branch switch) and the decoded pose (the network's answer: it recovers
+        from a local minimum the warm start is stuck in); both are refined and the lower cost wins
+        (``gn_starts="best"``: only the better start is refined).
+
+        With ``rate_box`` ("arms": the arm joints, "all": every joint) the joints stay in the box that the
+        robot can reach from the previous solution in one frame (:func:`~dextele.retarget.limiter.velocity_bounds`: the motion limiter's velocity,
+        acceleration and braking bounds). The refinement spends the rate budget where
+        the loss gains most (the wrist orientation kept by the other joints), instead of the limiter clipping
+        a finished pose joint by joint afterwards). The hands are left to the limiter by default: their
+        fingers are independent joints, so clipping them after the fact costs nothing in the hand frame, and
+        the offline limiter can anticipate (zero phase) where a causal box cannot."""
         ref, p = self.refiner, params.copy()
         if track is None:
             q, cost = ref.refine(q_dec[None], p[:, None], self.cfg["gn_cold_iters"])
+            k = int(np.argmin(cost))
+            # at rest, as the motion limiter assumes of a first command
+            return q[k], {"q": q[k], "v": np.zeros(self.kin.n), "prev": ref.prev_columns(ref.last_arm[k], params)}
+        p[ref.prev_slice] = track["prev"]
+        p = p[:, None]
+        q_dec = q_dec[None]
+        lo, hi = ref.lo, ref.hi
+        if self.cfg["rate_box"] != "none":
+            dt, q_prev = 1.0 / float(fps), track["q"]
+            v_lo, v_hi = velocity_bounds(q_prev, track["v"], self.motion_limits, dt)
+            lo, hi = np.clip(q_prev + v_lo * dt, ref.lo, ref.hi), np.clip(q_prev + v_hi * dt, ref.lo, ref.hi)
+            if self.cfg["rate_box"] == "arms":  # the hands free: the limiter alone bounds them
+                lo, hi = np.where(self._arm_mask, lo, ref.lo), np.where(self._arm_mask, hi, ref.hi)
+        starts = np.clip(np.stack([track["q"], q_dec[0]]), lo, hi)
+        both = ref.state(starts, np.repeat(q_dec, 2, 0), np.repeat(p, 2, axis=1))
+        if self.cfg["gn_starts"] == "both":
+            q, cost = ref.refine(np.repeat(q_dec, 2, 0), np.repeat(p, 2, axis=1), self.cfg["gn_iters"], start=both,
+                                 lo=lo, hi=hi)
         else:
-            p[ref.prev_slice] = track["prev"]
-            p = p[:, None]
-            q_dec = q_dec[None]
-            both = ref.state(np.clip(np.stack([track["q"], q_dec[0]]), ref.lo, ref.hi), np.repeat(q_dec, 2, 0),
-                             np.repeat(p, 2, axis=1))
-            if self.cfg["gn_starts"] == "both":
-                q, cost = ref.refine(np.repeat(q_dec, 2, 0), np.repeat(p, 2, axis=1), self.cfg["gn_iters"], start=both)
-            else:
-                k = int(np.argmin(both["cost"]))
-                q, cost = ref.refine(q_dec, p, self.cfg["gn_iters"], start={n: v[k:k + 1] for n, v in both.items()})
+            k = int(np.argmin(both["cost"]))
+            q, cost = ref.refine(q_dec, p, self.cfg["gn_iters"], start={n: v[k:k + 1] for n, v in both.items()},
+                                 lo=lo, hi=hi)
         k = int(np.argmin(cost))
-        arm = ref.last_arm[k]  # [2, 3, 3] robot arm points
-        prev = ref.prev_columns(arm, params)
-        return q[k], {"q": q[k], "prev": prev}
+        v = (q[k] - track["q"]) * float(fps)
+        return q[k], {"q": q[k], "v": v, "prev": ref.prev_columns(ref.last_arm[k], params)}
 
     def optimise(self, z0: torch.Tensor, tg, iters: int, lr: float, prev=None, rate=None) -> torch.Tensor:
         """Adam on the latent codes ``z0`` [B, N, Z] (per joint) or [B, 4, Z] (per part) for at most ``iters`` iterations (early stop after
@@ -283,8 +323,8 @@ class LatentRetargeter(Retargeter):
             g = human_graphs(frame)
             with torch.no_grad():
                 q_dec = self.decoder(self.encoder(g.arm, g.hand))[0].double().numpy()
-            q, self._track = self._track_frame(q_dec, self.refiner.pack(tg)[:, 0], self._track)
-            return self._finish(self._hold_missing(torch.from_numpy(q[None]).float(), tg))[0]
+            q, self._track = self._track_frame(q_dec, self.refiner.pack(tg)[:, 0], self._track, frame.fps)
+            return self._finish(self._hold_missing(torch.from_numpy(q[None]), tg))[0]
         encode, decode = self.encoder, lambda z: self.decoder(z, per_joint=True)
         e = None
         if self._z_prev is None or self.cfg["stream_encoder_delta"]:

@@ -97,6 +97,19 @@ def braking_speed(distance: np.ndarray, a_max: np.ndarray, dt: float) -> np.ndar
     return u * n
 
 
+def velocity_bounds(q: np.ndarray, v: np.ndarray | None, limits: MotionLimits, dt: float):
+    """The velocities [N] ``(lo, hi)`` a joint at ``q`` moving at ``v`` (None: unknown, no acceleration bound)
+    may take over the next step of ``dt``: within ``±v_max``, within ``a_max dt`` of ``v``, and slow enough to
+    stop inside the position limits (:func:`braking_speed`). The limiter's step, and what a method can use
+    to stay within reach (SAG-GCN's refinement does)."""
+    a = limits.max_acceleration
+    lo = np.maximum(-limits.max_velocity, -braking_speed(q - limits.lower, a, dt))
+    hi = np.minimum(limits.max_velocity, braking_speed(limits.upper - q, a, dt))
+    if v is not None:
+        lo, hi = np.maximum(lo, v - a * dt), np.minimum(hi, v + a * dt)
+    return lo, hi
+
+
 def nearest_equivalent(target: np.ndarray, reference: np.ndarray, limits: MotionLimits) -> np.ndarray:
     """For joints whose range exceeds 2π, the equivalent ``target + 2πk`` inside the limits nearest
     ``reference``; other joints unchanged. Arrays [N] (or [..., N])."""
@@ -184,11 +197,7 @@ class MotionLimiter:
         brake = braking_speed(np.abs(e), lim.max_acceleration, dt)
         v_des = v_t + np.clip(e / dt - v_t, -brake, brake)
 
-        a_dt = lim.max_acceleration * dt
-        lo = np.maximum(np.maximum(v - a_dt, -lim.max_velocity),
-                        -braking_speed(q - lim.lower, lim.max_acceleration, dt))
-        hi = np.minimum(np.minimum(v + a_dt, lim.max_velocity),
-                        braking_speed(lim.upper - q, lim.max_acceleration, dt))
+        lo, hi = velocity_bounds(q, v, lim, dt)
         v_new = np.minimum(np.maximum(v_des, lo), hi)
         q_new = np.clip(q + v_new * dt, lim.lower, lim.upper)
         v_new = (q_new - q) / dt  # the same unless float round-off met a position limit
@@ -386,6 +395,12 @@ class LimitedRetargeter(Retargeter):
         if attr == "method":
             raise AttributeError(attr)
         return getattr(self.method, attr)
+
+    def restart(self) -> None:
+        """A new session: :meth:`reset` and forget the limiter's state too (the next :meth:`step` starts from
+        :attr:`start`, or takes its command as it is)."""
+        self.reset()
+        self._stream = None
 
     def retarget(self, motion: Motion) -> np.ndarray:
         raw = np.asarray(self.method.retarget(motion), dtype=float)

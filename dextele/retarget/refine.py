@@ -299,7 +299,7 @@ class GaussNewtonRefiner:
 
     # ---- the solve -------------------------------------------------------------------------------
     def refine(self, q0: np.ndarray, params: np.ndarray, iters: int, q_start: np.ndarray | None = None,
-               start: dict | None = None):
+               start: dict | None = None, lo: np.ndarray | None = None, hi: np.ndarray | None = None):
         """Refined poses [B, N] and their costs [B] from decoded poses ``q0`` [B, N] (the prior's anchor).
 
         Args:
@@ -307,11 +307,16 @@ class GaussNewtonRefiner:
             params: :meth:`pack` of the B frames.
             iters: Gauss–Newton steps.
             q_start: Starting poses (default ``q0``).
-            start: :meth:`state` of the starting poses when already evaluated (then ``q_start`` is ignored).
+            start: :meth:`state` of the starting poses when already evaluated (then ``q_start`` is ignored;
+                they must lie within ``lo``/``hi``).
+            lo, hi: Bounds [N] or [B, N] within the joint limits (default the joint limits), e.g. what the
+                robot can reach in one frame.
         """
         q0 = np.asarray(q0, dtype=float)
+        lo = self.lo if lo is None else lo
+        hi = self.hi if hi is None else hi
         if start is None:
-            q = np.clip(q0 if q_start is None else np.asarray(q_start, dtype=float), self.lo, self.hi)
+            q = np.clip(q0 if q_start is None else np.asarray(q_start, dtype=float), lo, hi)
             start = self.state(q, q0, params)
         B, N = q0.shape
         eye = np.eye(N)
@@ -321,13 +326,13 @@ class GaussNewtonRefiner:
             qb = best["q"]
             H = best["H"] + (self.prior + lam)[:, None, None] * eye
             g = best["g"] + self.prior * (qb - q0)
-            held = ((qb <= self.lo + 1e-9) & (g > 0)) | ((qb >= self.hi - 1e-9) & (g < 0))
+            held = ((qb <= lo + 1e-9) & (g > 0)) | ((qb >= hi - 1e-9) & (g < 0))
             if held.any():
                 free = (~held).astype(float)
                 H = H * free[:, :, None] * free[:, None, :] + eye * held[:, :, None]
                 g = g * free
             step = np.clip(-np.linalg.solve(H, g[..., None])[..., 0], -self.max_step, self.max_step)
-            new = self.state(np.clip(qb + step, self.lo, self.hi), q0, params)
+            new = self.state(np.clip(qb + step, lo, hi), q0, params)
             better = new["cost"] <= best["cost"]
             lam = np.where(better, lam / 3.0, lam * 4.0)
             for k in best:
