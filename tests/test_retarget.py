@@ -301,13 +301,13 @@ def test_latent_adam_streaming_matches_offline(twoarm, tiny_ckpt, clip):
 @pytest.mark.parametrize("rate_box", ["arms", "all"])
 def test_refined_arms_stay_within_one_frames_reach(twoarm, tiny_ckpt, rate_box):
     """The method's own output (before the motion limiter) moves the boxed joints within their velocity and
-    acceleration limits from frame to frame, even on a clip faster than the robot."""
+    acceleration limits from frame to frame, even on a clip faster than the robot (no escape from the box)."""
     from dextele.retarget.limiter import MotionLimits
 
     path, _ = tiny_ckpt
     fast = synthesize(6.0, 10.0, seed=9, noise=0.002).replace(fps=30.0)  # the motion of 6 s played in 2 s
     lim = MotionLimits.from_robot(twoarm)
-    rt = SAGGCNRetargeter(twoarm, checkpoint=path, rate_box=rate_box)
+    rt = SAGGCNRetargeter(twoarm, checkpoint=path, rate_box=rate_box, rate_box_escape=0.0)
     q = rt.retarget(fast)
     v = np.diff(q, axis=0) * fast.fps
     a = np.diff(v, axis=0) * fast.fps

@@ -30,6 +30,8 @@ decoder starts at the neutral pose, and the refinement (v2) or latent optimisati
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 
@@ -49,6 +51,8 @@ DEFAULTS = {
     "prior": 1.0,           # gauss-newton: pull towards the decoded pose [1/rad^2]
     "gn_weights": {},       # gauss-newton: loss-term weights overriding the method's
     "gn_starts": "both",    # gauss-newton: refine both starts, previous solution and decoded pose ("best": the better)
+    "rate_box_scale": 1.0,  # gauss-newton: the box's velocity and acceleration bounds x this
+    "rate_box_escape": 0.8,  # gauss-newton: leave the box for the decoded pose refined outside it at < this x cost
     "rate_box": "arms",     # gauss-newton: joints kept within one frame's velocity/acceleration reach ("all", "none")
     # latent-adam (v1) and training-time options
     "iters": 300,           # offline latent iterations
@@ -144,6 +148,9 @@ class LatentRetargeter(Retargeter):
         self.neutral = torch.as_tensor(robot.neutral, dtype=torch.float32)
         self.max_velocity = torch.as_tensor(robot.max_velocity, dtype=torch.float32)
         self.motion_limits = MotionLimits.from_robot(robot)
+        k = float(self.cfg["rate_box_scale"])
+        self._box_limits = dataclasses.replace(self.motion_limits, max_velocity=k * self.motion_limits.max_velocity,
+                                               max_acceleration=k * self.motion_limits.max_acceleration)
         self.slices = robot.descriptor.joint_slices()
         self._arm_mask = np.zeros(self.kin.n, dtype=bool)
         for part in ("left_arm", "right_arm"):
@@ -227,29 +234,39 @@ class LatentRetargeter(Retargeter):
         from a local minimum the warm start is stuck in); both are refined and the lower cost wins
         (``gn_starts="best"``: only the better start is refined).
 
-        With ``rate_box`` ("arms": the arm joints, "all": every joint) the joints stay in the box that the
-        robot can reach from the previous solution in one frame (:func:`~dextele.retarget.limiter.velocity_bounds`: the motion limiter's velocity,
-        acceleration and braking bounds). The refinement spends the rate budget where
-        the loss gains most (the wrist orientation kept by the other joints), instead of the limiter clipping
-        a finished pose joint by joint afterwards). The hands are left to the limiter by default: their
-        fingers are independent joints, so clipping them after the fact costs nothing in the hand frame, and
-        the offline limiter can anticipate (zero phase) where a causal box cannot."""
+        With ``rate_box`` ("arms": the arm joints, "all": every joint) the joints of a part tracked in this
+        and the previous frame stay in the box the robot can reach from the previous solution in one frame
+        (:func:`~dextele.retarget.limiter.velocity_bounds`: the motion limiter's velocity, acceleration and
+        braking bounds, × ``rate_box_scale``). The refinement then spends the rate budget where the loss
+        gains most (the wrist orientation kept by the other joints) instead of the limiter clipping a
+        finished pose joint by joint. A part that (re)appears starts free. The box can hold the tracker in a
+        solution the human has left (another elbow or wrist branch): the decoded pose is also refined
+        outside the box, and taken when its cost is below ``rate_box_escape`` × the boxed one (a jump the
+        limiter then smooths). The hands are left to the limiter by default: their joints are independent,
+        so clipping them after the fact costs nothing in the hand frame, and the offline limiter can
+        anticipate (zero phase) where a causal box cannot."""
         ref, p = self.refiner, params.copy()
         if track is None:
             q, cost = ref.refine(q_dec[None], p[:, None], self.cfg["gn_cold_iters"])
             k = int(np.argmin(cost))
             # at rest, as the motion limiter assumes of a first command
-            return q[k], {"q": q[k], "v": np.zeros(self.kin.n), "prev": ref.prev_columns(ref.last_arm[k], params)}
+            return q[k], {"q": q[k], "v": np.zeros(self.kin.n), "tracked": self._tracked_joints(params),
+                          "prev": ref.prev_columns(ref.last_arm[k], params)}
         p[ref.prev_slice] = track["prev"]
         p = p[:, None]
         q_dec = q_dec[None]
         lo, hi = ref.lo, ref.hi
+        tracked = self._tracked_joints(params)
+        boxed = np.zeros(self.kin.n, dtype=bool)
         if self.cfg["rate_box"] != "none":
-            dt, q_prev = 1.0 / float(fps), track["q"]
-            v_lo, v_hi = velocity_bounds(q_prev, track["v"], self.motion_limits, dt)
-            lo, hi = np.clip(q_prev + v_lo * dt, ref.lo, ref.hi), np.clip(q_prev + v_hi * dt, ref.lo, ref.hi)
+            # a part tracked now and in the previous frame; one that (re)appears starts free, like a cold start
+            boxed = tracked & track["tracked"]
             if self.cfg["rate_box"] == "arms":  # the hands free: the limiter alone bounds them
-                lo, hi = np.where(self._arm_mask, lo, ref.lo), np.where(self._arm_mask, hi, ref.hi)
+                boxed &= self._arm_mask
+            dt, q_prev = 1.0 / float(fps), track["q"]
+            v_lo, v_hi = velocity_bounds(q_prev, track["v"], self._box_limits, dt)
+            lo = np.where(boxed, np.clip(q_prev + v_lo * dt, ref.lo, ref.hi), ref.lo)
+            hi = np.where(boxed, np.clip(q_prev + v_hi * dt, ref.lo, ref.hi), ref.hi)
         starts = np.clip(np.stack([track["q"], q_dec[0]]), lo, hi)
         both = ref.state(starts, np.repeat(q_dec, 2, 0), np.repeat(p, 2, axis=1))
         if self.cfg["gn_starts"] == "both":
@@ -260,8 +277,22 @@ class LatentRetargeter(Retargeter):
             q, cost = ref.refine(q_dec, p, self.cfg["gn_iters"], start={n: v[k:k + 1] for n, v in both.items()},
                                  lo=lo, hi=hi)
         k = int(np.argmin(cost))
-        v = (q[k] - track["q"]) * float(fps)
-        return q[k], {"q": q[k], "v": v, "prev": ref.prev_columns(ref.last_arm[k], params)}
+        arm = ref.last_arm[k]
+        escape = self.cfg["rate_box_escape"]
+        if boxed.any() and escape > 0:  # the decoded pose refined outside the box (see above)
+            q_free, c_free = ref.refine(q_dec, p, self.cfg["gn_iters"], q_start=q_dec)
+            if c_free[0] < escape * cost[k]:
+                q, cost, k, boxed, arm = q_free, c_free, 0, np.zeros_like(boxed), ref.last_arm[0]
+        v = np.where(boxed, (q[k] - track["q"]) * float(fps), 0.0)  # a free joint: at rest, as after a hold
+        return q[k], {"q": q[k], "v": v, "tracked": tracked, "prev": ref.prev_columns(arm, params)}
+
+    def _tracked_joints(self, params: np.ndarray) -> np.ndarray:
+        """[N] bool: joints of the parts present in a frame (its :meth:`~GaussNewtonRefiner.pack` column)."""
+        valid = self.refiner.part_valid(params)
+        out = np.zeros(self.kin.n, dtype=bool)
+        for part, sl in self.slices.items():
+            out[sl] = valid[part]
+        return out
 
     def optimise(self, z0: torch.Tensor, tg, iters: int, lr: float, prev=None, rate=None) -> torch.Tensor:
         """Adam on the latent codes ``z0`` [B, N, Z] (per joint) or [B, 4, Z] (per part) for at most ``iters`` iterations (early stop after

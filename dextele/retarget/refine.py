@@ -279,6 +279,14 @@ class GaussNewtonRefiner:
                 np.reshape(prev_valid, (B, 2)).astype(float)]
         return np.concatenate(cols, axis=1).T
 
+    def part_valid(self, params: np.ndarray) -> dict[str, bool]:
+        """Which parts a frame's parameter vector [P] has: ``{"left_arm", "right_arm", "left_hand",
+        "right_hand"}`` (a hand counts when its finger points are present)."""
+        F = self.n_fingers
+        arm, fingers = params[18:20], params[38 + 8 * F:40 + 8 * F]
+        return {"left_arm": bool(arm[0]), "right_arm": bool(arm[1]), "left_hand": bool(fingers[0]),
+                "right_hand": bool(fingers[1])}
+
     def prev_columns(self, arm: np.ndarray, params: np.ndarray) -> np.ndarray:
         """The :attr:`prev_slice` entries for the frame after one whose robot arm points are ``arm``
         [2, 3, 3] and whose parameter vector is ``params`` [P]: its elbow/wrist, their targets, validity."""
