@@ -16,7 +16,7 @@ from pathlib import Path
 
 from click.testing import CliRunner
 
-from dextele.cli import main
+from dextele.cli import cli
 from dextele.retarget.cli import evaluate_methods, resolve_robot
 from dextele.retarget.train import held_out_clips
 
@@ -46,7 +46,7 @@ def main_():
         spent = 0.0
         for epochs in (int(e) for e in args.epochs.split(",")):
             start = time.perf_counter()
-            res = CliRunner().invoke(main, ["train", *where, "-o", str(ckpt), "--epochs", str(epochs),
+            res = CliRunner().invoke(cli, ["train", *where, "-o", str(ckpt), "--epochs", str(epochs),
                                             "--steps-per-epoch", "60", "--hidden", "48", "--threads",
                                             str(args.threads), "--quiet", "--resume"])
             if res.exit_code != 0:
