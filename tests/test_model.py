@@ -14,10 +14,15 @@ import torch.nn.functional as F
 from dextele.motion.synth import synthesize
 from dextele.retarget.checkpoint import load_checkpoint
 from dextele.retarget.graphs import ROBOT_NODE_DIM, RobotGraph, human_edges, human_graphs, robot_graph
-from dextele.retarget.model import NeighbourTable, SAGDecoder, build_model
+from dextele.retarget.model import NeighbourTable, SAGDecoder, SAGEncoder
 from dextele.robot import load_robot
 
 TINY = {"hidden": 16, "latent": 8}
+
+
+def _build(graph, neutral, hidden=64, latent=32):
+    """The SAG-GCN encoder and decoder for one robot graph."""
+    return SAGEncoder(hidden, latent), SAGDecoder(graph, neutral, hidden, latent)
 
 
 # ---- reference: batch-major [B, n, F], one edge at a time, one softmax per node ---------------------------
@@ -97,7 +102,7 @@ def frames():
 def tiny(twoarm):
     torch.manual_seed(0)
     graph = robot_graph(twoarm.kinematics())
-    enc, dec = build_model("sag-gcn", graph, torch.as_tensor(twoarm.neutral, dtype=torch.float32), **TINY)
+    enc, dec = _build(graph, torch.as_tensor(twoarm.neutral, dtype=torch.float32), **TINY)
     return enc, dec, graph
 
 
@@ -140,7 +145,7 @@ def test_bundled_checkpoints_give_the_reference_outputs(robot, frames):
     kin = r.kinematics()
     state = load_checkpoint(_bundled(robot), kin, "sag-gcn")
     graph = robot_graph(kin)
-    enc, dec = build_model("sag-gcn", graph, torch.as_tensor(r.neutral, dtype=torch.float32), **state["config"])
+    enc, dec = _build(graph, torch.as_tensor(r.neutral, dtype=torch.float32), **state["config"])
     for mod, key in ((enc, "encoder"), (dec, "decoder")):
         assert list(mod.state_dict()) == list(state[key])  # same keys, same order
         assert [k for k, _ in mod.named_parameters()] == [k for k in state[key] if k in dict(mod.named_parameters())]
@@ -207,7 +212,7 @@ def test_frozen_modules_follow_weight_changes(twoarm, frames):
     torch.manual_seed(2)
     graph = robot_graph(twoarm.kinematics())
     neutral = torch.as_tensor(twoarm.neutral, dtype=torch.float32)
-    enc, dec = build_model("sag-gcn", graph, neutral, **TINY)
+    enc, dec = _build(graph, neutral, **TINY)
     _freeze(enc, dec)
     arm, hand = frames.arm[:2], frames.hand[:2]
 
@@ -224,7 +229,7 @@ def test_frozen_modules_follow_weight_changes(twoarm, frames):
         enc.fuse.sbb.phi2.lins[0].bias.add_(0.5)
     q1 = check()
     assert (q1 - q0).abs().max() > 1e-4
-    other_enc, other_dec = build_model("sag-gcn", graph, neutral, **TINY)
+    other_enc, other_dec = _build(graph, neutral, **TINY)
     enc.load_state_dict(other_enc.state_dict())
     dec.load_state_dict(other_dec.state_dict(), assign=True)  # new parameter objects
     _freeze(enc, dec)

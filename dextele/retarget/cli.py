@@ -244,9 +244,12 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
     # each clip mapped into the robot's frame once, for every method and both trajectories
     targets = [map_to_robot(motion, kin) for _, motion in clips]
     clean_targets = {name: map_to_robot(m, kin) for name, m in (clean or {}).items()}
+    from dextele.retarget.api import trainable_methods
+
+    learned = trainable_methods()
     table = {}
     for method in methods:
-        rt = make_retargeter(method, robot, checkpoint if method != "ik" else None, limit=limit)
+        rt = make_retargeter(method, robot, checkpoint if method in learned else None, limit=limit)
         sums, weights, seconds, frames = {}, {}, 0.0, 0
         safety = {k: 0 for k in SAFETY_COUNTS} | {"binds": 0.0, "raw_max_jump": 0.0, "max_jump": 0.0}
 
@@ -366,7 +369,9 @@ def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds,
         source = f"{clips} held-out synthetic clips of {seconds:g} s"
     robot = resolve_robot(robot_name, robot_paths)
     methods = list(methods) or get_registry().names("retarget_method")
-    if checkpoint and len([m for m in methods if m != "ik"]) > 1:
+    from dextele.retarget.api import trainable_methods
+
+    if checkpoint and len(set(methods) & set(trainable_methods())) > 1:
         raise InputError("--checkpoint: given with several learned methods; expected one --method with it")
     table = evaluate_methods(robot, motions, methods, checkpoint, limit=not no_limit, clean=clean, streaming=streaming)
     mode = "streaming" if streaming else "offline"

@@ -267,22 +267,25 @@ class LatentRetargeter(Retargeter):
             v_lo, v_hi = velocity_bounds(q_prev, track["v"], self._box_limits, dt)
             lo = np.where(boxed, np.clip(q_prev + v_lo * dt, ref.lo, ref.hi), ref.lo)
             hi = np.where(boxed, np.clip(q_prev + v_hi * dt, ref.lo, ref.hi), ref.hi)
-        starts = np.clip(np.stack([track["q"], q_dec[0]]), lo, hi)
-        both = ref.state(starts, np.repeat(q_dec, 2, 0), np.repeat(p, 2, axis=1))
-        if self.cfg["gn_starts"] == "both":
-            q, cost = ref.refine(np.repeat(q_dec, 2, 0), np.repeat(p, 2, axis=1), self.cfg["gn_iters"], start=both,
-                                 lo=lo, hi=hi)
-        else:
-            k = int(np.argmin(both["cost"]))
-            q, cost = ref.refine(q_dec, p, self.cfg["gn_iters"], start={n: v[k:k + 1] for n, v in both.items()},
-                                 lo=lo, hi=hi)
-        k = int(np.argmin(cost))
+        # rows: the previous solution and the decoded pose in the box, and (escape) the decoded pose outside it;
+        # one batched refinement for all of them
+        escape = self.cfg["rate_box_escape"] if boxed.any() else 0.0
+        lo, hi = np.stack([lo, lo, ref.lo]), np.stack([hi, hi, ref.hi])
+        rows = [0, 1, 2] if escape > 0 else [0, 1]
+        lo, hi = lo[rows], hi[rows]
+        starts = np.clip(np.stack([track["q"], q_dec[0], q_dec[0]])[rows], lo, hi)
+        n = len(rows)
+        q0, pp = np.repeat(q_dec, n, 0), np.repeat(p, n, axis=1)
+        first = ref.state(starts, q0, pp)
+        if self.cfg["gn_starts"] == "best":  # only the better boxed start (and the escape row) refined
+            keep = [int(np.argmin(first["cost"][:2]))] + rows[2:]
+            first, q0, pp, lo, hi = {k: v[keep] for k, v in first.items()}, q0[keep], pp[:, keep], lo[keep], hi[keep]
+        q, cost = ref.refine(q0, pp, self.cfg["gn_iters"], start=first, lo=lo, hi=hi)
+        n_box = len(q) - (1 if escape > 0 else 0)
+        k = int(np.argmin(cost[:n_box]))
+        if escape > 0 and cost[-1] < escape * cost[k]:  # outside the box (see above)
+            k, boxed = len(q) - 1, np.zeros_like(boxed)
         arm = ref.last_arm[k]
-        escape = self.cfg["rate_box_escape"]
-        if boxed.any() and escape > 0:  # the decoded pose refined outside the box (see above)
-            q_free, c_free = ref.refine(q_dec, p, self.cfg["gn_iters"], q_start=q_dec)
-            if c_free[0] < escape * cost[k]:
-                q, cost, k, boxed, arm = q_free, c_free, 0, np.zeros_like(boxed), ref.last_arm[0]
         v = np.where(boxed, (q[k] - track["q"]) * float(fps), 0.0)  # a free joint: at rest, as after a hold
         return q[k], {"q": q[k], "v": v, "tracked": tracked, "prev": ref.prev_columns(arm, params)}
 

@@ -616,13 +616,3 @@ class GCNDecoder(_RobotDecoderBase):
         for conv in self.convs:
             h = torch.relu(conv(h, ei))
         return self._squash(self.out(h).view(B, self.n))
-
-
-ARCHITECTURES = {"sag-gcn": (SAGEncoder, SAGDecoder), "nlo": (GCNEncoder, GCNDecoder)}
-
-
-def build_model(method: str, graph: RobotGraph, neutral: torch.Tensor, hidden: int = 64,
-                latent: int = 32) -> tuple[nn.Module, nn.Module]:
-    """Encoder and decoder of ``method`` (``sag-gcn`` or ``nlo``) for one robot graph."""
-    enc_cls, dec_cls = ARCHITECTURES[method]
-    return enc_cls(hidden, latent), dec_cls(graph, neutral, hidden, latent)
