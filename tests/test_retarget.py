@@ -319,9 +319,11 @@ def test_refined_arms_stay_within_one_frames_reach(twoarm, tiny_ckpt, rate_box):
 
 
 def test_gauss_newton_options_are_checked(twoarm):
-    for bad in ({"rate_box": "legs"}, {"gn_starts": "all"}, {"refine": "lbfgs"}):
+    for bad in ({"rate_box": "legs"}, {"gn_starts": "all"}, {"refine": "lbfgs"}, {"rate_box_scale": 0}):
         with pytest.raises(RetargetError, match=list(bad)[0]):
             SAGGCNRetargeter(twoarm, checkpoint=False, **bad)
+    with pytest.raises(RetargetError, match="refine_weights"):  # NLO's terms are not the refiner's
+        NLORetargeter(twoarm, checkpoint=False, refine="gauss-newton")
 
 
 def test_missing_parts_hold_the_neutral_pose(twoarm, tiny_ckpt, clip):

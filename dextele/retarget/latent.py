@@ -139,6 +139,11 @@ class LatentRetargeter(Retargeter):
             raise RetargetError(f"{self.name}: gn_starts: got {self.cfg['gn_starts']!r}; expected 'both' or 'best'")
         if self.cfg["refine"] not in ("gauss-newton", "latent-adam"):
             raise RetargetError(f"{self.name}: refine: got {self.cfg['refine']!r}; expected 'gauss-newton' or 'latent-adam'")
+        if self.cfg["refine"] == "gauss-newton" and not self.refine_weights:
+            raise RetargetError(f"{self.name}: refine: 'gauss-newton' needs the method's refine_weights (it has "
+                                f"none); expected refine='latent-adam'")
+        if not float(self.cfg["rate_box_scale"]) > 0:
+            raise RetargetError(f"{self.name}: rate_box_scale: got {self.cfg['rate_box_scale']!r}; expected a number > 0")
         self.refiner = None
         if self.cfg["refine"] == "gauss-newton":
             from dextele.retarget.refine import GaussNewtonRefiner

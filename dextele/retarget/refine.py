@@ -141,7 +141,6 @@ class GaussNewtonRefiner:
         # parameters of one frame, in the order of :meth:`pack`
         sizes = {"arm": 18, "arm_valid": 2, "hand_rot": 18, "finger_dir": 6 * F, "finger_angle": 2 * F,
                  "finger_valid": 2, "prev_arm": 12, "prev_hat": 12, "prev_valid": 2}
-        self._sizes = sizes
         start = sum(v for k, v in sizes.items() if not k.startswith("prev"))
         self.prev_slice = slice(start, start + 26)  # the previous frame's columns of a parameter vector
         par = ca.SX.sym("p", sum(sizes.values()))
@@ -152,6 +151,8 @@ class GaussNewtonRefiner:
         ai = loss.arm_idx.tolist()
         R_wh = loss.R_wrist_hand.double().numpy()
         sq = {t: float(np.sqrt(self.w[t])) for t in TERMS}
+        if not any(sq[t] for t in TERMS if t != "col"):
+            raise ValueError("GaussNewtonRefiner: every loss-term weight is 0; expected a weight for ee, ori, ...")
         res, arm_out = [], []
         for s in range(2):
             sh, el, wr = (pos[i] for i in ai[s])
@@ -266,17 +267,13 @@ class GaussNewtonRefiner:
         return self._mapped[B]
 
     # ---- parameters ------------------------------------------------------------------------------
-    def pack(self, tg, prev_arm=None, prev_hat=None, prev_valid=None) -> np.ndarray:
-        """Parameter columns [P, B] of B frames' :class:`~dextele.retarget.losses.Targets`, with the previous
-        frame's robot elbow/wrist ``prev_arm`` [B, 2, 2, 3], their targets ``prev_hat`` and ``prev_valid``
-        [B, 2] (None: no dynamics term)."""
+    def pack(self, tg) -> np.ndarray:
+        """Parameter columns [P, B] of B frames' :class:`~dextele.retarget.losses.Targets`; the previous
+        frame's entries (:attr:`prev_slice`, set with :meth:`prev_columns`) are zero: no dynamics term."""
         B = tg.T
         f = lambda x: x.detach().double().numpy().reshape(B, -1)  # noqa: E731
-        if prev_arm is None:
-            prev_arm, prev_hat, prev_valid = np.zeros((B, 12)), np.zeros((B, 12)), np.zeros((B, 2))
         cols = [f(tg.arm), f(tg.arm_valid.float()), f(tg.hand_rot), f(tg.finger_dir), f(tg.finger_angle),
-                f(tg.finger_valid.float()), np.reshape(prev_arm, (B, 12)), np.reshape(prev_hat, (B, 12)),
-                np.reshape(prev_valid, (B, 2)).astype(float)]
+                f(tg.finger_valid.float()), np.zeros((B, 26))]
         return np.concatenate(cols, axis=1).T
 
     def part_valid(self, params: np.ndarray) -> dict[str, bool]:
