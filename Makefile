@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 
 .PHONY: demo test install clean
 
-# Heavy dependencies first, pinned to what installs on CPU-only machines (see README "Installing"):
+# Heavy dependencies first, pinned to what installs on CPU-only machines (see README "Quick start"):
 # torch's CPU wheel before anything that pulls torch, and pin + placo together.
 $(VENV)/.deps: pyproject.toml
 	python3 -m venv $(VENV)

@@ -175,7 +175,8 @@ def robots_show(name, robot_paths, as_json) -> None:
 
 @robots_group.command("validate")
 @click.argument("path", type=click.Path())
-def robots_validate(path) -> None:
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+def robots_validate(path, as_json) -> None:
     """Validate a robot folder or robot.yaml against its URDF, and that the URDF's meshes resolve
     (exit 0 'ok: NAME', exit 2 with the error)."""
     from dextele.robot import load_descriptor
@@ -184,6 +185,12 @@ def robots_validate(path) -> None:
     robot = load_descriptor(path)
     check_meshes(robot.urdf_path, robot.folder)
     robot.kinematics()
+    if as_json:
+        summary = robot.summary()
+        echo_json({"name": robot.name, "valid": True, "folder": summary["folder"], "urdf": summary["urdf"],
+                   "dof": summary["dof"], "mimic": len(summary["mimic"]),
+                   "collision_capsules": summary["collision_capsules"]})
+        return
     click.echo(f"ok: {robot.name}")
 
 

@@ -32,8 +32,8 @@ DEMO_METHODS = ("sag-gcn", "ik", "nlo")
               help="Human motion file (default: the bundled synthetic clip).")
 @click.option("--video", type=click.Path(dir_okay=False), default=None,
               help="Capture the human motion from this video first (needs the capture extra).")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="out/demo", show_default=True,
-              help="Folder for the outputs.")
+@click.option("-o", "--output", "--out", "out_dir", type=click.Path(file_okay=False), default="out/demo",
+              show_default=True, help="Folder for the outputs.")
 @click.option("--methods", default=",".join(DEMO_METHODS), show_default=True, help="Comma-separated methods.")
 @click.option("--render/--no-render", default=True, show_default=True, help="Write the side-by-side video.")
 @click.option("--grasp/--no-grasp", default=True, show_default=True, help="Run the grasp simulation.")

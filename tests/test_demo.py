@@ -20,3 +20,12 @@ def test_demo_retargets_the_bundled_clip_and_grasps(tmp_path):
     assert report["grasp"]["target_g"] == 300.0 and report["grasp"]["object"] == "water bottle"
     assert (tmp_path / "grasp_water-bottle.png").stat().st_size > 0
     assert json.loads((tmp_path / "yumi_metrics.json").read_text())["methods"]["ik"]["mpjpe"] == row["mpjpe"]
+
+
+def test_demo_output_option_takes_o_output_and_out(tmp_path):
+    from dextele.demo import demo_cmd
+
+    for flag in ("-o", "--output", "--out"):
+        ctx = demo_cmd.make_context("demo", [flag, str(tmp_path), "--no-render"])
+        assert ctx.params["out_dir"] == str(tmp_path), flag
+    assert demo_cmd.make_context("demo", []).params["out_dir"] == "out/demo"

@@ -125,6 +125,15 @@ def test_unknown_robot_lists_choices(twoarm_dir):
     assert "twoarm" in out.stderr
 
 
+def test_unknown_robot_points_to_robot_path():
+    for command in ("show", "hand-frame"):
+        out = _dextele("robots", command, "nosuchrobot")
+        assert out.returncode == 2
+        line = out.stderr.strip()
+        assert "\n" not in line and line.startswith("Error: unknown robot 'nosuchrobot'; available: "), line
+        assert line.endswith("; for a robot folder of your own, pass --robot-path DIR (or set DEXTELE_ROBOT_PATH)")
+
+
 def test_robot_path_that_holds_no_robot(tmp_path):
     out = _dextele("plugins", "--robot-path", str(tmp_path))
     assert out.returncode == 2

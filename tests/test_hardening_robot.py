@@ -7,6 +7,7 @@ attributes at random and checks the contract. Hang cases run in a subprocess wit
 fail to load are switched off with ``DEXTELE_DISABLE_PLUGINS``.
 """
 
+import json
 import math
 import os
 import re
@@ -85,6 +86,21 @@ def _accepted_or_refused(folder: Path, capfd) -> int:
 
 def test_fixture_validates(capfd):
     assert _validate(FIXTURE, capfd) == (0, "ok: twoarm\n")
+
+
+def test_validate_json(tmp_path):
+    result = CliRunner().invoke(cli, ["robots", "validate", str(FIXTURE), "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    assert report["name"] == "twoarm" and report["valid"] is True and report["folder"] == str(FIXTURE)
+    assert report["dof"] == {"left_arm": 4, "right_arm": 4, "left_hand": 2, "right_hand": 2, "total": 12}
+    assert report["mimic"] == 4 and report["collision_capsules"] == 2
+    inverted = '<limit lower="2.0" upper="-2.0" effort="10" velocity="2"/>'
+    folder = _robot(tmp_path, urdf_text=_sub(URDF_TEXT, LIMIT, inverted))
+    result = CliRunner().invoke(cli, ["robots", "validate", str(folder), "--json"])
+    lines = result.output.strip().splitlines()
+    assert result.exit_code == 2 and len(lines) == 1, result.output
+    assert lines[0].startswith(f"Error: {folder / 'twoarm.urdf'}: "), result.output
 
 
 # ---- robot.yaml: named classes ------------------------------------------------------------------------

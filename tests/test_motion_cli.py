@@ -44,3 +44,19 @@ def test_convert_and_bad_input(tmp_path, capsys):
         assert exc.code == 2
     err = capsys.readouterr().err
     assert err.startswith("Error: ") and str(bad) in err and err.count("\n") == 1
+
+
+def test_info_says_what_is_absent_instead_of_none(tmp_path):
+    from dextele.motion import save_motion
+    from dextele.motion.synth import synthesize
+
+    motion = synthesize(2, 20, 4)
+    hand = motion.arrays()["left_hand_pos"]
+    hand[:] = np.nan
+    path = tmp_path / "no_left_hand.npz"
+    save_motion(motion.replace(left_hand_pos=hand, meta={}), path)  # no source recorded either
+    out = _run("motion", "info", str(path)).output
+    assert "None" not in out, out
+    assert "source not recorded" in out and "left_hand 40" in out and "hand missing" in out
+    info = json.loads(_run("motion", "info", str(path), "--json").output)
+    assert info["source"] is None and info["left"]["hand_length_m"] is None and info["missing"]["left_hand"] == 40

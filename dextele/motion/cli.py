@@ -57,7 +57,8 @@ def info_cmd(file, as_json) -> None:
     if as_json:
         echo_json(s)
         return
-    click.echo(f"{file}: {s['frames']} frames at {s['fps']:g} fps ({s['duration_s']:.2f} s), source {s['source']}")
+    source = s["source"] if s["source"] is not None else "not recorded"
+    click.echo(f"{file}: {s['frames']} frames at {s['fps']:g} fps ({s['duration_s']:.2f} s), source {source}")
     click.echo("  missing frames: " + ", ".join(f"{p} {n}" for p, n in s["missing"].items()))
     c = s["conditioning"]
     click.echo(f"  {'repaired frames' if c['recorded'] else 'not conditioned; conditioning would repair'}: "

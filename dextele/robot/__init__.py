@@ -22,10 +22,16 @@ def load_robot(name_or_path: str | os.PathLike, robot_paths: Iterable[str | os.P
         PluginError: unknown name (the message lists the available robots).
         DescriptorError: the descriptor is invalid.
     """
-    from dextele.plugins import get_registry
+    from dextele.errors import PluginError
+    from dextele.plugins import ROBOT_PATH_ENV, get_registry
 
     candidate = Path(name_or_path).expanduser()
     if candidate.is_dir() or candidate.suffix in (".yaml", ".yml"):
         return load_descriptor(candidate)
-    info = get_registry(robot_paths).get("robot", str(name_or_path))
+    registry = get_registry(robot_paths)
+    try:
+        info = registry.get("robot", str(name_or_path))
+    except PluginError as exc:  # an unknown name: say where a robot of one's own comes from
+        raise PluginError(f"{exc}; for a robot folder of your own, pass --robot-path DIR "
+                          f"(or set {ROBOT_PATH_ENV})") from None
     return load_descriptor(info.value)
