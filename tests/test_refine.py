@@ -56,8 +56,7 @@ def test_gradient_matches_finite_differences(setup):
     for trial in range(40):
         q = _random_q(robot, rng)[None]
         _, g, cost, _ = ref.evaluate(q, params)
-        colliding = ref._collision(q, ref._function(1)(q.T, params).full().T[:, kin.n ** 2 + kin.n + 19:]
-                                   .reshape(1, ref._n_caps, 2, 3))[2][0] > 0
+        colliding = ref._collision(q, ref._outputs(q, params)[4])[2][0] > 0
         if trial > 2 and not colliding:
             continue
         h = 1e-6

@@ -11,7 +11,7 @@ import numpy as np
 from dextele.cli import echo_json, no_limit_option, robot_path_option
 from dextele.errors import InputError, MotionError
 from dextele.progress import advance, progress_bar
-from dextele.retarget.api import make_retargeter
+from dextele.retarget.api import make_retargeter, trainable_methods
 from dextele.retarget.limiter import MotionLimits, safety_report
 
 FINGER_COLUMNS = ("thumb", "index", "middle", "ring", "pinky")
@@ -244,8 +244,6 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
     # each clip mapped into the robot's frame once, for every method and both trajectories
     targets = [map_to_robot(motion, kin) for _, motion in clips]
     clean_targets = {name: map_to_robot(m, kin) for name, m in (clean or {}).items()}
-    from dextele.retarget.api import trainable_methods
-
     learned = trainable_methods()
     table = {}
     for method in methods:
@@ -369,8 +367,6 @@ def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds,
         source = f"{clips} held-out synthetic clips of {seconds:g} s"
     robot = resolve_robot(robot_name, robot_paths)
     methods = list(methods) or get_registry().names("retarget_method")
-    from dextele.retarget.api import trainable_methods
-
     if checkpoint and len(set(methods) & set(trainable_methods())) > 1:
         raise InputError("--checkpoint: given with several learned methods; expected one --method with it")
     table = evaluate_methods(robot, motions, methods, checkpoint, limit=not no_limit, clean=clean, streaming=streaming)

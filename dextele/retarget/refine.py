@@ -57,30 +57,27 @@ def _rodrigues(ca, axis: np.ndarray, theta):
 
 
 def _fk(ca, kin, q, frames: list[str]):
-    """SX positions and rotations of ``frames`` for actuated joints ``q`` (Pinocchio model, mimic map)."""
-    from dextele.robot.kinematics import TorchFK, _joint_axis_and_kind
+    """SX positions and rotations of ``frames`` for actuated joints ``q``: the map of
+    :class:`~dextele.robot.kinematics.TorchFK` (its joint axes, placements and mimic map) written in CasADi."""
+    from dextele.robot.kinematics import TorchFK
 
-    model = kin.model
-    theta = ca.mtimes(ca.DM(kin.A), q) + ca.DM(kin.b)
+    tf = TorchFK(kin.model, kin.A, kin.b, frames)  # float64 buffers
+    axes, prismatic = tf.axes.numpy(), tf.prismatic.numpy()
+    R_place, p_place = tf.R_place.numpy(), tf.p_place.numpy()
+    theta = ca.mtimes(ca.DM(tf.A.numpy()), q) + ca.DM(tf.b.numpy())
     R, p = {0: ca.SX.eye(3)}, {0: ca.SX.zeros(3)}
-    for j in range(1, model.njoints):
-        axis, kind = _joint_axis_and_kind(model.joints[j])
-        axis = axis / np.linalg.norm(axis)
-        pl = model.jointPlacements[j]
-        par = model.parents[j]
-        R_loc, p_loc = ca.DM(pl.rotation), ca.DM(pl.translation)
-        if kind == "prismatic":
-            p_loc = p_loc + ca.mtimes(ca.DM(pl.rotation), ca.DM(axis) * theta[j - 1])
+    for j in range(1, len(tf.parents)):
+        par, i = tf.parents[j], j - 1
+        R_loc, p_loc = ca.DM(R_place[i]), ca.DM(p_place[i])
+        if prismatic[i]:
+            p_loc = p_loc + ca.mtimes(ca.DM(R_place[i]), ca.DM(axes[i]) * theta[i])
         else:
-            R_loc = ca.mtimes(R_loc, _rodrigues(ca, axis, theta[j - 1]))
+            R_loc = ca.mtimes(R_loc, _rodrigues(ca, axes[i], theta[i]))
         R[j] = ca.mtimes(R[par], R_loc)
         p[j] = p[par] + ca.mtimes(R[par], p_loc)
-    pos, rot = [], []
-    for name in frames:
-        fr = model.frames[TorchFK.frame_id(model, name)]
-        j = fr.parentJoint
-        pos.append(p[j] + ca.mtimes(R[j], ca.DM(fr.placement.translation)))
-        rot.append(ca.mtimes(R[j], ca.DM(fr.placement.rotation)))
+    f_R, f_p = tf.f_R.numpy(), tf.f_p.numpy()
+    pos = [p[j] + ca.mtimes(R[j], ca.DM(f_p[k])) for k, j in enumerate(tf.frame_joints)]
+    rot = [ca.mtimes(R[j], ca.DM(f_R[k])) for k, j in enumerate(tf.frame_joints)]
     return pos, rot
 
 
@@ -132,21 +129,20 @@ class GaussNewtonRefiner:
 
     # ---- the expression graph --------------------------------------------------------------------
     def _build(self, loss, kin) -> None:
-        from dextele.robot.kinematics import PinocchioFK, TorchFK
+        from dextele.robot.kinematics import PinocchioFK
 
         ca = _casadi()
         F = self.n_fingers
         frames = list(loss.fk_small.frame_names)
         q = ca.SX.sym("q", self.n)
-        # parameters of one frame, in the order of :meth:`pack`
+        # parameters of one frame, in the order of :meth:`pack`; the previous frame's entries come last
         sizes = {"arm": 18, "arm_valid": 2, "hand_rot": 18, "finger_dir": 6 * F, "finger_angle": 2 * F,
                  "finger_valid": 2, "prev_arm": 12, "prev_hat": 12, "prev_valid": 2}
-        start = sum(v for k, v in sizes.items() if not k.startswith("prev"))
-        self.prev_slice = slice(start, start + 26)  # the previous frame's columns of a parameter vector
-        par = ca.SX.sym("p", sum(sizes.values()))
-        P, k = {}, 0
-        for name, size in sizes.items():
-            P[name], k = par[k:k + size], k + size
+        ends = np.cumsum(list(sizes.values()))
+        self._layout = {name: slice(int(e) - size, int(e)) for (name, size), e in zip(sizes.items(), ends)}
+        self.prev_slice = slice(self._layout["prev_arm"].start, int(ends[-1]))  # the previous frame's entries
+        par = ca.SX.sym("p", int(ends[-1]))
+        P = {name: par[sl] for name, sl in self._layout.items()}
         pos, rot = _fk(ca, kin, q, frames)
         ai = loss.arm_idx.tolist()
         R_wh = loss.R_wrist_hand.double().numpy()
@@ -196,12 +192,11 @@ class GaussNewtonRefiner:
         if self.has_collision:  # capsule end points out; the hinge is added per active pair (_collision)
             for f, a, b in zip(loss.cap_frame.tolist(), loss.cap_a.double().numpy(), loss.cap_b.double().numpy()):
                 caps += [pos[f] + ca.mtimes(rot[f], ca.DM(a)), pos[f] + ca.mtimes(rot[f], ca.DM(b))]
-            self._kin = kin
-            self._cap_fid = [TorchFK.frame_id(kin.model, frames[f]) for f in loss.cap_frame.tolist()]
-            self._A_v = PinocchioFK(kin, frames[:1])._A_v  # d model velocity / d actuated q
+            links = list(dict.fromkeys(loss.cap_frame.tolist()))
+            self._cap_fk = PinocchioFK(kin, [frames[f] for f in links])  # the capsules' links
+            self._cap_link = np.array([links.index(f) for f in loss.cap_frame.tolist()])  # capsule -> link row
             self._pairs = loss.pairs.numpy()
             self._radius = loss.cap_r.double().numpy()
-            self._n_caps = len(loss.cap_frame)
             # bounding spheres of the capsules: a pair whose spheres are apart cannot touch
             half = np.linalg.norm(loss.cap_a.double().numpy() - loss.cap_b.double().numpy(), axis=1) / 2
             i, j = self._pairs[:, 0], self._pairs[:, 1]
@@ -241,18 +236,9 @@ class GaussNewtonRefiner:
     def _point_jacobians(self, q: np.ndarray, caps: np.ndarray, points: np.ndarray) -> np.ndarray:
         """[K, 3, N] Jacobians of points [K, 3] fixed to the links of capsules ``caps`` [K] at pose ``q`` [N]:
         ``J_v − [c − p_link]× J_ω`` from Pinocchio's frame Jacobians of those links only."""
-        import pinocchio as pin
-
-        kin, model, data = self._kin, self._kin.model, self._kin.data
-        pin.computeJointJacobians(model, data, kin.pin_configuration(q))
-        pin.updateFramePlacements(model, data)
-        fids = [self._cap_fid[c] for c in caps]
-        unique = list(dict.fromkeys(fids))
-        row = {f: k for k, f in enumerate(unique)}
-        world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-        J = np.stack([pin.getFrameJacobian(model, data, f, world) for f in unique]) @ self._A_v  # [U, 6, N]
-        origin = np.stack([data.oMf[f].translation for f in unique])
-        idx = np.array([row[f] for f in fids])
+        rows = self._cap_link[caps]
+        unique, idx = np.unique(rows, return_inverse=True)
+        origin, _, J = self._cap_fk.frame_jacobians(q, unique)
         lever = points - origin[idx]  # [K, 3]
         return J[idx, :3] - np.cross(lever[:, :, None], J[idx, 3:], axis=1)
 
@@ -273,34 +259,39 @@ class GaussNewtonRefiner:
         B = tg.T
         f = lambda x: x.detach().double().numpy().reshape(B, -1)  # noqa: E731
         cols = [f(tg.arm), f(tg.arm_valid.float()), f(tg.hand_rot), f(tg.finger_dir), f(tg.finger_angle),
-                f(tg.finger_valid.float()), np.zeros((B, 26))]
+                f(tg.finger_valid.float()), np.zeros((B, self.prev_slice.stop - self.prev_slice.start))]
         return np.concatenate(cols, axis=1).T
 
     def part_valid(self, params: np.ndarray) -> dict[str, bool]:
         """Which parts a frame's parameter vector [P] has: ``{"left_arm", "right_arm", "left_hand",
         "right_hand"}`` (a hand counts when its finger points are present)."""
-        F = self.n_fingers
-        arm, fingers = params[18:20], params[38 + 8 * F:40 + 8 * F]
+        arm, fingers = params[self._layout["arm_valid"]], params[self._layout["finger_valid"]]
         return {"left_arm": bool(arm[0]), "right_arm": bool(arm[1]), "left_hand": bool(fingers[0]),
                 "right_hand": bool(fingers[1])}
 
     def prev_columns(self, arm: np.ndarray, params: np.ndarray) -> np.ndarray:
         """The :attr:`prev_slice` entries for the frame after one whose robot arm points are ``arm``
         [2, 3, 3] and whose parameter vector is ``params`` [P]: its elbow/wrist, their targets, validity."""
-        hat = params[:18].reshape(2, 3, 3)[:, 1:]
-        return np.concatenate([arm[:, 1:].reshape(-1), hat.reshape(-1), params[18:20]])
+        hat = params[self._layout["arm"]].reshape(2, 3, 3)[:, 1:]
+        return np.concatenate([arm[:, 1:].reshape(-1), hat.reshape(-1), params[self._layout["arm_valid"]]])
 
     def evaluate(self, q: np.ndarray, params: np.ndarray):
         """``(JᵀJ [B, N, N], Jᵀr [B, N], cost [B] (data terms), arm points [B, 2, 3, 3])`` at ``q`` [B, N]."""
-        B = q.shape[0]
-        n = self.n
+        H, g, c, arm, ends = self._outputs(q, params)
+        if self.has_collision:
+            Hc, gc, cc = self._collision(q, ends)
+            H, g, c = H + Hc, g + gc, c + cc
+        return H, g, c, arm
+
+    def _outputs(self, q: np.ndarray, params: np.ndarray):
+        """The CasADi function's outputs at ``q`` [B, N]: JᵀJ, Jᵀr and cost of the terms in the graph, the arm
+        points and (with collisions) the capsule end points [B, C, 2, 3]."""
+        B, n = q.shape[0], self.n
         out = self._function(B)(q.T, params).full().T  # [B, n² + n + 1 + 18 (+ 6 C)]
         H = out[:, :n * n].reshape(B, n, n)  # symmetric: column-major = row-major
         g, c, arm = out[:, n * n:n * n + n], out[:, n * n + n], out[:, n * n + n + 1:n * n + n + 19]
-        if self.has_collision:
-            Hc, gc, cc = self._collision(q, out[:, n * n + n + 19:].reshape(B, self._n_caps, 2, 3))
-            H, g, c = H + Hc, g + gc, c + cc
-        return H, g, c, arm.reshape(B, 2, 3, 3)
+        ends = out[:, n * n + n + 19:].reshape(B, -1, 2, 3) if self.has_collision else None
+        return H, g, c, arm.reshape(B, 2, 3, 3), ends
 
     # ---- the solve -------------------------------------------------------------------------------
     def refine(self, q0: np.ndarray, params: np.ndarray, iters: int, q_start: np.ndarray | None = None,

@@ -189,19 +189,31 @@ class PinocchioFK:
 
     def evaluate(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Positions [B, F, 3], rotations [B, F, 3, 3] and actuated Jacobians [B, F, 6, N] for ``q`` [B, N]."""
-        kin, model, data = self._kin, self._kin.model, self._kin.data
         B, F = q.shape[0], len(self._frame_ids)
-        pos, rot = np.empty((B, F, 3)), np.empty((B, F, 3, 3))
-        jac_v = np.empty((B, F, 6, model.nv))
-        world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        pos, rot, jac_v = np.empty((B, F, 3)), np.empty((B, F, 3, 3)), np.empty((B, F, 6, self._kin.model.nv))
         for b in range(B):
-            pin.computeJointJacobians(model, data, kin.pin_configuration(q[b]))
-            pin.updateFramePlacements(model, data)
-            for i, fid in enumerate(self._frame_ids):
-                oMf = data.oMf[fid]
-                pos[b, i], rot[b, i] = oMf.translation, oMf.rotation
-                jac_v[b, i] = pin.getFrameJacobian(model, data, fid, world)
+            self._fill(q[b], self._frame_ids, pos[b], rot[b], jac_v[b])
         return pos, rot, jac_v @ self._A_v
+
+    def frame_jacobians(self, q: np.ndarray, which) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions [K, 3], rotations [K, 3, 3] and actuated Jacobians [K, 6, N] (``LOCAL_WORLD_ALIGNED``)
+        of the frames ``which`` (indices into :attr:`frame_names`) at one configuration ``q`` [N]."""
+        fids = [self._frame_ids[i] for i in which]
+        K = len(fids)
+        pos, rot, jac_v = np.empty((K, 3)), np.empty((K, 3, 3)), np.empty((K, 6, self._kin.model.nv))
+        self._fill(q, fids, pos, rot, jac_v)
+        return pos, rot, jac_v @ self._A_v
+
+    def _fill(self, q: np.ndarray, fids, pos, rot, jac_v) -> None:
+        """Poses and model-velocity Jacobians of Pinocchio frames ``fids`` at ``q`` [N], into the arrays."""
+        kin, model, data = self._kin, self._kin.model, self._kin.data
+        pin.computeJointJacobians(model, data, kin.pin_configuration(q))
+        pin.updateFramePlacements(model, data)
+        world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        for i, fid in enumerate(fids):
+            oMf = data.oMf[fid]
+            pos[i], rot[i] = oMf.translation, oMf.rotation
+            jac_v[i] = pin.getFrameJacobian(model, data, fid, world)
 
 
 class _PinocchioFKFunction(torch.autograd.Function):
@@ -282,6 +294,8 @@ class TorchFK(nn.Module):
         offsets = np.cumsum([0, 1] + [len(js) for js in levels])
         self._frame_slot = torch.as_tensor([offsets[order[j][0]] + order[j][1] for j in f_joint])
         self.n_actuated = A.shape[1]
+        self.parents = [0] + parent  # parent joint of each model joint (the universe, joint 0, is its own)
+        self.frame_joints = f_joint  # parent joint of each frame
 
     @staticmethod
     def frame_id(model: pin.Model, name: str) -> int:
