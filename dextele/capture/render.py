@@ -23,11 +23,12 @@ from dextele.cli import echo_json, robot_path_option
 from dextele.errors import InputError, require
 from dextele.io import atomic_path
 from dextele.motion.skeleton import FINGER_CHAINS
+from dextele.style import SIDE_RGBA
 from dextele.trajectory import Trajectory, TrajectoryError, load_trajectory
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
-LEFT_RGBA = (0.95, 0.45, 0.15, 1.0)
-RIGHT_RGBA = (0.15, 0.55, 0.95, 1.0)
+LEFT_RGBA = SIDE_RGBA["left"]
+RIGHT_RGBA = SIDE_RGBA["right"]
 ARM_RADIUS, HAND_RADIUS = 0.014, 0.005
 # Bones of the 21-point hand (MediaPipe order): each finger from the wrist, and the knuckle line.
 HAND_BONES = [bone for chain in FINGER_CHAINS.values() for bone in zip((0, *chain), chain)] + \

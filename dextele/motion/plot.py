@@ -8,8 +8,9 @@ import numpy as np
 
 from dextele.motion.format import SIDES, Motion
 from dextele.motion.skeleton import FINGER_CHAINS
+from dextele.style import SIDE_RGBA, side_hex
 
-_COLORS = {"left": "tab:blue", "right": "tab:red"}
+_COLORS = {side: side_hex(side) for side in SIDE_RGBA}
 
 
 def draw_skeleton(ax, motion: Motion, t: int, frames: bool = False, axis_length: float = 0.06) -> None:
