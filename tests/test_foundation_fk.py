@@ -1,5 +1,7 @@
 """The torch FK equals Pinocchio's, and its gradient equals finite differences."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -144,8 +146,35 @@ def test_hand_frame_command_rpy_round_trip_and_bad_hand(twoarm_dir):
     out = subprocess.run([sys.executable, "-m", "dextele.cli", "robots", "hand-frame", str(twoarm_dir)],
                          capture_output=True, text=True)
     assert out.returncode == 2
-    assert out.stderr.strip().endswith("hands.left.fingers: the hand frame needs an index finger and a pinky or "
-                                       "ring finger; found thumb, index")
+    assert out.stderr.strip().endswith("hands.left.fingers: the hand frame needs two of index, middle, ring, pinky "
+                                       "(besides the thumb); found thumb, index")
+
+
+@pytest.mark.parametrize("keep", [("index", "middle"), ("index", "pinky"), ("middle", "ring"), ("index", "ring")])
+def test_hand_frame_of_a_thumb_and_two_finger_hand(tmp_path, keep):
+    """A 3-finger hand (thumb + any two): the Inspire hand with the other fingers left out of robot.yaml gives
+    the 5-finger hand frame within 0.08 rad (its knuckles lie on one line; the x axis aims at the middle knuckle
+    or, without one, at the mean of the knuckles)."""
+    import re
+    import shutil
+
+    from dextele.robot.kinematics import estimate_hand_rotation
+
+    src = Path(get_registry().get("robot", "yumi").value)
+    full = load_descriptor(src).kinematics()
+    folder = tmp_path / "yumi3"
+    shutil.copytree(src, folder)
+    drop = [f for f in ("index", "middle", "ring", "pinky") if f not in keep]
+    text = (folder / "robot.yaml").read_text()
+    text = "\n".join(line for line in text.splitlines() if not any(re.match(rf"\s+{f}: {{base", line) for f in drop))
+    (folder / "robot.yaml").write_text(text)
+    robot = load_descriptor(folder)
+    assert set(robot.descriptor.hands["right"].fingers) == {"thumb", *keep}
+    for side in ("left", "right"):
+        R3, R5 = estimate_hand_rotation(robot.kinematics(), side), estimate_hand_rotation(full, side)
+        assert np.allclose(R3.T @ R3, np.eye(3), atol=1e-9)
+        angle = np.arccos(np.clip((np.trace(R5.T @ R3) - 1) / 2, -1, 1))
+        assert angle < 0.08, (keep, side, angle)
 
 
 def test_pinocchio_fk_of_chosen_frames_without_gradient(twoarm):

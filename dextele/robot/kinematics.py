@@ -373,8 +373,13 @@ def estimate_hand_rotation(kin: RobotKinematics, side: str, q: np.ndarray | None
     ``base`` links (which do not move with their own joint), and the wrist is the origin of the arm's
     ``wrist`` frame; the result does not depend on the hand's joint values.
 
+    Hands with fewer fingers use what they have: y runs from the outermost non-thumb finger (pinky, else
+    ring, else middle) to the innermost (index, else middle, else ring), and x from the wrist to the middle
+    knuckle, or to the mean of the non-thumb knuckles when there is no middle finger. A thumb + two-finger
+    hand therefore works with any two of index, middle, ring and pinky.
+
     Args:
-        kin: The robot's kinematics (the robot must have hands with an index finger and a pinky or ring).
+        kin: The robot's kinematics (the robot must have hands with at least two non-thumb fingers).
         side: ``left`` or ``right``.
         q: [N] configuration to evaluate at (default: the robot's neutral pose).
 
@@ -383,16 +388,17 @@ def estimate_hand_rotation(kin: RobotKinematics, side: str, q: np.ndarray | None
         :func:`~dextele.robot.descriptor.matrix_to_rpy` of it).
 
     Raises:
-        DescriptorError: the hand lacks the fingers this needs.
+        DescriptorError: the hand has fewer than two non-thumb fingers.
     """
     d = kin.robot.descriptor
     fingers = d.hands[side].fingers if d.hands else {}
-    outer = next((f for f in ("pinky", "ring") if f in fingers), None)
-    if "index" not in fingers or outer is None:
-        raise DescriptorError(f"{kin.robot.yaml_path}: hands.{side}.fingers: the hand frame needs an index finger "
-                              f"and a pinky or ring finger; found {', '.join(fingers) or 'no hand'}")
-    centre = [f for f in ("middle",) if f in fingers] or ["index", outer]
-    names = [d.arms[side].frames.wrist, fingers["index"].base, fingers[outer].base] + [fingers[f].base for f in centre]
+    across = [f for f in ("index", "middle", "ring", "pinky") if f in fingers]  # thumb side -> little-finger side
+    if len(across) < 2:
+        raise DescriptorError(f"{kin.robot.yaml_path}: hands.{side}.fingers: the hand frame needs two of index, "
+                              f"middle, ring, pinky (besides the thumb); found {', '.join(fingers) or 'no hand'}")
+    centre = ["middle"] if "middle" in fingers else across
+    names = [d.arms[side].frames.wrist, fingers[across[0]].base, fingers[across[-1]].base] + \
+        [fingers[f].base for f in centre]
     pos, rot = kin.pin_fk(kin.robot.neutral if q is None else q, names)
     x = pos[3:].mean(axis=0) - pos[0]
     x /= np.linalg.norm(x)
