@@ -252,6 +252,11 @@ class Robot:
         return self.descriptor.name
 
     @property
+    def joint_names(self) -> list[str]:
+        """The actuated joints, in the column order of every ``q`` (left arm, right arm, left hand, right hand)."""
+        return self.descriptor.actuated_joints
+
+    @property
     def folder(self) -> Path:
         """The folder holding ``robot.yaml``."""
         return self.yaml_path.parent
