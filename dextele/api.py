@@ -81,7 +81,7 @@ def evaluate(motion: Motion, robot: Robot, q: np.ndarray, unlimited: np.ndarray 
 
     Returns:
         ``{"mpjpe": m, "quat": rad, "ve": m/s, "ae": m/s², "finger": {finger: rad}, "frames": T,
-        "safety": {...}}`` (docs/retargeting.md, "The trajectory file" and "Motion limiter").
+        "safety": {...}}`` (docs/formats.md, "Retargeted trajectory"; docs/retargeting.md, "Motion limiter").
     """
     from dextele.metrics import evaluate as _evaluate
     from dextele.retarget.limiter import MotionLimits, safety_report

@@ -1,4 +1,4 @@
-"""The retargeted trajectory file (docs/retargeting.md, "The trajectory file"): ``robot`` (str), ``method`` (str), ``fps``,
+"""The retargeted trajectory file (docs/formats.md, "Retargeted trajectory"): ``robot`` (str), ``method`` (str), ``fps``,
 ``joint_names`` [N] (actuated joints), ``q`` [T, N] [rad | m] in that order, ``metrics`` (JSON string).
 
 One reader (:func:`load_trajectory`, strict: each problem is one line naming the file and the key) and one
@@ -19,7 +19,7 @@ from dextele.io import atomic_savez, loads_json, read_npz
 
 
 class TrajectoryError(InputError):
-    """A trajectory file does not meet its format (docs/retargeting.md, "The trajectory file")."""
+    """A trajectory file does not meet its format (docs/formats.md, "Retargeted trajectory")."""
 
 
 @dataclass
