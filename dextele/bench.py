@@ -115,4 +115,4 @@ def bench_retarget_cmd(robot_name, robot_paths, methods, seconds, untrained, as_
         ratio = f"  ({row['stream_p50_vs_ik']:.2f}x ik)" if base else ""
         click.echo(f"  {name:<18} stream p50 {row['stream_p50_ms']:7.2f} ms  p95 {row['stream_p95_ms']:7.2f} ms"
                    f"{ratio}   limiter p50 {row['limiter_p50_ms']:.3f} ms   offline {row['offline_frames_per_s']:8.1f} "
-                   f"frames/s")
+                   f"frames/s" + {True: "  (compiled)", False: "  (interpreted)"}.get(row.get("compiled"), ""))

@@ -6,6 +6,10 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# The refiner compiles its CasADi graph in the background (dextele/retarget/codegen.py): seconds of compiler
+# per distinct graph, and the suite builds dozens. The tests run CasADi's virtual machine (same numbers);
+# tests/test_codegen.py turns compilation on and checks the compiled path against it.
+os.environ["DEXTELE_CODEGEN"] = "0"
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 

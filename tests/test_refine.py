@@ -56,7 +56,7 @@ def test_gradient_matches_finite_differences(setup):
     for trial in range(40):
         q = _random_q(robot, rng)[None]
         _, g, cost, _ = ref.evaluate(q, params)
-        colliding = ref._collision(q, ref._outputs(q, params)[4])[2][0] > 0
+        colliding = ref._collision(q, *ref._outputs(q, params)[4:])[2][0] > 0
         if trial > 2 and not colliding:
             continue
         h = 1e-6
@@ -102,3 +102,22 @@ def test_segment_closest_against_brute_force():
     assert np.all(d <= brute + 1e-9) and np.all(d >= brute - 0.02)
     np.testing.assert_allclose(c1, p1 + (q1 - p1) * s[:, None])
     np.testing.assert_allclose(np.linalg.norm(c1 - c2, axis=-1), d, atol=1e-6)
+
+
+def test_graph_penetrations_equal_numpy_segment_distances(setup):
+    """The graph's per-pair penetration (CasADi) equals r_a + r_b + margin − d from :func:`segment_closest`
+    on its capsule end points, over random poses, touching pairs and distant ones alike."""
+    from dextele.retarget.losses import COLLISION_MARGIN
+    from dextele.retarget.refine import segment_closest
+
+    robot, kin, loss, clip, tg = setup
+    ref = GaussNewtonRefiner(loss, kin, SAG_WEIGHTS)
+    if not ref.has_collision:
+        pytest.skip(f"{robot.name} has no collision capsules")
+    rng = np.random.default_rng(3)
+    q = np.stack([_random_q(robot, rng) for _ in range(5)])
+    *_, ends, pen = ref._outputs(q, np.repeat(ref.pack(tg[7:8]), 5, axis=1))
+    i, j = ref._pairs[:, 0], ref._pairs[:, 1]
+    _, _, dist, _, _ = segment_closest(ends[:, i, 0], ends[:, i, 1], ends[:, j, 0], ends[:, j, 1])
+    np.testing.assert_allclose(pen, ref._radius[i] + ref._radius[j] + COLLISION_MARGIN - dist, atol=1e-9)
+    assert (pen < 0).any()

@@ -29,7 +29,8 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
 
     Returns:
         ``{"frames": T, "methods": {name: {"stream_p50_ms", "stream_p95_ms", "limiter_p50_ms",
-        "limiter_p95_ms", "offline_frames_per_s"}}}``.
+        "limiter_p95_ms", "offline_frames_per_s", "compiled"}}}`` (``compiled``: whether a method that compiles
+        native code had it, None for the others; ``DEXTELE_CODEGEN=0`` times the interpreted path).
     """
     import torch
 
@@ -48,6 +49,8 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
         runs += [(f"{name}/untrained", name, {"checkpoint": False}) for name in methods if name in trainable_methods()]
     for label, name, options in runs:
         rt = make_retargeter(name, robot, **options)
+        ready = getattr(rt, "ready", None)  # a method compiling native code in the background: timed once done
+        compiled = bool(ready(timeout=600)) if callable(ready) else None
         rt.reset()
         for f in frames[:warmup]:
             rt.step(f)
@@ -70,5 +73,5 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
                                 "stream_p95_ms": float(np.percentile(ms, 95)),
                                 "limiter_p50_ms": float(np.percentile(lim_ms, 50)),
                                 "limiter_p95_ms": float(np.percentile(lim_ms, 95)),
-                                "offline_frames_per_s": clip.T / offline}
+                                "offline_frames_per_s": clip.T / offline, "compiled": compiled}
     return out

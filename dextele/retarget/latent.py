@@ -347,6 +347,15 @@ class LatentRetargeter(Retargeter):
         ratio = (q[1:] - q[:-1]).abs() * (float(fps) / self.max_velocity)
         return (torch.relu(ratio - 1.0) ** 2).sum(-1).mean()
 
+    def ready(self, timeout: float | None = None) -> bool:
+        """Wait until the refinement's native code is compiled (at most ``timeout`` s; it is compiled in the
+        background and used as soon as it is ready, so nothing else needs to wait): True when it runs
+        compiled, False when it runs on CasADi's virtual machine (no compiler, ``DEXTELE_CODEGEN=0``, or not
+        done in time). Benchmarks call it so they time the path a long session runs."""
+        if self.refiner is None:
+            return False
+        return self.refiner.compiler.wait(timeout)
+
     # ---- streaming ---------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the previous frame (the next :meth:`step` starts from the encoder alone)."""

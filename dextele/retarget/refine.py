@@ -25,7 +25,8 @@ terms need the hand points only):
 The residuals, the robot's forward kinematics (from the Pinocchio model: joint placements, axes, the mimic
 map) and the normal equations ``JᵀJ``, ``Jᵀr`` are one CasADi expression graph, differentiated exactly by
 CasADi and evaluated by its virtual machine (no Python per operation): ~0.15 ms per frame and step on one
-core. The collision hinge is the exception: its value and gradient vanish for pairs apart by more than
+core, and ~4x less once the same graph, generated as C, has been compiled in the background
+(:mod:`dextele.retarget.codegen`; cached per machine). The collision hinge is the exception: its value and gradient vanish for pairs apart by more than
 their radii + margin, so the graph only gives the capsule end points, and the pairs that touch are
 differentiated with Pinocchio's frame Jacobians of their links (the closest points' sliding along the
 segments is second order).
@@ -39,6 +40,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from dextele.retarget.codegen import BackgroundCompiler
 from dextele.retarget.losses import COLLISION_MARGIN
 
 TERMS = ("ee", "ori", "norm", "elbow", "shoulder", "d", "fin1", "fin2", "col")
@@ -88,6 +90,18 @@ def _norm(ca, v):
 def _plane_normal(ca, s, e, w):
     a, b = e - s, w - e
     return ca.cross(a, b) / ca.fmax(_norm(ca, a) * _norm(ca, b), 1e-9)
+
+
+def _segment_distance(ca, p1, q1, p2, q2):
+    """SX distance of two segments (3-vectors): :func:`segment_closest`'s clamped solution in CasADi."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a, e = ca.fmax(ca.dot(d1, d1), 1e-12), ca.fmax(ca.dot(d2, d2), 1e-12)
+    b, c, f = ca.dot(d1, d2), ca.dot(d1, r), ca.dot(d2, r)
+    clip = lambda x: ca.fmin(ca.fmax(x, 0.0), 1.0)  # noqa: E731
+    s = clip((b * f - c * e) / ca.fmax(a * e - b * b, 1e-12))
+    t = clip((b * s + f) / e)
+    s = clip((b * t - c) / a)
+    return ca.sqrt(ca.sumsqr((p1 + d1 * s) - (p2 + d2 * t)) + 1e-12)
 
 
 def segment_closest(p1, q1, p2, q2):
@@ -187,7 +201,7 @@ class GaussNewtonRefiner:
                         cos = ca.dot(u, v) / ca.fmax(_norm(ca, u) * _norm(ca, v), 1e-9)
                         ang = ca.acos(ca.fmin(ca.fmax(cos, -1 + 1e-6), 1 - 1e-6))
                         res.append(sq["fin2"] / np.sqrt(F) * fv * (ang - P["finger_angle"][s * F + f]))
-        caps = []
+        caps, pens = [], []
         self.has_collision = bool(sq["col"] and loss.has_collision)
         if self.has_collision:  # capsule end points out; the hinge is added per active pair (_collision)
             for f, a, b in zip(loss.cap_frame.tolist(), loss.cap_a.double().numpy(), loss.cap_b.double().numpy()):
@@ -197,39 +211,36 @@ class GaussNewtonRefiner:
             self._cap_link = np.array([links.index(f) for f in loss.cap_frame.tolist()])  # capsule -> link row
             self._pairs = loss.pairs.numpy()
             self._radius = loss.cap_r.double().numpy()
-            # bounding spheres of the capsules: a pair whose spheres are apart cannot touch
-            half = np.linalg.norm(loss.cap_a.double().numpy() - loss.cap_b.double().numpy(), axis=1) / 2
-            i, j = self._pairs[:, 0], self._pairs[:, 1]
-            self._reach = half[i] + half[j] + self._radius[i] + self._radius[j] + COLLISION_MARGIN
+            # every pair's penetration r_a + r_b + margin − d_ab out (values only: no derivatives in the graph)
+            for a, b in self._pairs.tolist():
+                dist = _segment_distance(ca, caps[2 * a], caps[2 * a + 1], caps[2 * b], caps[2 * b + 1])
+                pens.append(self._radius[a] + self._radius[b] + COLLISION_MARGIN - dist)
         r = ca.vertcat(*res)
         J = ca.jacobian(r, q)
         # one output column (one conversion per call): JᵀJ (column-major), Jᵀr, cost, arm and capsule points
-        out = ca.vertcat(ca.reshape(ca.mtimes(J.T, J), -1, 1), ca.mtimes(J.T, r), ca.sumsqr(r), *arm_out, *caps)
-        self._f = ca.Function("gauss_newton", [q, par], [out])
+        out = ca.vertcat(ca.reshape(ca.mtimes(J.T, J), -1, 1), ca.mtimes(J.T, r), ca.sumsqr(r), *arm_out, *caps,
+                         *pens)
+        self._f = ca.Function("gauss_newton", [q, par], [ca.densify(out)])  # dense: evaluated into a buffer
+        self.compiler = BackgroundCompiler(self._f)  # native code swapped in when ready (codegen.py)
 
-    def _collision(self, q: np.ndarray, ends: np.ndarray):
-        """Normal equations and cost [B] of the capsule hinge. Only pairs closer than their radii + margin
-        count (value and gradient are zero for the others), so only they are differentiated, through
-        Pinocchio's frame Jacobians of their links. ``ends`` [B, C, 2, 3]: capsule end points."""
+    def _collision(self, q: np.ndarray, ends: np.ndarray, pen: np.ndarray):
+        """Normal equations and cost [B] of the capsule hinge from the graph's end points ``ends``
+        [B, C, 2, 3] and penetrations ``pen`` [B, pairs]. Only pairs closer than their radii + margin count
+        (value and gradient are zero for the others; most frames have none), so only they are
+        differentiated, through Pinocchio's frame Jacobians of their links."""
         B = q.shape[0]
         H, g, cost = np.zeros((B, self.n, self.n)), np.zeros((B, self.n)), np.zeros(B)
-        i, j = self._pairs[:, 0], self._pairs[:, 1]
-        centre = ends.mean(2)  # [B, C, 3]
-        near = ((centre[:, i] - centre[:, j]) ** 2).sum(-1) < self._reach ** 2  # [B, P] bounding spheres meet
+        rows, act = np.nonzero(pen > 0)
         w = self.w["col"]
-        for b in np.flatnonzero(near.any(1)):
-            cand = np.flatnonzero(near[b])
-            ia, ja = i[cand], j[cand]
-            c1, c2, dist, s1, s2 = segment_closest(ends[b, ia, 0], ends[b, ia, 1], ends[b, ja, 0], ends[b, ja, 1])
-            pen = self._radius[ia] + self._radius[ja] + COLLISION_MARGIN - dist
-            act = pen > 0
-            if not act.any():
-                continue
-            ia, ja, c1, c2, dist, s1, s2, r = ia[act], ja[act], c1[act], c2[act], dist[act], s1[act], s2[act], pen[act]
+        for b in np.unique(rows):
+            k = act[rows == b]
+            ia, ja = self._pairs[k, 0], self._pairs[k, 1]
+            c1, c2, dist, _, _ = segment_closest(ends[b, ia, 0], ends[b, ia, 1], ends[b, ja, 0], ends[b, ja, 1])
             dc = self._point_jacobians(q[b], np.concatenate([ia, ja]), np.concatenate([c1, c2]))
             dc1, dc2 = dc[:len(ia)], dc[len(ia):]  # [A, 3, N]: the closest points' Jacobians
             nrm = (c1 - c2) / dist[:, None]  # [A, 3], from pair j towards pair i
             Jr = -(nrm[:, :, None] * (dc1 - dc2)).sum(1)  # [A, N]: d pen / d q
+            r = pen[b, k]
             H[b], g[b], cost[b] = w * Jr.T @ Jr, w * Jr.T @ r, w * (r * r).sum()
         return H, g, cost
 
@@ -243,14 +254,24 @@ class GaussNewtonRefiner:
         return J[idx, :3] - np.cross(lever[:, :, None], J[idx, 3:], axis=1)
 
     def _function(self, B: int):
-        """The normal-equation function over B frames (CasADi map, cached per B)."""
-        if B == 1:
-            return self._f
-        if B not in self._mapped:
+        """The normal-equation function over B frames (CasADi map, cached per B) bound to numpy buffers:
+        ``(run, q [B * N], params [B * P], out [B, M])`` — fill the inputs frame after frame, ``run()``, read
+        ``out`` (no CasADi matrices in between). The compiled function once the background compile is done,
+        the virtual machine's until then."""
+        compiled = self.compiler.function
+        key = (compiled is not None, B)
+        if key not in self._mapped:
             if len(self._mapped) > 8:
                 self._mapped.pop(next(iter(self._mapped)))
-            self._mapped[B] = self._f.map(B)
-        return self._mapped[B]
+            f = self._f if compiled is None else compiled
+            f = f if B == 1 else f.map(B)
+            q, params, out = np.zeros(B * self.n), np.zeros(B * f.size1_in(1)), np.zeros((B, f.size1_out(0)))
+            buffer, run = f.buffer()
+            buffer.set_arg(0, q)
+            buffer.set_arg(1, params)
+            buffer.set_res(0, out.reshape(-1))
+            self._mapped[key] = (run, q, params, out, buffer)  # the buffer object keeps the bindings alive
+        return self._mapped[key][:4]
 
     # ---- parameters ------------------------------------------------------------------------------
     def pack(self, tg) -> np.ndarray:
@@ -277,9 +298,9 @@ class GaussNewtonRefiner:
 
     def evaluate(self, q: np.ndarray, params: np.ndarray):
         """``(JᵀJ [B, N, N], Jᵀr [B, N], cost [B] (data terms), arm points [B, 2, 3, 3])`` at ``q`` [B, N]."""
-        H, g, c, arm, ends = self._outputs(q, params)
+        H, g, c, arm, ends, pen = self._outputs(q, params)
         if self.has_collision:
-            Hc, gc, cc = self._collision(q, ends)
+            Hc, gc, cc = self._collision(q, ends, pen)
             H, g, c = H + Hc, g + gc, c + cc
         return H, g, c, arm
 
@@ -287,11 +308,19 @@ class GaussNewtonRefiner:
         """The CasADi function's outputs at ``q`` [B, N]: JᵀJ, Jᵀr and cost of the terms in the graph, the arm
         points and (with collisions) the capsule end points [B, C, 2, 3]."""
         B, n = q.shape[0], self.n
-        out = self._function(B)(q.T, params).full().T  # [B, n² + n + 1 + 18 (+ 6 C)]
+        run, q_in, p_in, result = self._function(B)
+        q_in[:] = q.reshape(-1)
+        p_in.reshape(B, -1)[:] = params.T
+        run()
+        out = result.copy()  # [B, n² + n + 1 + 18 (+ 6 C)]; the buffer is reused by the next call
         H = out[:, :n * n].reshape(B, n, n)  # symmetric: column-major = row-major
         g, c, arm = out[:, n * n:n * n + n], out[:, n * n + n], out[:, n * n + n + 1:n * n + n + 19]
-        ends = out[:, n * n + n + 19:].reshape(B, -1, 2, 3) if self.has_collision else None
-        return H, g, c, arm.reshape(B, 2, 3, 3), ends
+        ends = pen = None
+        if self.has_collision:
+            C = 6 * len(self._radius)
+            ends = out[:, n * n + n + 19:n * n + n + 19 + C].reshape(B, -1, 2, 3)
+            pen = out[:, n * n + n + 19 + C:]
+        return H, g, c, arm.reshape(B, 2, 3, 3), ends, pen
 
     # ---- the solve -------------------------------------------------------------------------------
     def refine(self, q0: np.ndarray, params: np.ndarray, iters: int, q_start: np.ndarray | None = None,

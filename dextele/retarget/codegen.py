@@ -1,0 +1,119 @@
+"""Compiling a CasADi function to native code, cached on disk, without ever making the caller wait.
+
+CasADi evaluates an SX function with its virtual machine; the same function generated as C and compiled
+with the system's C compiler runs about 4x faster (the Gauss–Newton refiner's normal equations, 3 frames at
+once: 0.29 ms -> 0.07 ms on one core). Compiling takes seconds, so :class:`BackgroundCompiler` does it in a
+thread (the compiler is a separate process, so Python keeps running) while the caller goes on with the
+virtual machine, and swaps the compiled function in when it is ready. The library is cached by the hash
+of its C source (and CasADi's version), so each robot compiles once per machine.
+
+Off with ``DEXTELE_CODEGEN=0``. No compiler (``$CC``, else ``cc``/``gcc``/``clang`` on the PATH) or a
+failed compile: the virtual machine stays, with one warning naming the reason. The cache folder is
+``$DEXTELE_CACHE`` or ``$XDG_CACHE_HOME/dextele`` (default ``~/.cache/dextele``), subfolder ``casadi``.
+Both paths give the same numbers (the generated code performs the virtual machine's operations).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+ENV = "DEXTELE_CODEGEN"
+COMPILE_FLAGS = ("-O1", "-shared", "-fPIC")
+COMPILE_TIMEOUT_S = 300
+
+
+def enabled() -> bool:
+    """Whether compilation is on (``DEXTELE_CODEGEN`` is not ``0``/``false``/``off``/``no``)."""
+    return os.environ.get(ENV, "1").strip().lower() not in ("0", "false", "off", "no")
+
+
+def cache_dir() -> Path:
+    """Where compiled libraries are kept."""
+    root = os.environ.get("DEXTELE_CACHE") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "dextele"
+    return Path(root) / "casadi"
+
+
+def find_compiler() -> str | None:
+    """The C compiler to use: ``$CC``, else the first of ``cc``, ``gcc``, ``clang`` on the PATH."""
+    for name in ([os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+def compile_function(f, compiler: str | None = None):
+    """``f`` (a CasADi Function) as a compiled external Function, from the cache when it holds it.
+
+    Raises:
+        RuntimeError: no compiler, or the compiler failed (its first error line).
+    """
+    import casadi as ca
+
+    compiler = compiler or find_compiler()
+    with tempfile.TemporaryDirectory(prefix="dextele-codegen-") as tmp:
+        name = f.name()
+        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        gen.add(f)
+        gen.generate(tmp + os.sep)
+        source = Path(tmp) / f"{name}.c"
+        digest = hashlib.sha256(source.read_bytes() + ca.__version__.encode() + " ".join(COMPILE_FLAGS).encode())
+        library = cache_dir() / f"{name}-{digest.hexdigest()[:20]}.so"
+        if not library.is_file():
+            if compiler is None:
+                raise RuntimeError("no C compiler found (set CC, or install cc/gcc/clang)")
+            built = Path(tmp) / "out.so"
+            done = subprocess.run([compiler, *COMPILE_FLAGS, str(source), "-o", str(built)], capture_output=True,
+                                  text=True, timeout=COMPILE_TIMEOUT_S)
+            if done.returncode != 0:
+                first = next((ln for ln in done.stderr.splitlines() if "error" in ln), done.stderr.strip()[:200])
+                raise RuntimeError(f"{Path(compiler).name} failed: {first}")
+            library.parent.mkdir(parents=True, exist_ok=True)
+            staged = library.with_suffix(f".{os.getpid()}.tmp")
+            shutil.copyfile(built, staged)
+            os.replace(staged, library)  # atomic: a concurrent process sees the whole library or none
+    return ca.external(name, str(library))
+
+
+class BackgroundCompiler:
+    """Compiles a CasADi function in a thread; :attr:`function` is the compiled one once ready, else None.
+
+    Args:
+        f: The CasADi Function.
+        start: Begin at once (when :func:`enabled`); otherwise call :meth:`start`.
+    """
+
+    def __init__(self, f, start: bool = True):
+        self._f = f
+        self.function = None
+        self.error: str | None = None
+        self._thread: threading.Thread | None = None
+        if start and enabled():
+            self.start()
+
+    def start(self) -> None:
+        """Begin compiling (once)."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name=f"codegen-{self._f.name()}", daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            self.function = compile_function(self._f)
+        except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
+            self.error = str(exc)
+            warnings.warn(f"CasADi code generation off ({self.error}); using its virtual machine "
+                          f"(about 4x slower)", RuntimeWarning, stacklevel=1)
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the compile ended (or ``timeout`` s passed); True when the compiled function is ready."""
+        if self._thread is not None:
+            self._thread.join(timeout)
+        return self.function is not None

@@ -1,0 +1,80 @@
+"""The refiner's compiled CasADi graph (dextele/retarget/codegen.py) gives the virtual machine's numbers, is
+cached, and falls back to the virtual machine without a compiler."""
+
+from __future__ import annotations
+
+import subprocess
+import warnings
+
+import numpy as np
+import pytest
+
+from dextele.retarget import codegen
+
+
+@pytest.fixture
+def compiling(monkeypatch, tmp_path):
+    monkeypatch.setenv("DEXTELE_CODEGEN", "1")
+    monkeypatch.setenv("DEXTELE_CACHE", str(tmp_path / "cache"))
+    if codegen.find_compiler() is None:
+        pytest.skip("no C compiler on this machine")
+    return tmp_path / "cache" / "casadi"
+
+
+def _refiner(twoarm):
+    from dextele.retarget.losses import SAG_WEIGHTS, RetargetLoss
+    from dextele.retarget.refine import GaussNewtonRefiner
+
+    kin = twoarm.kinematics()
+    return GaussNewtonRefiner(RetargetLoss(kin), kin, SAG_WEIGHTS)
+
+
+def _inputs(twoarm, ref, B=3):
+    from dextele.motion.synth import synthesize
+    from dextele.retarget.losses import make_targets
+
+    rng = np.random.default_rng(0)
+    lim = twoarm.limits
+    q = rng.uniform(lim[:, 0], lim[:, 1], size=(B, len(lim)))
+    return q, ref.pack(make_targets(synthesize(1.0, seed=2).slice(0, B), twoarm.kinematics()))
+
+
+def test_compiled_graph_equals_the_virtual_machine(twoarm, compiling):
+    ref = _refiner(twoarm)
+    assert ref.compiler.wait(300), ref.compiler.error
+    assert list(compiling.glob("gauss_newton-*.so"))
+    q, params = _inputs(twoarm, ref)
+    compiled = ref._outputs(q, params)
+    ref.compiler.function = None  # back to the virtual machine
+    interpreted = ref._outputs(q, params)
+    for a, b in zip(compiled, interpreted):
+        if a is not None:
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_second_refiner_loads_the_cached_library_without_compiling(twoarm, compiling, monkeypatch):
+    assert _refiner(twoarm).compiler.wait(300)
+
+    def no_compiler(*args, **kwargs):
+        raise AssertionError("compiled again instead of loading the cached library")
+
+    monkeypatch.setattr(subprocess, "run", no_compiler)
+    assert _refiner(twoarm).compiler.wait(60)
+
+
+def test_no_compiler_warns_and_keeps_the_virtual_machine(twoarm, compiling, monkeypatch):
+    monkeypatch.setattr(codegen, "find_compiler", lambda: None)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ref = _refiner(twoarm)
+        assert not ref.compiler.wait(60)
+    assert "no C compiler" in ref.compiler.error
+    assert any("code generation off" in str(w.message) for w in caught)
+    q, params = _inputs(twoarm, ref)
+    assert np.isfinite(ref._outputs(q, params)[2]).all()
+
+
+def test_codegen_off_by_environment(twoarm, monkeypatch):
+    monkeypatch.setenv("DEXTELE_CODEGEN", "0")
+    ref = _refiner(twoarm)
+    assert not codegen.enabled() and ref.compiler._thread is None and not ref.compiler.wait(0)
