@@ -176,3 +176,43 @@ def test_finger_errors_need_only_the_hand_points(kin):
     right_only = metrics.evaluate(motion.replace(left_hand_pos=lh), kin, q_off)["finger"]
     for f, v in right_only.items():
         assert res["finger"][f] == pytest.approx(v, abs=1e-9), f
+
+
+def test_stream_lengths_converge_to_the_offline_scale(kin):
+    """Frame by frame, HumanLengths gives the median length of the frames seen so far, so after the whole
+    clip a frame maps exactly as it does in the offline mapping (whose scale is the clip's median), while a
+    frame scaled by its own lengths does not (the clip's noise changes each frame's apparent length)."""
+    from dextele.motion.mapping import HumanLengths, human_arm_length
+    from dextele.motion.synth import synthesize
+
+    clip = synthesize(3.0, 30.0, seed=4, noise=0.01)
+    offline = map_to_robot(clip, kin)
+    lengths = HumanLengths()
+    seen = []
+    for t in range(clip.T):
+        frame = clip.frame(t)
+        got = lengths.update(frame, kin)
+        seen.append(human_arm_length(frame.arm_pos("left")))
+        assert got["left"]["arm"] == pytest.approx(float(np.median(seen)), rel=1e-12)
+    last = clip.frame(clip.T - 1)
+    streamed = map_to_robot(last, kin, got)
+    own = map_to_robot(last, kin)
+    for side in ("left", "right"):
+        assert streamed.arm_scale[side] == pytest.approx(offline.arm_scale[side], rel=1e-12)
+        assert streamed.hand_scale[side] == pytest.approx(offline.hand_scale[side], rel=1e-12)
+        np.testing.assert_allclose(streamed.arm_pos[side][0], offline.arm_pos[side][-1], atol=1e-12)
+        assert abs(own.arm_scale[side] - offline.arm_scale[side]) > 1e-4  # per-frame scale differs
+
+
+def test_stream_lengths_window_and_missing_frames(kin):
+    from dextele.motion.mapping import HumanLengths
+    from dextele.motion.synth import synthesize
+
+    clip = synthesize(1.0, 30.0, seed=5, noise=0.01)
+    lengths = HumanLengths(window=5)
+    gap = clip.frame(0).replace(left_arm_pos=np.full((1, 3, 3), np.nan), left_arm_quat=np.full((1, 3, 4), np.nan))
+    assert np.isnan(lengths.update(gap, kin)["left"]["arm"])  # nothing seen yet: map_to_robot's own scale
+    for t in range(12):
+        got = lengths.update(clip.frame(t), kin)
+    arm = np.linalg.norm(np.diff(clip.arm_pos("left")[7:12], axis=1), axis=-1).sum(-1)
+    assert got["left"]["arm"] == pytest.approx(float(np.median(arm)), rel=1e-12)  # the last 5 frames only

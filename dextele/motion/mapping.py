@@ -5,7 +5,8 @@ convention, so no rotation is applied. Per side:
 
 * arm: ``p_robot = p_shoulder_robot + k_arm (p_human - p_shoulder_human)`` with ``p_shoulder_robot`` the
   robot's shoulder frame from FK at its neutral pose and ``k_arm`` = robot arm length / human arm length
-  (shoulder→elbow + elbow→wrist; the human's is the median over the clip's valid frames);
+  (shoulder→elbow + elbow→wrist; the human's is the median over the clip's valid frames, or, frame by frame
+  in a live stream, over the frames seen so far: :class:`HumanLengths`);
 * hand orientation: the human hand frame (``*_arm_quat[:, 2]``), unchanged;
 * hand points: ``p_robot = w_robot + k_hand (p_human - p0_human)``, placed at the mapped wrist ``w_robot``,
   with ``k_hand`` = robot hand length / human hand length, both summed over the fingers the robot has:
@@ -16,6 +17,7 @@ convention, so no rotation is applied. Per side:
 from __future__ import annotations
 
 import weakref
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,7 +60,7 @@ class RobotTargets:
 
 def human_arm_length(arm_pos: np.ndarray) -> float:
     """Median shoulder→elbow + elbow→wrist length [m] over the finite frames of ``arm_pos`` [T, 3, 3] (NaN if none)."""
-    seg = np.linalg.norm(np.diff(arm_pos, axis=1), axis=-1).sum(-1)
+    seg = _arm_lengths(arm_pos)
     seg = seg[np.isfinite(seg)]
     return float(np.median(seg)) if len(seg) else float("nan")
 
@@ -68,8 +70,7 @@ def human_hand_length(hand_pos: np.ndarray, fingers=FINGERS) -> float:
     fingers = list(fingers)
     if not fingers:
         return 0.0
-    chains = np.array([[0, *FINGER_ANGLE_POINTS[f]] for f in fingers])  # [F, 4] wrist, base, middle, tip
-    total = np.linalg.norm(np.diff(hand_pos[:, chains], axis=2), axis=-1).sum(axis=(1, 2))  # [T]
+    total = _hand_lengths(hand_pos, fingers)
     total = total[np.isfinite(total)]
     return float(np.median(total)) if len(total) else float("nan")
 
@@ -113,12 +114,60 @@ def _robot_lengths(kin) -> dict:
     return out
 
 
-def map_to_robot(motion: Motion, kin) -> RobotTargets:
+class HumanLengths:
+    """The human's arm and hand lengths over a stream, for :func:`map_to_robot` frame by frame.
+
+    Offline, a clip is scaled by the median length over its frames; a stream that scaled each frame by its
+    own lengths would shrink and stretch the targets with every noisy keypoint (a camera's depth error
+    changes an arm's apparent length by centimetres from one frame to the next). This keeps the median of
+    the last ``window`` frames' finite lengths per side instead, so a stream converges to the offline scale.
+
+    Args:
+        window: Frames the median runs over (default 900: 30 s at 30 fps).
+    """
+
+    def __init__(self, window: int = 900):
+        self.window = int(window)
+        self._seen: dict[tuple[str, str], deque] = {}
+
+    def update(self, motion: Motion, kin) -> dict:
+        """Add the frames of ``motion`` (usually one) and return ``{side: {"arm": m, "hand": m}}`` for
+        :func:`map_to_robot` (NaN where that side has had no finite length yet)."""
+        lengths = robot_lengths(kin)
+        out = {}
+        for side in SIDES:
+            per_frame = {"arm": _arm_lengths(motion.arm_pos(side)),
+                         "hand": _hand_lengths(motion.hand_pos(side), lengths[side]["fingers"])}
+            out[side] = {}
+            for kind, values in per_frame.items():
+                seen = self._seen.setdefault((side, kind), deque(maxlen=self.window))
+                seen.extend(values[np.isfinite(values)].tolist())
+                out[side][kind] = float(np.median(seen)) if seen else float("nan")
+        return out
+
+
+def _arm_lengths(arm_pos: np.ndarray) -> np.ndarray:
+    """[T] shoulder→elbow + elbow→wrist [m] of ``arm_pos`` [T, 3, 3]."""
+    return np.linalg.norm(np.diff(arm_pos, axis=1), axis=-1).sum(-1)
+
+
+def _hand_lengths(hand_pos: np.ndarray, fingers) -> np.ndarray:
+    """[T] summed wrist→base→middle→tip chains [m] of ``fingers`` in ``hand_pos`` [T, 21, 3]."""
+    fingers = list(fingers)
+    if not fingers:
+        return np.zeros(len(hand_pos))
+    chains = np.array([[0, *FINGER_ANGLE_POINTS[f]] for f in fingers])  # [F, 4] wrist, base, middle, tip
+    return np.linalg.norm(np.diff(hand_pos[:, chains], axis=2), axis=-1).sum(axis=(1, 2))
+
+
+def map_to_robot(motion: Motion, kin, human_lengths: dict | None = None) -> RobotTargets:
     """Map a human clip into a robot's root frame (see the module docstring).
 
     Args:
         motion: Human motion (torso frame).
         kin: The robot's :class:`~dextele.robot.kinematics.RobotKinematics`.
+        human_lengths: ``{side: {"arm": m, "hand": m}}`` to scale by instead of the clip's own median
+            lengths (:meth:`HumanLengths.update` in a stream); a NaN entry falls back to the clip's.
 
     Returns:
         The targets, with NaN in missing frames.
@@ -129,12 +178,15 @@ def map_to_robot(motion: Motion, kin) -> RobotTargets:
     for side in SIDES:
         rl = lengths[side]
         human = motion.arm_pos(side)
-        h_arm = human_arm_length(human)
+        given = (human_lengths or {}).get(side, {})
+        h_arm = given.get("arm", float("nan"))
+        h_arm = h_arm if np.isfinite(h_arm) else human_arm_length(human)
         k_arm = rl["arm"] / h_arm if np.isfinite(h_arm) and h_arm > 0 else 1.0
         arm = rl["shoulder"] + k_arm * (human - human[:, :1])
         hand = motion.hand_pos(side)
         if rl["hand"] is not None:
-            h_hand = human_hand_length(hand, rl["fingers"])
+            h_hand = given.get("hand", float("nan"))
+            h_hand = h_hand if np.isfinite(h_hand) else human_hand_length(hand, rl["fingers"])
             k_hand = rl["hand"] / h_hand if np.isfinite(h_hand) and h_hand > 0 else k_arm
         else:
             k_hand = k_arm

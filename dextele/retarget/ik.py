@@ -49,6 +49,7 @@ import numpy as np
 
 from dextele import hookimpl
 from dextele.errors import RetargetError, first_line, require
+from dextele.motion.mapping import HumanLengths
 from dextele.motion.rotations import quat_to_matrix, rotation_angle
 from dextele.motion.skeleton import hand_frames
 from dextele.progress import advance
@@ -441,6 +442,7 @@ class IKRetargeter(Retargeter):
         self._solved = {part: False for part in self.slices}  # whether the part has had a valid frame
         self._filtered: np.ndarray | None = None
         self._rng = np.random.default_rng(self.options["seed"])
+        self._lengths = HumanLengths()  # the stream's human arm/hand lengths (the offline scale, causally)
 
     def solve_frame(self, targets: FrameTargets, fps: float | None = None) -> np.ndarray:
         """Raw IK of one frame (no low-pass), warm-started from and updating the streaming state.
@@ -532,7 +534,7 @@ class IKRetargeter(Retargeter):
 
     def step(self, frame) -> np.ndarray:
         """Retarget one frame (see :meth:`Retargeter.step`): warm-started IK, then the causal low-pass."""
-        (targets,) = frame_targets(frame, self.kin)
+        (targets,) = frame_targets(frame, self.kin, self._lengths.update(frame, self.kin))
         q = self.solve_frame(targets, frame.fps)
         if self._filtered is None:
             self._filtered = q
@@ -563,12 +565,13 @@ def _lowpass(x: np.ndarray, alpha: float, circular: np.ndarray) -> np.ndarray:
     return y
 
 
-def frame_targets(motion, kin) -> list[FrameTargets]:
+def frame_targets(motion, kin, human_lengths: dict | None = None) -> list[FrameTargets]:
     """Per-frame targets of a motion mapped into the robot's root frame.
 
     Args:
         motion: A :class:`dextele.motion.Motion` (torso frame).
         kin: The robot's kinematics.
+        human_lengths: Passed to ``map_to_robot`` (a stream's running lengths).
 
     Returns:
         T :class:`FrameTargets` from :func:`dextele.motion.mapping.map_to_robot`; missing parts are left out.
@@ -580,7 +583,7 @@ def frame_targets(motion, kin) -> list[FrameTargets]:
     """
     from dextele.motion.mapping import map_to_robot
 
-    mapped = map_to_robot(motion, kin)
+    mapped = map_to_robot(motion, kin, human_lengths)
     hand_present = {side: motion.valid(f"{side}_hand") for side in SIDES}
     hand_alone = {}  # hand points of frames without the arm, placed at the robot's neutral shoulder
     for side in SIDES:

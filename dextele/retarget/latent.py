@@ -37,6 +37,7 @@ import torch
 
 from dextele.errors import MotionError, RetargetError
 from dextele.progress import advance
+from dextele.motion.mapping import HumanLengths
 from dextele.retarget.base import Retargeter
 from dextele.retarget.checkpoint import bundled_checkpoint, load_checkpoint
 from dextele.retarget.graphs import human_graphs, robot_graph
@@ -217,8 +218,14 @@ class LatentRetargeter(Retargeter):
                 q_dec.append(self.decoder(self.encoder(g.arm, g.hand)))
         q_dec = torch.cat(q_dec).double().numpy()
         params = self.refiner.pack(tg)
-        out = self._track_clip(q_dec, params, motion.fps)
-        return self._finish(self._hold_missing(torch.from_numpy(out), tg))
+        return self._held(self._track_clip(q_dec, params, motion.fps), params)
+
+    def _held(self, q: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """Refined poses [T, N] with the joints of parts missing in a frame at the neutral pose, within the
+        limits (``params`` [P, T]: the frames' pack columns; numpy twin of :meth:`_hold_missing`)."""
+        present = self._tracked_joints(params).T if params.ndim > 1 else self._tracked_joints(params)[None]
+        lim = self.robot.limits
+        return np.clip(np.where(present, q, self.robot.neutral), lim[:, 0], lim[:, 1])
 
     def _track_clip(self, q_dec: np.ndarray, params: np.ndarray, fps: float) -> np.ndarray:
         """[T, N]: :meth:`_track_frame` over the frames of a clip, in order."""
@@ -295,9 +302,10 @@ class LatentRetargeter(Retargeter):
         return q[k], {"q": q[k], "v": v, "tracked": tracked, "prev": ref.prev_columns(arm, params)}
 
     def _tracked_joints(self, params: np.ndarray) -> np.ndarray:
-        """[N] bool: joints of the parts present in a frame (its :meth:`~GaussNewtonRefiner.pack` column)."""
+        """[N] bool: joints of the parts present in a frame (its :meth:`~GaussNewtonRefiner.pack` column
+        [P]); [N, T] for columns [P, T]."""
         valid = self.refiner.part_valid(params)
-        out = np.zeros(self.kin.n, dtype=bool)
+        out = np.zeros((self.kin.n, *params.shape[1:]), dtype=bool)
         for part, sl in self.slices.items():
             out[sl] = valid[part]
         return out
@@ -347,6 +355,24 @@ class LatentRetargeter(Retargeter):
         ratio = (q[1:] - q[:-1]).abs() * (float(fps) / self.max_velocity)
         return (torch.relu(ratio - 1.0) ** 2).sum(-1).mean()
 
+    def _decode_frame(self, g) -> np.ndarray:
+        """The decoded pose [N] of one frame's human graphs, for streaming.
+
+        The encoder–decoder runs as a TorchScript trace of these same modules, made at the first frame (one
+        per input shape and weight version). At batch 1 the time goes to Python and op dispatch rather than
+        arithmetic, and the trace halves it. If tracing fails the modules run eagerly.
+        """
+        modules = (id(self.encoder), id(self.decoder))
+        if getattr(self, "_trace_params", (None,))[0] != modules:
+            self._trace_params = (modules, [*self.encoder.parameters(), *self.decoder.parameters()])
+        key = (modules, g.arm.shape, g.hand.shape, sum(p._version for p in self._trace_params[1]))
+        if getattr(self, "_traced", (None,))[0] != key:
+            self._traced = (key, _trace(self.encoder, self.decoder, g.arm, g.hand))
+        net = self._traced[1]
+        with torch.inference_mode():
+            q = net(g.arm, g.hand) if net is not None else self.decoder(self.encoder(g.arm, g.hand))
+        return q[0].double().numpy()
+
     def ready(self, timeout: float | None = None) -> bool:
         """Wait until the refinement's native code is compiled (at most ``timeout`` s; it is compiled in the
         background and used as soon as it is ready, so nothing else needs to wait): True when it runs
@@ -361,18 +387,20 @@ class LatentRetargeter(Retargeter):
         """Forget the previous frame (the next :meth:`step` starts from the encoder alone)."""
         self._z_prev = self._e_prev = self._prev = self._z = self._opt = None
         self._track = None
+        self._lengths = HumanLengths()  # the stream's human arm/hand lengths (the offline scale, causally)
 
     def step(self, frame) -> np.ndarray:
         """Retarget one frame (a one-frame Motion), warm-started from the previous call; returns q [N]."""
         if frame.T != 1:
             raise MotionError(f"step: frame has {frame.T} frames; expected a one-frame Motion (motion.frame(t))")
-        tg = make_targets(frame, self.kin)
+        if getattr(self, "_lengths", None) is None:
+            self._lengths = HumanLengths()
+        tg = make_targets(frame, self.kin, self._lengths.update(frame, self.kin))
         if self.refiner is not None:
-            g = human_graphs(frame)
-            with torch.no_grad():
-                q_dec = self.decoder(self.encoder(g.arm, g.hand))[0].double().numpy()
-            q, self._track = self._track_frame(q_dec, self.refiner.pack(tg)[:, 0], self._track, frame.fps)
-            return self._finish(self._hold_missing(torch.from_numpy(q[None]), tg))[0]
+            q_dec = self._decode_frame(human_graphs(frame))
+            params = self.refiner.pack(tg)
+            q, self._track = self._track_frame(q_dec, params[:, 0], self._track, frame.fps)
+            return self._held(q[None], params)[0]
         encode, decode = self.encoder, lambda z: self.decoder(z, per_joint=True)
         e = None
         if self._z_prev is None or self.cfg["stream_encoder_delta"]:
@@ -440,3 +468,31 @@ class NLORetargeter(LatentRetargeter):
     @staticmethod
     def loss_terms(loss, q, tg, seq=None, prev=None, state=None) -> dict:
         return loss.nlo_terms(q, tg, state=state)
+
+
+class _EncodeDecode(torch.nn.Module):
+    """Encoder then decoder, one module (what :func:`_trace` traces)."""
+
+    def __init__(self, encoder, decoder):
+        super().__init__()
+        self.encoder, self.decoder = encoder, decoder
+
+    def forward(self, arm: torch.Tensor, hand: torch.Tensor) -> torch.Tensor:
+        return self.decoder(self.encoder(arm, hand))
+
+
+def _trace(encoder, decoder, arm: torch.Tensor, hand: torch.Tensor):
+    """A frozen TorchScript trace of encoder → decoder for inputs shaped like ``arm``/``hand``, checked against
+    the eager modules on them; None when tracing fails or differs (the caller then runs them eagerly)."""
+    import warnings
+
+    net = _EncodeDecode(encoder, decoder).eval()
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # TracerWarning: the branches on shapes are fixed for these shapes
+            traced = torch.jit.freeze(torch.jit.trace(net, (arm, hand), check_trace=False))
+            if not torch.allclose(traced(arm, hand), net(arm, hand), atol=1e-6, rtol=1e-5):
+                return None
+        return traced
+    except (RuntimeError, TypeError, ValueError):
+        return None

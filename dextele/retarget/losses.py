@@ -96,19 +96,20 @@ def robot_fingers(robot) -> list[str]:
     return [f for f in FINGERS if all(f in d.hands[s].fingers for s in SIDES)]
 
 
-def make_targets(motion, kin) -> Targets:
+def make_targets(motion, kin, human_lengths: dict | None = None) -> Targets:
     """Loss targets of a motion for a robot (through :func:`dextele.motion.mapping.map_to_robot`).
 
     Args:
         motion: A :class:`dextele.motion.Motion`.
         kin: The robot's kinematics.
+        human_lengths: Passed to ``map_to_robot`` (a stream's running lengths).
 
     Returns:
         The :class:`Targets` (NaN replaced by 0 where invalid).
     """
     from dextele.motion.mapping import map_to_robot
 
-    mt = map_to_robot(motion, kin)
+    mt = map_to_robot(motion, kin, human_lengths)
     fingers = robot_fingers(kin.robot)
     T = motion.T
     arm = np.stack([mt.arm_pos[s] for s in SIDES], axis=1)

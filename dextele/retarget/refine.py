@@ -283,12 +283,12 @@ class GaussNewtonRefiner:
                 f(tg.finger_valid.float()), np.zeros((B, self.prev_slice.stop - self.prev_slice.start))]
         return np.concatenate(cols, axis=1).T
 
-    def part_valid(self, params: np.ndarray) -> dict[str, bool]:
-        """Which parts a frame's parameter vector [P] has: ``{"left_arm", "right_arm", "left_hand",
-        "right_hand"}`` (a hand counts when its finger points are present)."""
-        arm, fingers = params[self._layout["arm_valid"]], params[self._layout["finger_valid"]]
-        return {"left_arm": bool(arm[0]), "right_arm": bool(arm[1]), "left_hand": bool(fingers[0]),
-                "right_hand": bool(fingers[1])}
+    def part_valid(self, params: np.ndarray) -> dict[str, np.ndarray]:
+        """Which parts frames have, from their parameter vectors [P] or columns [P, T]: ``{"left_arm",
+        "right_arm", "left_hand", "right_hand"}`` → bool (or [T] bool); a hand counts when its finger points
+        are present."""
+        arm, fingers = params[self._layout["arm_valid"]] > 0, params[self._layout["finger_valid"]] > 0
+        return {"left_arm": arm[0], "right_arm": arm[1], "left_hand": fingers[0], "right_hand": fingers[1]}
 
     def prev_columns(self, arm: np.ndarray, params: np.ndarray) -> np.ndarray:
         """The :attr:`prev_slice` entries for the frame after one whose robot arm points are ``arm``
