@@ -298,16 +298,18 @@ def test_latent_adam_streaming_matches_offline(twoarm, tiny_ckpt, clip):
     assert rt._z_prev is None
 
 
-@pytest.mark.parametrize("rate_box", ["arms", "all"])
-def test_refined_arms_stay_within_one_frames_reach(twoarm, tiny_ckpt, rate_box):
+@pytest.mark.parametrize("rate_box, escape", [("arms", {"rate_box_escape": 0.0}), ("all", {"rate_box_escape": 0.0}),
+                                               ("arms", {"escape_mode": "goal"})])
+def test_refined_arms_stay_within_one_frames_reach(twoarm, tiny_ckpt, rate_box, escape):
     """The method's own output (before the motion limiter) moves the boxed joints within their velocity and
-    acceleration limits from frame to frame, even on a clip faster than the robot (no escape from the box)."""
+    acceleration limits from frame to frame, even on a clip faster than the robot: with no escape from the
+    box, and with the default escape towards a better pose as a goal inside the box."""
     from dextele.retarget.limiter import MotionLimits
 
     path, _ = tiny_ckpt
     fast = synthesize(6.0, 10.0, seed=9, noise=0.002).replace(fps=30.0)  # the motion of 6 s played in 2 s
     lim = MotionLimits.from_robot(twoarm)
-    rt = SAGGCNRetargeter(twoarm, checkpoint=path, rate_box=rate_box, rate_box_escape=0.0)
+    rt = SAGGCNRetargeter(twoarm, checkpoint=path, rate_box=rate_box, **escape)
     q = rt.retarget(fast)
     v = np.diff(q, axis=0) * fast.fps
     a = np.diff(v, axis=0) * fast.fps
@@ -319,7 +321,8 @@ def test_refined_arms_stay_within_one_frames_reach(twoarm, tiny_ckpt, rate_box):
 
 
 def test_gauss_newton_options_are_checked(twoarm):
-    for bad in ({"rate_box": "legs"}, {"gn_starts": "all"}, {"refine": "lbfgs"}, {"rate_box_scale": 0}):
+    for bad in ({"rate_box": "legs"}, {"gn_starts": "all"}, {"refine": "lbfgs"}, {"rate_box_scale": 0},
+                {"escape_mode": "teleport"}, {"goal_prior": 0}):
         with pytest.raises(RetargetError, match=list(bad)[0]):
             SAGGCNRetargeter(twoarm, checkpoint=False, **bad)
     with pytest.raises(RetargetError, match="refine_weights"):  # NLO's terms are not the refiner's
@@ -427,3 +430,25 @@ def test_collision_gradient_only_from_pairs_in_reach_matches_all_pairs(twoarm):
         (v1.sum() + q1.sum() * 0).backward()
         (v2.sum() + q2.sum() * 0).backward()
         torch.testing.assert_close(q1.grad, q2.grad)
+
+
+def test_goal_escape_pulls_the_boxed_rows_towards_the_better_pose(twoarm):
+    """escape_mode "goal": when the decoded pose refined outside the box beats the boxed solution, the next
+    frame anchors the boxed rows' prior there (goal_prior), so the output moves towards it inside the box;
+    "jump" takes it at once."""
+    rt = SAGGCNRetargeter(twoarm, checkpoint=False, escape_mode="goal")
+    clip = synthesize(2.0, 30.0, seed=3)
+    params = rt.refiner.pack(make_targets(clip, rt.kin))
+    q_dec = np.tile(twoarm.neutral, (clip.T, 1))
+    q, track = rt._track_frame(q_dec[0], params[:, 0], None, clip.fps)
+    far = q.copy()
+    far[rt._arm_mask] = np.clip(far[rt._arm_mask] + 1.0, twoarm.limits[rt._arm_mask, 0], twoarm.limits[rt._arm_mask, 1])
+    track = {**track, "q": far, "v": np.zeros_like(far)}  # as if the arms had been left far from the target
+    q1, t1 = rt._track_frame(q_dec[1], params[:, 1], track, clip.fps)
+    assert t1["goal"] is not None  # the free row (near the target) beat the boxed ones
+    q2, t2 = rt._track_frame(q_dec[2], params[:, 2], t1, clip.fps)
+    moved = np.abs(q2 - t1["goal"])[rt._arm_mask].sum() < np.abs(q1 - t1["goal"])[rt._arm_mask].sum()
+    assert moved
+    jump = SAGGCNRetargeter(twoarm, checkpoint=False, escape_mode="jump")
+    qj, tj = jump._track_frame(q_dec[1], params[:, 1], track, clip.fps)
+    assert tj["goal"] is None and np.abs(qj - far)[rt._arm_mask].max() > np.abs(q1 - far)[rt._arm_mask].max()

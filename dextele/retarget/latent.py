@@ -54,6 +54,9 @@ DEFAULTS = {
     "gn_starts": "both",    # gauss-newton: refine both starts, previous solution and decoded pose ("best": the better)
     "rate_box_scale": 1.0,  # gauss-newton: the box's velocity and acceleration bounds x this
     "rate_box_escape": 0.8,  # gauss-newton: leave the box for the decoded pose refined outside it at < this x cost
+    "escape_mode": "goal",  # gauss-newton: "goal": stay in the box and pull towards that pose (the prior's anchor,
+                            # weight goal_prior) while it is better; "jump": take it (the limiter smooths the jump)
+    "goal_prior": 10.0,     # gauss-newton, escape_mode "goal": the pull towards that pose [1/rad^2]
     "rate_box": "arms",     # gauss-newton: joints kept within one frame's velocity/acceleration reach ("all", "none")
     # latent-adam (v1) and training-time options
     "iters": 300,           # offline latent iterations
@@ -143,6 +146,10 @@ class LatentRetargeter(Retargeter):
         if self.cfg["refine"] == "gauss-newton" and not self.refine_weights:
             raise RetargetError(f"{self.name}: refine: 'gauss-newton' needs the method's refine_weights (it has "
                                 f"none); expected refine='latent-adam'")
+        if self.cfg["escape_mode"] not in ("goal", "jump"):
+            raise RetargetError(f"{self.name}: escape_mode: got {self.cfg['escape_mode']!r}; expected 'goal' or 'jump'")
+        if not float(self.cfg["goal_prior"]) > 0:
+            raise RetargetError(f"{self.name}: goal_prior: got {self.cfg['goal_prior']!r}; expected a number > 0")
         if not float(self.cfg["rate_box_scale"]) > 0:
             raise RetargetError(f"{self.name}: rate_box_scale: got {self.cfg['rate_box_scale']!r}; expected a number > 0")
         self.refiner = None
@@ -254,7 +261,13 @@ class LatentRetargeter(Retargeter):
         finished pose joint by joint. A part that (re)appears starts free. The box can hold the tracker in a
         solution the human has left (another elbow or wrist branch): the decoded pose is also refined
         outside the box, and taken when its cost is below ``rate_box_escape`` × the boxed one (a jump the
-        limiter then smooths). The hands are left to the limiter by default: their joints are independent,
+        limiter then smooths; ``escape_mode="jump"``). By default (``"goal"``) the tracker does not jump: the
+        better pose becomes the anchor of the boxed rows' prior in the next frame, with the stronger weight
+        ``goal_prior``, so the arm moves towards it as fast as the box allows while the loss keeps the hand
+        on its targets (on a redundant arm the move is mostly in the null space). A jump left the causal
+        limiter to move each joint on its own for many frames with the hand off target: streaming Quat was
+        up to twice the offline value; with the goal the two agree within a few percent
+        (docs/retargeting.md). The hands are left to the limiter by default: their joints are independent,
         so clipping them after the fact costs nothing in the hand frame, and the offline limiter can
         anticipate (zero phase) where a causal box cannot."""
         ref, p = self.refiner, params.copy()
@@ -288,18 +301,27 @@ class LatentRetargeter(Retargeter):
         starts = np.clip(np.stack([track["q"], q_dec[0], q_dec[0]])[rows], lo, hi)
         n = len(rows)
         q0, pp = np.repeat(q_dec, n, 0), np.repeat(p, n, axis=1)
-        first = ref.state(starts, q0, pp)
+        goal = track.get("goal") if self.cfg["escape_mode"] == "goal" else None
+        mu = np.full(n, self.cfg["prior"])
+        if goal is not None and boxed.any():  # the boxed rows drift towards the better pose found last frame
+            q0[:2], mu[:2] = goal, self.cfg["goal_prior"]
+        first = ref.state(starts, q0, pp, mu)
         if self.cfg["gn_starts"] == "best":  # only the better boxed start (and the escape row) refined
             keep = [int(np.argmin(first["cost"][:2]))] + rows[2:]
             first, q0, pp, lo, hi = {k: v[keep] for k, v in first.items()}, q0[keep], pp[:, keep], lo[keep], hi[keep]
-        q, cost = ref.refine(q0, pp, self.cfg["gn_iters"], start=first, lo=lo, hi=hi)
+            mu = mu[keep]
+        q, cost = ref.refine(q0, pp, self.cfg["gn_iters"], start=first, lo=lo, hi=hi, prior=mu)
         n_box = len(q) - (1 if escape > 0 else 0)
         k = int(np.argmin(cost[:n_box]))
+        goal = None
         if escape > 0 and cost[-1] < escape * cost[k]:  # outside the box (see above)
-            k, boxed = len(q) - 1, np.zeros_like(boxed)
+            if self.cfg["escape_mode"] == "goal":
+                goal = q[-1]
+            else:
+                k, boxed = len(q) - 1, np.zeros_like(boxed)
         arm = ref.last_arm[k]
         v = np.where(boxed, (q[k] - track["q"]) * float(fps), 0.0)  # a free joint: at rest, as after a hold
-        return q[k], {"q": q[k], "v": v, "tracked": tracked, "prev": ref.prev_columns(arm, params)}
+        return q[k], {"q": q[k], "v": v, "tracked": tracked, "prev": ref.prev_columns(arm, params), "goal": goal}
 
     def _tracked_joints(self, params: np.ndarray) -> np.ndarray:
         """[N] bool: joints of the parts present in a frame (its :meth:`~GaussNewtonRefiner.pack` column

@@ -324,7 +324,8 @@ class GaussNewtonRefiner:
 
     # ---- the solve -------------------------------------------------------------------------------
     def refine(self, q0: np.ndarray, params: np.ndarray, iters: int, q_start: np.ndarray | None = None,
-               start: dict | None = None, lo: np.ndarray | None = None, hi: np.ndarray | None = None):
+               start: dict | None = None, lo: np.ndarray | None = None, hi: np.ndarray | None = None,
+               prior: np.ndarray | None = None):
         """Refined poses [B, N] and their costs [B] from decoded poses ``q0`` [B, N] (the prior's anchor).
 
         Args:
@@ -336,28 +337,31 @@ class GaussNewtonRefiner:
                 they must lie within ``lo``/``hi``).
             lo, hi: Bounds [N] or [B, N] within the joint limits (default the joint limits), e.g. what the
                 robot can reach in one frame.
+            prior: The pull towards ``q0`` per row [B] (default ``prior`` of the constructor); the same as
+                the ``start`` state's.
         """
         q0 = np.asarray(q0, dtype=float)
+        mu = np.broadcast_to(self.prior if prior is None else np.asarray(prior, dtype=float), (len(q0),))
         lo = self.lo if lo is None else lo
         hi = self.hi if hi is None else hi
         if start is None:
             q = np.clip(q0 if q_start is None else np.asarray(q_start, dtype=float), lo, hi)
-            start = self.state(q, q0, params)
+            start = self.state(q, q0, params, mu)
         B, N = q0.shape
         eye = np.eye(N)
         lam = np.full(B, self.damping)
         best = {k: v.copy() for k, v in start.items()}
         for _ in range(iters):
             qb = best["q"]
-            H = best["H"] + (self.prior + lam)[:, None, None] * eye
-            g = best["g"] + self.prior * (qb - q0)
+            H = best["H"] + (mu + lam)[:, None, None] * eye
+            g = best["g"] + mu[:, None] * (qb - q0)
             held = ((qb <= lo + 1e-9) & (g > 0)) | ((qb >= hi - 1e-9) & (g < 0))
             if held.any():
                 free = (~held).astype(float)
                 H = H * free[:, :, None] * free[:, None, :] + eye * held[:, :, None]
                 g = g * free
             step = np.clip(-np.linalg.solve(H, g[..., None])[..., 0], -self.max_step, self.max_step)
-            new = self.state(np.clip(qb + step, lo, hi), q0, params)
+            new = self.state(np.clip(qb + step, lo, hi), q0, params, mu)
             better = new["cost"] <= best["cost"]
             lam = np.where(better, lam / 3.0, lam * 4.0)
             for k in best:
@@ -365,9 +369,10 @@ class GaussNewtonRefiner:
         self.last_arm = best["arm"]
         return best["q"], best["cost"]
 
-    def state(self, q: np.ndarray, q0: np.ndarray, params: np.ndarray) -> dict:
+    def state(self, q: np.ndarray, q0: np.ndarray, params: np.ndarray, prior: np.ndarray | None = None) -> dict:
         """Poses ``q`` [B, N] (within the limits) evaluated: ``{"q", "H", "g", "cost", "arm"}`` (cost with the
-        prior towards ``q0``)."""
+        prior towards ``q0``, weight ``prior`` per row [B] or the constructor's)."""
         H, g, c, arm = self.evaluate(q, params)
         dq = q - q0
-        return {"q": q.copy(), "H": H, "g": g, "cost": c + self.prior * (dq * dq).sum(1), "arm": arm}
+        mu = self.prior if prior is None else np.asarray(prior, dtype=float)
+        return {"q": q.copy(), "H": H, "g": g, "cost": c + mu * (dq * dq).sum(1), "arm": arm}
