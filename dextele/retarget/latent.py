@@ -382,7 +382,9 @@ class LatentRetargeter(Retargeter):
 
         The encoder–decoder runs as a TorchScript trace of these same modules, made at the first frame (one
         per input shape and weight version). At batch 1 the time goes to Python and op dispatch rather than
-        arithmetic, and the trace halves it. If tracing fails the modules run eagerly.
+        arithmetic, and the trace halves it (1.06 -> 0.55 ms on yumi; ``torch.export``'s module took 2.6 ms).
+        ``torch.jit.trace`` is deprecated in torch 2.13; if tracing fails or is gone, the modules run eagerly
+        under ``inference_mode`` (0.8 ms).
         """
         modules = (id(self.encoder), id(self.decoder))
         if getattr(self, "_trace_params", (None,))[0] != modules:
@@ -417,12 +419,13 @@ class LatentRetargeter(Retargeter):
             raise MotionError(f"step: frame has {frame.T} frames; expected a one-frame Motion (motion.frame(t))")
         if getattr(self, "_lengths", None) is None:
             self._lengths = HumanLengths()
-        tg = make_targets(frame, self.kin, self._lengths.update(frame, self.kin))
+        lengths = self._lengths.update(frame, self.kin)
         if self.refiner is not None:
             q_dec = self._decode_frame(human_graphs(frame))
-            params = self.refiner.pack(tg)
+            params = self.refiner.pack(make_targets(frame, self.kin, lengths, as_numpy=True))
             q, self._track = self._track_frame(q_dec, params[:, 0], self._track, frame.fps)
             return self._held(q[None], params)[0]
+        tg = make_targets(frame, self.kin, lengths)
         encode, decode = self.encoder, lambda z: self.decoder(z, per_joint=True)
         e = None
         if self._z_prev is None or self.cfg["stream_encoder_delta"]:
@@ -511,10 +514,11 @@ def _trace(encoder, decoder, arm: torch.Tensor, hand: torch.Tensor):
     net = _EncodeDecode(encoder, decoder).eval()
     try:
         with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # TracerWarning: the branches on shapes are fixed for these shapes
+            # the branches on shapes are fixed for these shapes, which is what the trace is made for
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
             traced = torch.jit.freeze(torch.jit.trace(net, (arm, hand), check_trace=False))
             if not torch.allclose(traced(arm, hand), net(arm, hand), atol=1e-6, rtol=1e-5):
                 return None
         return traced
-    except (RuntimeError, TypeError, ValueError):
+    except (AttributeError, RuntimeError, TypeError, ValueError):  # AttributeError: a torch without torch.jit
         return None

@@ -96,13 +96,15 @@ def robot_fingers(robot) -> list[str]:
     return [f for f in FINGERS if all(f in d.hands[s].fingers for s in SIDES)]
 
 
-def make_targets(motion, kin, human_lengths: dict | None = None) -> Targets:
+def make_targets(motion, kin, human_lengths: dict | None = None, as_numpy: bool = False) -> Targets:
     """Loss targets of a motion for a robot (through :func:`dextele.motion.mapping.map_to_robot`).
 
     Args:
         motion: A :class:`dextele.motion.Motion`.
         kin: The robot's kinematics.
         human_lengths: Passed to ``map_to_robot`` (a stream's running lengths).
+        as_numpy: Numpy arrays (float32 values, as float64, and bool) instead of tensors, for a consumer that
+            works in numpy (the Gauss–Newton refiner, per streaming frame): the same numbers, no torch.
 
     Returns:
         The :class:`Targets` (NaN replaced by 0 where invalid).
@@ -138,8 +140,12 @@ def make_targets(motion, kin, human_lengths: dict | None = None) -> Targets:
                 finger_angle[:, k] = np.arccos(np.clip(cos, -1.0, 1.0))
         ok &= np.isfinite(finger_dir[:, k]).all(axis=(1, 2)) & np.isfinite(finger_angle[:, k]).all(axis=1)
         finger_valid[:, k] = ok
-    f = lambda a: torch.as_tensor(np.nan_to_num(a), dtype=torch.float32)  # noqa: E731
-    b = lambda a: torch.as_tensor(a, dtype=torch.bool)  # noqa: E731
+    if as_numpy:
+        f = lambda a: np.nan_to_num(a).astype(np.float32).astype(float)  # noqa: E731
+        b = lambda a: np.asarray(a, dtype=bool)  # noqa: E731
+    else:
+        f = lambda a: torch.as_tensor(np.nan_to_num(a), dtype=torch.float32)  # noqa: E731
+        b = lambda a: torch.as_tensor(a, dtype=torch.bool)  # noqa: E731
     return Targets(f(arm), b(arm_valid), f(hand_rot), f(hand_pos), b(hand_valid), f(finger_dir),
                    f(finger_angle), b(finger_valid))
 

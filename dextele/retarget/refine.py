@@ -275,12 +275,16 @@ class GaussNewtonRefiner:
 
     # ---- parameters ------------------------------------------------------------------------------
     def pack(self, tg) -> np.ndarray:
-        """Parameter columns [P, B] of B frames' :class:`~dextele.retarget.losses.Targets`; the previous
-        frame's entries (:attr:`prev_slice`, set with :meth:`prev_columns`) are zero: no dynamics term."""
+        """Parameter columns [P, B] of B frames' :class:`~dextele.retarget.losses.Targets` (tensors, or numpy
+        from ``make_targets(..., as_numpy=True)``); the previous frame's entries (:attr:`prev_slice`, set with
+        :meth:`prev_columns`) are zero: no dynamics term."""
         B = tg.T
-        f = lambda x: x.detach().double().numpy().reshape(B, -1)  # noqa: E731
-        cols = [f(tg.arm), f(tg.arm_valid.float()), f(tg.hand_rot), f(tg.finger_dir), f(tg.finger_angle),
-                f(tg.finger_valid.float()), np.zeros((B, self.prev_slice.stop - self.prev_slice.start))]
+
+        def f(x):  # [B, ...] tensor or array (bool included) -> [B, k] float64
+            return (x.detach().double().numpy() if hasattr(x, "detach") else np.asarray(x, float)).reshape(B, -1)
+
+        cols = [f(tg.arm), f(tg.arm_valid), f(tg.hand_rot), f(tg.finger_dir), f(tg.finger_angle),
+                f(tg.finger_valid), np.zeros((B, self.prev_slice.stop - self.prev_slice.start))]
         return np.concatenate(cols, axis=1).T
 
     def part_valid(self, params: np.ndarray) -> dict[str, np.ndarray]:
