@@ -31,6 +31,7 @@ LAZY_COMMANDS = {
     "render": "dextele.capture.cli:render_cmd",
     "teleop": "dextele.capture.cli:teleop_cmd",
     "demo": "dextele.demo:demo_cmd",
+    "view": "dextele.viewer:view_cmd",
 }
 
 

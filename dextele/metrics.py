@@ -19,6 +19,8 @@ valid frame is NaN.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from dextele.errors import RetargetError
@@ -173,3 +175,59 @@ def _weighted(values: list[float], counts: list[int]) -> float:
     if total == 0:
         return float("nan")
     return float(sum(v * c for v, c in zip(values, counts) if c) / total)
+
+
+def per_frame(motion: Motion, kin, q: np.ndarray, targets: RobotTargets | None = None) -> dict:
+    """The paper's metrics frame by frame, for inspecting a trajectory (``dextele view``).
+
+    Each entry is a [T] array, NaN where the frame has no valid sample; over frames where every part is
+    present, the mean of ``mpjpe`` is :func:`evaluate`'s MPJPE, the mean over sides of ``hand_angle`` its
+    Quat, and the mean of ``finger`` the mean of its per-finger errors (each finger weighted alike).
+
+    Args:
+        motion: The human clip (T frames).
+        kin: The robot's kinematics.
+        q: [T, N] the trajectory [rad].
+        targets: ``map_to_robot(motion, kin)`` when already computed.
+
+    Returns:
+        ``{"mpjpe": [T] m (shoulder, elbow, wrist of the present arms), "wrist": {side: [T] m},
+        "hand_angle": {side: [T] rad}, "finger": {side: [T] rad (mean over the robot's fingers)},
+        "ve": [T] m/s, "ae": [T] m/s² (NaN for the first one / two frames)}``.
+    """
+    q = np.asarray(q, dtype=float)
+    targets = map_to_robot(motion, kin) if targets is None else targets
+    robot = robot_points(kin, q)
+    T = len(q)
+    point_err, ve, ae = [], [], []
+    out = {"wrist": {}, "hand_angle": {}, "finger": {}}
+    for s in SIDES:
+        valid = targets.arm_valid[s]
+        err = np.linalg.norm(robot["arm_pos"][s] - targets.arm_pos[s], axis=-1)  # [T, 3]
+        err[~valid] = np.nan
+        point_err.append(err)
+        out["wrist"][s] = err[:, 2]
+        angle = quat_angle(matrix_to_quat(robot["hand_rot"][s]), targets.hand_quat[s])
+        out["hand_angle"][s] = np.where(valid, angle, np.nan)
+        v = np.full((T, 3), np.nan)
+        a = np.full((T, 3), np.nan)
+        d1 = (np.diff(robot["arm_pos"][s], axis=0) - np.diff(targets.arm_pos[s], axis=0)) * motion.fps
+        d2 = (np.diff(robot["arm_pos"][s], n=2, axis=0) - np.diff(targets.arm_pos[s], n=2, axis=0)) * motion.fps ** 2
+        v[1:] = np.where((valid[1:] & valid[:-1])[:, None], np.linalg.norm(d1, axis=-1), np.nan)
+        a[2:] = np.where((valid[2:] & valid[1:-1] & valid[:-2])[:, None], np.linalg.norm(d2, axis=-1), np.nan)
+        ve.append(v)
+        ae.append(a)
+        hand_valid = motion.valid(f"{s}_hand")
+        errs = []
+        for f, points in robot["fingers"][s].items():
+            human = motion.hand_pos(s)[:, list(FINGER_ANGLE_POINTS[f])]
+            errs.append(np.abs(three_point_angle(points[:, 0], points[:, 1], points[:, 2])
+                               - three_point_angle(human[:, 0], human[:, 1], human[:, 2])))
+        finger = np.mean(errs, axis=0) if errs else np.full(T, np.nan)
+        out["finger"][s] = np.where(hand_valid, finger, np.nan)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN frames stay NaN
+        out["mpjpe"] = np.nanmean(np.concatenate(point_err, axis=1), axis=1)
+        out["ve"] = np.nanmean(np.concatenate(ve, axis=1), axis=1)
+        out["ae"] = np.nanmean(np.concatenate(ae, axis=1), axis=1)
+    return out
