@@ -26,6 +26,7 @@ Needs the ``view`` extra (viser).
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import io
 import signal
@@ -317,6 +318,7 @@ class Viewer:
     Attributes:
         server: The ``viser.ViserServer``; add GUI elements or scene nodes of your own to it.
         geometry: What is drawn of the robot (:class:`RobotGeometry`).
+        timeline: The :class:`TrajectoryPlayer` attached to it, or None.
     """
 
     def __init__(self, robot, *, host: str = "127.0.0.1", port: int = 8080, layout: str = "beside",
@@ -334,6 +336,9 @@ class Viewer:
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner; the caller prints the URL
             self.server = viser.ViserServer(host=host, port=port, label=title or f"DexTele · {robot.name}",
                                             verbose=False)
+        self._closed = False
+        self.timeline: TrajectoryPlayer | None = None
+        atexit.register(self.close)  # before viser's own stop (atexit runs last-registered first)
         # No share button: it would open a tunnel through viser's public relay.
         self.server.gui.configure_theme(show_share_button=False)
         self.server.scene.set_up_direction("+z")
@@ -481,8 +486,15 @@ class Viewer:
             sphere.visible = bool(np.isfinite(f))
 
     def close(self) -> None:
-        """Stop serving."""
-        self.server.stop()
+        """Stop serving (again: nothing)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self.timeline is not None:
+            self.timeline.stop()
+        atexit.unregister(self.close)
+        with contextlib.redirect_stdout(io.StringIO()):  # viser's "server stopped" line
+            self.server.stop()
 
     def __enter__(self) -> "Viewer":
         return self
@@ -535,6 +547,7 @@ class TrajectoryPlayer:
             self.time = gui.add_markdown("")
         self.playing = play
         self._stop = threading.Event()
+        viewer.timeline = self
 
         @self.slider.on_update
         def _(_event) -> None:

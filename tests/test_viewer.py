@@ -290,3 +290,50 @@ def test_browser_shows_the_robot_and_the_slider_moves_it(tmp_path):
         assert _of_hue(empty[scene], SIDE_RGBA[side]) < 5
     assert _changed(first[scene], last[scene]) > 0.01, "moving the slider changed nothing on the page"
     assert _changed(empty[scene], last[scene]) > 0.03
+
+
+# ---- teleop --view -----------------------------------------------------------------------------------
+class _Wave:
+    """A stand-in streaming retargeter: the neutral pose with the first arm joint following time."""
+
+    name = "stand-in"
+
+    def __init__(self, robot):
+        self.q0, self.k = robot.neutral.copy(), 0
+
+    def reset(self):
+        self.k = 0
+
+    def step(self, frame):
+        self.k += 1
+        q = self.q0.copy()
+        q[0] += 0.02 * self.k
+        return q
+
+
+def test_teleop_view_shows_the_live_loop_then_the_session_on_a_timeline(tmp_path):
+    pytest.importorskip("mujoco", reason="the grasp extra (MuJoCo) is not installed")
+    from dextele.capture.teleop import run_teleop
+    from dextele.trajectory import load_trajectory
+    from dextele.viewer import Viewer
+
+    robot = load_robot("yumi")
+    shown = []
+    with Viewer(robot, port=free_port()) as viewer:
+        show = viewer.show_frame
+        viewer.show_frame = lambda q, human=None, info=None: (shown.append((q, human, dict(info or {}))),
+                                                               show(q, human, info))[1]
+        run_teleop(motion_path=SAMPLE, robot="yumi", retargeter=_Wave(robot), grasp_policy="fixed-threshold",
+                   max_frames=12, output=tmp_path / "session.npz", viewer=viewer)
+        session = load_trajectory(tmp_path / "session.npz")
+        live = [s for s in shown if "frame" in s[2]]
+        assert 1 <= len(live) <= 12 and live[-1][2]["frame"] == 11  # the newest frame is always drawn
+        np.testing.assert_allclose(live[-1][0], session.q[-1])
+        assert live[-1][1] is not None and len(live[-1][2]["hand_force"]) == 6
+        assert np.isfinite(live[-1][2]["left wrist error [m]"])
+        # afterwards: the recorded session on the timeline, with its forces on the fingertips
+        player = viewer.timeline
+        assert player is not None and player.T == 12
+        player.slider.value = 11
+        np.testing.assert_allclose(shown[-1][0], session.q[11])
+        assert "latency [ms]" in shown[-1][2] and all(sphere.visible for sphere in viewer._forces)

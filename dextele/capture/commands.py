@@ -97,10 +97,15 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @_filter_options
 @_pipeline_options
 @no_limit_option
+@click.option("--view", is_flag=True,
+              help="Show the loop live in the browser viewer (view extra); afterwards the session stays there on a "
+                   "timeline until Ctrl-C.")
+@click.option("--view-port", type=click.IntRange(1, 65535), default=8080, show_default=True,
+              help="Port of the viewer (127.0.0.1).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output (per-stage breakdown).")
 def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoint, grasp_policy, vlm, object_name,
                no_sim, output, video_out, realtime, loops, no_filter, min_cutoff, beta, split_mediapipe, max_frames,
-               sequential, queue_size, no_limit, as_json) -> None:
+               sequential, queue_size, no_limit, view, view_port, as_json) -> None:
     """Run the live loop: capture -> streaming retarget -> grasp policy -> simulated robot.
 
     Prints per-stage latency and overall frames/s; records the session (-o) and optionally a video.
@@ -114,13 +119,22 @@ def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoin
         raise CaptureOptionError("teleop: --vlm and --object need --grasp-policy NAME")
     if video_out and no_sim:
         raise CaptureOptionError("teleop: --video-out renders the simulation; drop --no-sim")
+    viewer = None
+    if view:
+        from dextele.robot import load_robot
+        from dextele.viewer import Viewer
+
+        viewer = Viewer(load_robot(robot, robot_paths), port=view_port, title="DexTele · teleop")
+        click.echo(f"viewer: {viewer.url}", err=as_json)
     report = run_teleop(
         video=video, camera=camera, motion_path=motion_path, robot=robot, robot_paths=robot_paths, method=method,
         checkpoint=checkpoint, grasp_policy=grasp_policy, vlm=vlm, object_name=object_name, sim=not no_sim,
         output=output, video_out=video_out, realtime=realtime, loops=loops,
         filter_params=None if no_filter else {"min_cutoff": min_cutoff, "beta": beta},
         max_frames=max_frames, pipelined=not sequential, queue_size=queue_size, split_mediapipe=split_mediapipe,
-        limit=not no_limit)
+        limit=not no_limit, viewer=viewer)
+    if viewer is not None:  # once the report is printed, serve the session until Ctrl-C
+        click.get_current_context().call_on_close(lambda: _serve_until_interrupted(viewer))
     if as_json:
         echo_json(report)
         return
@@ -132,3 +146,24 @@ def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoin
             click.echo(f"wrote {path}")
     if report.get("metrics"):
         click.echo("metrics: " + json.dumps(report["metrics"]))
+
+
+def _serve_until_interrupted(viewer) -> None:
+    """Keep the viewer (now holding the session on its timeline) open until Ctrl-C or SIGTERM."""
+    import signal
+    import sys
+    import time
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    click.echo(f"viewer: the session is on the timeline at {viewer.url}; Ctrl-C to stop", err=True)
+    sys.stdout.flush()
+    signal.signal(signal.SIGTERM, interrupt)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.close()

@@ -12,6 +12,7 @@ frame by frame as if it were live (``--motion``; no MediaPipe needed).
 from __future__ import annotations
 
 import json
+import threading
 import time
 import warnings
 from typing import Any, Iterator
@@ -243,7 +244,7 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                checkpoint=None, grasp_policy=None, vlm=None, object_name=None, sim=True, output=None,
                video_out=None, realtime=False, loops=1, filter_params: dict | None = None,
                max_frames: int | None = None, pipelined: bool = True, queue_size: int = 2,
-               retargeter=None, split_mediapipe: bool = False, limit: bool = True) -> dict:
+               retargeter=None, split_mediapipe: bool = False, limit: bool = True, viewer=None) -> dict:
     """Assemble and run one teleoperation session (see ``dextele teleop --help`` for the options).
 
     ``retargeter`` (an object with ``step(frame)`` and ``reset()``) replaces the registry lookup of
@@ -251,6 +252,8 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
     ``split_mediapipe`` runs MediaPipe Pose and Hands as two pipelined stages instead of one.
     Every command passes the motion limiter (:mod:`dextele.retarget.limiter`), starting from the robot's
     neutral pose, so the first frames ramp there; ``limit=False`` is for research only.
+    ``viewer`` (a :class:`dextele.viewer.Viewer` of the same robot) shows every frame live (:class:`ViewerStage`)
+    and, once the loop ends, holds the recorded session on a timeline (:func:`replay_session`).
 
     Returns:
         ``{"input", "robot", "method", "grasp_policy", "timings", "metrics", "output", "video_out"}``;
@@ -292,6 +295,8 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
         stages += make_robot_stages(robot_obj, fps=fps, grasp_policy=grasp_policy, vlm=vlm,
                                     object_name=object_name, video_out=video_out)
 
+    if viewer is not None:
+        stages.append(ViewerStage(viewer))
     recorder = SessionRecorder(robot_obj, method_name, fps)
     result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined).run(
         source, sink=recorder, source_name=source_name)
@@ -305,12 +310,117 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                   if getattr(s, "name", "") == "grasp"), None)
     if grasp is not None and recorder.hand_force:
         grasp["peak_force_g"] = np.round(np.max(np.stack(recorder.hand_force), axis=0), 1).tolist()
+    if viewer is not None and len(recorder):
+        replay_session(viewer, recorder)
     if output:
         recorder.save(output, result, metrics=metrics, extra_meta={
             "input": input_name, "grasp": grasp, "vlm": vlm})
     return {"input": input_name, "robot": robot_obj.name, "method": method_name, "grasp_policy": grasp_policy,
             "grasp": grasp, "timings": result.summary(), "metrics": metrics, "output": output,
             "video_out": video_out}
+
+
+class ViewerStage(Stage):
+    """Shows the loop in a :class:`dextele.viewer.Viewer`: the command (``q_command``, else ``q_retarget``), the
+    human frame mapped onto the robot, its wrist and finger errors, and the grasp force readings
+    (``hand_force``) when a grasp policy runs.
+
+    The stage only hands each frame to a drawing thread and returns, so the viewer never holds the robot
+    back: when drawing is slower than the loop, frames are skipped (the newest one is drawn; ``drawn`` and
+    ``skipped`` count them). The live figures map each frame with that frame's own arm and hand lengths (a
+    live session has no whole clip to take medians over), so they can differ slightly from the session's
+    metrics, which map the whole clip.
+    """
+
+    name = "view"
+
+    def __init__(self, viewer):
+        self.viewer = viewer
+        self.drawn = self.skipped = 0
+        self._latest = None
+        self._ready = threading.Condition()
+        self._open = False
+        self._error: BaseException | None = None
+
+    def open(self) -> None:
+        self._open = True
+        self._thread = threading.Thread(target=self._draw_loop, name="dextele-view", daemon=True)
+        self._thread.start()
+
+    def process(self, packet: Packet) -> Packet:
+        data = packet.data
+        frame = (packet.index, float(data["t"]), np.array(data.get("q_command", data["q_retarget"])),
+                 data.get("motion"), data.get("hand_force"))
+        with self._ready:
+            if self._latest is not None:
+                self.skipped += 1
+            self._latest = frame
+            self._ready.notify()
+        return packet
+
+    def close(self) -> None:
+        with self._ready:
+            self._open = False
+            self._ready.notify()
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+
+    def _draw_loop(self) -> None:
+        while True:
+            with self._ready:
+                while self._latest is None and self._open:
+                    self._ready.wait()
+                frame, self._latest = self._latest, None
+            if frame is None:  # closed with nothing left to draw
+                return
+            try:
+                self._draw(*frame)
+            except BaseException as exc:  # raised again by close(), in the loop's thread
+                self._error = exc
+                return
+            self.drawn += 1
+
+    def _draw(self, index: int, t: float, q: np.ndarray, motion_frame, hand_force) -> None:
+        from dextele.metrics import per_frame
+        from dextele.motion.mapping import map_to_robot
+        from dextele.viewer import Skeleton
+
+        info: dict = {"frame": index, "t [s]": round(t, 3)}
+        human = None
+        if motion_frame is not None:
+            kin = self.viewer.kin
+            targets = map_to_robot(motion_frame, kin)
+            human = Skeleton.from_targets(targets, 0)
+            m = per_frame(motion_frame, kin, q[None], targets)
+            for side in ("left", "right"):
+                info[f"{side} wrist error [m]"] = m["wrist"][side][0]
+                info[f"{side} finger error [rad]"] = m["finger"][side][0]
+        if hand_force is not None:
+            info["hand_force"] = hand_force
+        self.viewer.show_frame(q, human, info)
+
+
+def replay_session(viewer, recorder: SessionRecorder):
+    """Put the recorded session on the viewer's timeline (slider, play, per-frame figures).
+
+    Returns:
+        The :class:`dextele.viewer.TrajectoryPlayer`.
+    """
+    from dextele.motion.mapping import map_to_robot
+    from dextele.viewer import Skeleton, TrajectoryPlayer, frame_figures
+
+    q = np.stack(recorder.q_command)
+    motion = recorder.motion()
+    targets = skeletons = None
+    if motion is not None:
+        targets = map_to_robot(motion, recorder.robot.kinematics())
+        skeletons = [Skeleton.from_targets(targets, t) for t in range(len(q))]
+    extra = {"latency_ms": np.asarray(recorder.latency_ms)}
+    if len(recorder.hand_force) == len(q):
+        extra["hand_force"] = np.stack(recorder.hand_force)
+    figures = frame_figures(recorder.robot, q, recorder.fps, motion, targets, extra)
+    return TrajectoryPlayer(viewer, q, recorder.fps, skeletons, figures)
 
 
 def _session_metrics(recorder: SessionRecorder, robot) -> dict:
