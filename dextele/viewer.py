@@ -11,7 +11,7 @@
     viewer.show_frame(q, human=motion.frame(t), info={"wrist error [m]": 0.02})
 
 The robot is drawn from its URDF's ``<visual>`` elements: boxes, cylinders and spheres as such, and
-``<mesh>`` files (STL, OBJ, DAE, GLB... anything trimesh reads, found as ``dextele robots validate``
+``<mesh>`` files (what trimesh reads: STL, OBJ, PLY, GLB...; found as ``dextele robots validate``
 finds them) as meshes; a mesh file that cannot be found or read is left out with one warning naming
 it. Thin grey "bones" join each link to its children (as in ``dextele render``), so a URDF without
 visuals still shows its kinematic tree. Links are posed by Pinocchio forward kinematics of the actuated
@@ -29,6 +29,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import io
+import logging
 import signal
 import sys
 import threading
@@ -172,8 +173,6 @@ def robot_geometry(robot) -> RobotGeometry:
     Mesh files resolve as :func:`dextele.robot.urdf_file.resolve_mesh` resolves them; one that is not found
     or not readable is listed in ``missing`` (and warned about by :class:`Viewer`) instead of stopping the view.
     """
-    import logging
-
     import trimesh
     import yourdfpy
 
@@ -277,10 +276,10 @@ class LinkPoses:
 
 
 def _wxyz(R: np.ndarray) -> np.ndarray:
+    """Quaternions ``w, x, y, z`` (viser's order) [..., 4] of rotation matrices [..., 3, 3]."""
     from dextele.motion.rotations import matrix_to_quat
 
-    x, y, z, w = matrix_to_quat(R)
-    return np.array([w, x, y, z])
+    return np.roll(matrix_to_quat(R), 1, axis=-1)
 
 
 def _tint(rgb: tuple[int, int, int], side: str | None) -> tuple[int, int, int]:
@@ -333,6 +332,8 @@ class Viewer:
             warnings.warn(f"{robot.urdf_path}: {line}; drawn without it", stacklevel=2)
         self._poses = LinkPoses(self.kin, self.geometry.links)
         self._lock = threading.RLock()
+        # A browser's speculative connection that never completes its handshake is not an error to report.
+        logging.getLogger("websockets.server").setLevel(logging.CRITICAL)
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner; the caller prints the URL
             self.server = viser.ViserServer(host=host, port=port, label=title or f"DexTele · {robot.name}",
                                             verbose=False)
@@ -362,7 +363,7 @@ class Viewer:
         size = float(max(np.max(high - low + np.abs(self._offset)), 0.5))
         # aimed a little to the robot's left, so the scene sits left of the control panel
         centre = (low + high) / 2 + self._offset / 2 + np.array([0.0, 0.18 * size, 0.0])
-        self.server.initial_camera.position = tuple(centre + np.array([1.15, -0.5, 0.45]) * size)
+        self.server.initial_camera.position = tuple(centre + np.array([0.95, -0.42, 0.38]) * size)
         self.server.initial_camera.look_at = tuple(centre)
         self._link_nodes = {link: scene.add_frame(f"/robot/{i}", show_axes=False)
                             for i, link in enumerate(self.geometry.links)}
@@ -458,8 +459,8 @@ class Viewer:
             q, human, info, forces = self._last
             pos, rot = self._poses(q)
             with self.server.atomic():
-                for (link, node), p, R in zip(self._link_nodes.items(), pos, rot):
-                    node.position, node.wxyz = p, _wxyz(R)
+                for node, p, wxyz in zip(self._link_nodes.values(), pos, _wxyz(rot)):
+                    node.position, node.wxyz = p, wxyz
                 self._draw_human(human)
                 self._draw_forces(forces, dict(zip(self.geometry.links, pos)))
                 self.info.content = _info_table(info, forces)

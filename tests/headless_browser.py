@@ -48,6 +48,8 @@ class HeadlessChromium:
         args = [binary or find_chromium(), "--headless=new", "--no-sandbox", "--disable-gpu-sandbox",
                 "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                 "--no-first-run", "--no-default-browser-check", "--disable-extensions", "--hide-scrollbars",
+                "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
+                "--disable-backgrounding-occluded-windows",
                 f"--window-size={size[0]},{size[1]}", "--remote-debugging-port=0",
                 f"--user-data-dir={self._profile.name}", url]
         self.process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

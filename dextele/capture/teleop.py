@@ -326,13 +326,15 @@ class ViewerStage(Stage):
     (``hand_force``) when a grasp policy runs.
 
     The stage only hands each frame to a drawing thread and returns, so the viewer never holds the robot
-    back: when drawing is slower than the loop, frames are skipped (the newest one is drawn; ``drawn`` and
-    ``skipped`` count them). The live figures map each frame with that frame's own arm and hand lengths (a
+    back: it draws at most :attr:`MAX_DRAW_HZ` frames a second, and when the loop is faster frames are skipped
+    (the newest one is drawn; ``drawn`` and ``skipped`` count them). The live figures map each frame with that frame's own arm and hand lengths (a
     live session has no whole clip to take medians over), so they can differ slightly from the session's
     metrics, which map the whole clip.
     """
 
     name = "view"
+    #: [Hz] most frames drawn per second (a browser shows no more; drawing less leaves the CPU to the loop)
+    MAX_DRAW_HZ = 30.0
 
     def __init__(self, viewer):
         self.viewer = viewer
@@ -367,7 +369,10 @@ class ViewerStage(Stage):
             raise self._error
 
     def _draw_loop(self) -> None:
+        last = -np.inf
         while True:
+            time.sleep(max(0.0, last + 1.0 / self.MAX_DRAW_HZ - time.perf_counter()))
+            last = time.perf_counter()
             with self._ready:
                 while self._latest is None and self._open:
                     self._ready.wait()
