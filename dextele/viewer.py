@@ -265,11 +265,7 @@ class LinkPoses:
     def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(positions [L, 3], rotations [L, 3, 3])`` of :attr:`links` at actuated ``q`` [N]."""
         pin = self._pin
-        q = np.asarray(q, dtype=float)
-        if q.shape != (self.kin.n,):
-            raise InputError(f"Viewer.show_frame: q has shape {q.shape}; expected ({self.kin.n},), the actuated "
-                             f"joints of {self.kin.robot.name}")
-        pin.framesForwardKinematics(self.kin.model, self.data, self.kin.pin_configuration(q))
+        pin.framesForwardKinematics(self.kin.model, self.data, self.kin.pin_configuration(np.asarray(q, dtype=float)))
         oMf = self.data.oMf
         return (np.array([oMf[i].translation for i in self.frame_ids]),
                 np.array([oMf[i].rotation for i in self.frame_ids]))
@@ -444,12 +440,16 @@ class Viewer:
             info: Figures to list, ``{label: value}``; the key ``hand_force`` ([6] grasp force readings [g],
                 Inspire actuator order) is drawn as spheres on the right-hand fingertips instead.
         """
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.kin.n,):
+            raise InputError(f"Viewer.show_frame: q has shape {q.shape}; expected ({self.kin.n},), the actuated "
+                             f"joints of {self.robot.name}")
         if human is not None and not isinstance(human, Skeleton):
             human = Skeleton.from_motion(human, self.kin)
         info = dict(info or {})
         forces = info.pop("hand_force", None)
         with self._lock:
-            self._last = (np.asarray(q, dtype=float), human, info, forces)
+            self._last = (q, human, info, forces)
             self._redraw()
 
     def _redraw(self) -> None:
