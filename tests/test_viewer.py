@@ -337,3 +337,24 @@ def test_teleop_view_shows_the_live_loop_then_the_session_on_a_timeline(tmp_path
         player.slider.value = 11
         np.testing.assert_allclose(shown[-1][0], session.q[11])
         assert "latency [ms]" in shown[-1][2] and all(sphere.visible for sphere in viewer._forces)
+
+
+def test_teleop_view_command_serves_the_session_until_stopped(tmp_path):
+    pytest.importorskip("placo", reason="the ik extra (placo) is not installed")
+    port = free_port()
+    process = subprocess.Popen([sys.executable, "-m", "dextele.cli", "teleop", "--motion", str(SAMPLE), "--robot",
+                                "yumi", "--method", "ik", "--no-sim", "--max-frames", "6", "--view", "--view-port",
+                                str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert process.stdout.readline().strip() == f"viewer: http://127.0.0.1:{port}"
+        ready = ""
+        while "on the timeline" not in ready and process.poll() is None:
+            ready = process.stderr.readline()
+        assert ready.strip() == f"viewer: the session is on the timeline at http://127.0.0.1:{port}; Ctrl-C to stop"
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as response:
+            assert "<html" in response.read().decode().lower()
+    finally:
+        process.terminate()
+        out, _ = process.communicate(timeout=20)
+    assert process.returncode == 0
+    assert "6 frames in" in out  # the usual session summary came first
