@@ -586,6 +586,8 @@ class TrajectoryPlayer:
             if not self.playing or self.T < 2:
                 position, last = float(self.slider.value), now
                 continue
+            if int(self.slider.value) != int(position):  # moved by hand while playing: go on from there
+                position = float(self.slider.value)
             position += (now - last) * self.fps * float(self.speed.value)
             last = now
             if position > self.T - 1:

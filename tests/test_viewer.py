@@ -358,3 +358,25 @@ def test_teleop_view_command_serves_the_session_until_stopped(tmp_path):
         out, _ = process.communicate(timeout=20)
     assert process.returncode == 0
     assert "6 frames in" in out  # the usual session summary came first
+
+
+def test_play_runs_to_the_end_and_stops_without_loop():
+    from dextele.viewer import TrajectoryPlayer, Viewer
+
+    robot = load_robot("yumi")
+    q = raised_arms_trajectory(robot, 20)
+    with Viewer(robot, port=free_port()) as viewer:
+        player = TrajectoryPlayer(viewer, q, 30.0, figures={"k": np.arange(20.0)})
+        player.loop.value, player.speed.value = False, "4"
+        player.set_playing(True)
+        assert player.play_button.label == "Pause"
+        deadline = time.monotonic() + 20
+        while player.playing and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not player.playing and player.play_button.label == "Play"
+        assert player.slider.value == 19 and "| k | 19 |" in viewer.info.content
+        wrist = robot.descriptor.arms["right"].frames.wrist
+        from dextele.metrics import robot_points
+
+        expected = robot_points(robot.kinematics(), q[-1:])["arm_pos"]["right"][0, 2]
+        np.testing.assert_allclose(viewer._link_nodes[wrist].position, expected, atol=1e-9)

@@ -296,6 +296,9 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                                     object_name=object_name, video_out=video_out)
 
     if viewer is not None:
+        if viewer.robot.name != robot_obj.name:
+            raise TeleopInputError(f"teleop: the viewer shows {viewer.robot.name}; expected a viewer of "
+                                   f"{robot_obj.name}, the robot of this session")
         stages.append(ViewerStage(viewer))
     recorder = SessionRecorder(robot_obj, method_name, fps)
     result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined).run(
@@ -325,11 +328,11 @@ class ViewerStage(Stage):
     human frame mapped onto the robot, its wrist and finger errors, and the grasp force readings
     (``hand_force``) when a grasp policy runs.
 
-    The stage only hands each frame to a drawing thread and returns, so the viewer never holds the robot
-    back: it draws at most :attr:`MAX_DRAW_HZ` frames a second, and when the loop is faster frames are skipped
-    (the newest one is drawn; ``drawn`` and ``skipped`` count them). The live figures map each frame with that frame's own arm and hand lengths (a
-    live session has no whole clip to take medians over), so they can differ slightly from the session's
-    metrics, which map the whole clip.
+    The stage only hands each frame to a drawing thread and returns, so the loop does not wait for drawing:
+    the thread draws at most :attr:`MAX_DRAW_HZ` frames a second, the newest one each time (``drawn`` and
+    ``skipped`` count them); it still shares the CPU with the loop (docs/viewer.md has the measured cost).
+    The live figures map each frame with that frame's own arm and hand lengths (a live session has no whole
+    clip to take medians over), so they can differ slightly from the session's metrics, which map the clip.
     """
 
     name = "view"
