@@ -42,15 +42,12 @@ from typing import Mapping, Sequence
 import click
 import numpy as np
 
+from dextele.capture.render import HAND_BONES  # the hand's bones as `dextele render` draws them
 from dextele.cli import robot_path_option
 from dextele.errors import InputError, require
 from dextele.motion.format import SIDES
-from dextele.motion.skeleton import FINGER_CHAINS
 from dextele.style import SIDE_RGBA
 
-#: Bones of the 21-point hand (MediaPipe order): each finger from the wrist, and the knuckle line.
-HAND_BONES = [bone for chain in FINGER_CHAINS.values() for bone in zip((0, *chain), chain)] + \
-    [(FINGER_CHAINS[a][0], FINGER_CHAINS[b][0]) for a, b in (("index", "middle"), ("middle", "ring"), ("ring", "pinky"))]
 BONE_RADIUS = 0.008
 BONE_RGB = (140, 158, 184)
 ARM_THICKNESS, HAND_THICKNESS = 0.014, 0.005

@@ -75,8 +75,8 @@ def test_per_frame_metrics_are_nan_where_the_human_part_is_missing():
     arm[4] = np.nan
     hand = motion.right_hand_pos.copy()
     hand[6] = np.nan
-    motion = motion.replace(left_arm_pos=arm, left_arm_quat=np.where(np.isnan(arm[..., :1]), np.nan, motion.left_arm_quat),
-                            right_hand_pos=hand)
+    quat = np.where(np.isnan(arm[..., :1]), np.nan, motion.left_arm_quat)
+    motion = motion.replace(left_arm_pos=arm, left_arm_quat=quat, right_hand_pos=hand)
     frames = per_frame(motion, robot.kinematics(), raised_arms_trajectory(robot, 10))
     assert np.isnan(frames["wrist"]["left"][4]) and np.isnan(frames["hand_angle"]["left"][4])
     assert np.isfinite(frames["wrist"]["right"][4]) and np.isfinite(frames["mpjpe"][4])  # the other arm counts
@@ -97,8 +97,8 @@ def test_geometry_has_every_urdf_visual_and_a_bone_per_offset_joint():
     geometry = robot_geometry(robot)
     kinds = [v.kind for v in geometry.visuals]
     assert len(kinds) - kinds.count("bone") == len(root.findall("link/visual"))
-    offset_joints = [j for j in root.findall("joint")
-                     if j.find("origin") is not None and any(float(x) for x in j.find("origin").get("xyz", "0 0 0").split())]
+    origins = [j.find("origin") for j in root.findall("joint")]
+    offset_joints = [o for o in origins if o is not None and any(float(x) for x in o.get("xyz", "0 0 0").split())]
     assert kinds.count("bone") == len(offset_joints)
     assert geometry.missing == []
     left_wrist = robot.descriptor.arms["left"].frames.wrist
@@ -132,11 +132,16 @@ def test_urdf_meshes_are_drawn_and_a_missing_one_is_named(tmp_path, twoarm_dir):
     assert len(meshes) == 1 and meshes[0].link == "l_wrist" and meshes[0].source.endswith("wrist.stl")
     assert np.max(np.abs(meshes[0].mesh.vertices)) == pytest.approx(0.025, rel=1e-6)  # scale 0.5 applied
     assert meshes[0].T_link[2, 3] == pytest.approx(-0.05)
-
-    (folder / "meshes" / "wrist.stl").unlink()
     from dextele.viewer import Viewer
 
-    with pytest.warns(UserWarning, match=r"link 'l_wrist': mesh 'package://meshbot/meshes/wrist.stl'.*drawn without it"):
+    with Viewer(load_descriptor(folder), port=free_port()) as viewer:  # no material: the file's own colours
+        drawn = [handle for v, handle in viewer._meshes if v.kind == "mesh"]
+        assert len(drawn) == 1 and type(drawn[0]).__name__ == "GlbHandle"
+
+    (folder / "meshes" / "wrist.stl").unlink()
+
+    missing = r"link 'l_wrist': mesh 'package://meshbot/meshes/wrist.stl' \(FileNotFoundError: not found\); drawn without it"
+    with pytest.warns(UserWarning, match=missing):
         viewer = Viewer(load_descriptor(folder), port=free_port())
     try:
         assert [v.kind for v in viewer.geometry.visuals].count("mesh") == 0
