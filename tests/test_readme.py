@@ -67,7 +67,7 @@ def command_lines(paths=DOCS) -> list[tuple[str, int, str]]:
                 while text.endswith("\\") and k + 1 < len(lines):
                     k += 1
                     text = text[:-1].rstrip() + " " + lines[k].split("#", 1)[0].strip()
-                text = text.strip()
+                text = text.strip().removeprefix(".venv/bin/")
                 if text.startswith("dextele "):
                     out.append((path.name, start + first, text))
                 k += 1
