@@ -4,6 +4,9 @@ The robot is shown with :class:`dextele.capture.scene.RobotScene` (MuJoCo offscr
 each frame has two panels of the same size and the same camera: the robot on the left, and on the right
 the human skeleton mapped into the robot's root frame by :func:`dextele.motion.mapping.map_to_robot`
 (anchored at the robot's shoulders, scaled by the arm and hand length ratios: what the metrics compare).
+Each panel carries its title (``robot: NAME (METHOD)``, ``human``, with the side colours of
+:mod:`dextele.style`: left blue, right red). The camera is aimed once for the whole clip so that every
+robot geom in every frame, and the skeleton, stay inside the image (:func:`frame_clip`).
 
 Trajectory file (docs/retargeting.md): ``robot`` (str), ``method`` (str), ``fps``, ``joint_names`` [N],
 ``q`` [T, N] [rad | m], ``metrics`` (JSON string). Videos are ``.gif`` (Pillow) or ``.mp4`` (H.264 through
@@ -23,7 +26,8 @@ from dextele.cli import echo_json, robot_path_option
 from dextele.errors import InputError, require
 from dextele.io import atomic_path
 from dextele.motion.skeleton import FINGER_CHAINS
-from dextele.style import SIDE_RGBA
+from dextele.progress import advance, progress_bar
+from dextele.style import SIDE_RGBA, side_hex
 from dextele.trajectory import Trajectory, TrajectoryError, load_trajectory
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
@@ -91,6 +95,72 @@ def skeleton_segments(targets, t: int):
     return segments
 
 
+CAMERA_SAMPLES = 120
+"""Frames of a clip (evenly spaced) whose robot pose the camera framing covers; a frame between two
+samples moves the arms by a small fraction of their reach at 30 fps, inside the framing margin."""
+
+
+def frame_clip(scene, q: np.ndarray, targets=None) -> None:
+    """Aim ``scene``'s camera so that the robot's geoms over the clip ``q`` [T, N] (and the mapped skeleton
+    of ``targets``, when given) fit in the image, and lower the floor under anything that goes below it;
+    leaves the scene at ``q[0]``."""
+    idx = np.unique(np.linspace(0, len(q) - 1, min(len(q), CAMERA_SAMPLES)).round().astype(int))
+    points = []
+    for t in idx:
+        scene.set_q(q[t])
+        points.append(scene.robot_points())
+    if targets is not None:
+        for side in ("left", "right"):
+            points += [targets.arm_pos[side].reshape(-1, 3), targets.hand_pos[side].reshape(-1, 3)]
+    points = np.concatenate(points)
+    scene.set_q(q[0])
+    scene.place_floor(below=float(np.nanmin(points[:, 2])))
+    scene.frame(points)
+
+
+def _font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except (TypeError, OSError):  # Pillow without FreeType: the fixed bitmap font
+        return ImageFont.load_default()
+
+
+def label_panel(image: np.ndarray, parts: list[tuple[str, str]]) -> np.ndarray:
+    """``image`` [H, W, 3] with a title in its top-left corner: ``parts`` are (text, colour) drawn one after
+    another on a dark band, so they read on the sky and on the floor."""
+    from PIL import Image, ImageDraw
+
+    picture = Image.fromarray(image)
+    draw = ImageDraw.Draw(picture)
+    font = _font(max(9, image.shape[0] // 20))
+    x = y = max(2, image.shape[0] // 80)
+    boxes = []
+    for text, _ in parts:
+        box = draw.textbbox((x, y), text, font=font)
+        boxes.append(box)
+        x = box[2] + font.size // 2 if hasattr(font, "size") else box[2] + 5
+    pad = 2
+    draw.rectangle((boxes[0][0] - pad, min(b[1] for b in boxes) - pad, boxes[-1][2] + pad,
+                    max(b[3] for b in boxes) + pad), fill=(30, 30, 34))
+    for (text, colour), box in zip(parts, boxes):
+        draw.text((box[0], y), text, fill=colour, font=font)
+    return np.asarray(picture)
+
+
+def panel_titles(robot_name: str, method: str) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
+    """Titles of the robot panel and the human panel (the human one names the side colours)."""
+    return ([(f"robot: {robot_name} ({method})", "#ffffff")],
+            [("human", "#ffffff"), ("left", _light(side_hex("left"))), ("right", _light(side_hex("right")))])
+
+
+def _light(hex_colour: str) -> str:
+    """A lighter tint of a side colour, readable on the dark title band."""
+    rgb = [int(hex_colour[i:i + 2], 16) for i in (1, 3, 5)]
+    return "#" + "".join(f"{round(c + (255 - c) * 0.35):02x}" for c in rgb)
+
+
 def parse_size(text: str) -> tuple[int, int]:
     """``"WxH"`` → (W, H): even integers from 32 to 2048 [px]."""
     try:
@@ -136,16 +206,19 @@ def render_video(traj: Trajectory, robot, output: os.PathLike | str, *, motion=N
     fps = float(fps or traj.fps)
     width, height = size
     render_s = 0.0
+    robot_title, human_title = panel_titles(robot.name, traj.method)
     with RobotScene(robot, width=width, height=height) as scene, atomic_path(output) as tmp:
-        with video_writer(tmp, fps) as writer:
+        frame_clip(scene, q, targets)
+        with video_writer(tmp, fps) as writer, progress_bar(traj.T, "render"):
             for t in range(traj.T):
                 start = time.perf_counter()
-                image = scene.render(q[t])
+                image = label_panel(scene.render(q[t]), robot_title)
                 if targets is not None:
                     human = scene.render(segments=skeleton_segments(targets, t), show_robot=False)
-                    image = np.concatenate([image, human], axis=1)
+                    image = np.concatenate([image, label_panel(human, human_title)], axis=1)
                 render_s += time.perf_counter() - start
                 writer.append_data(image)
+                advance()
     return {"output": str(output), "frames": traj.T, "fps": fps, "width": int(image.shape[1]),
             "height": int(image.shape[0]), "panels": 1 if targets is None else 2,
             "render_ms_per_frame": 1000.0 * render_s / traj.T}
