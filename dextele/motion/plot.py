@@ -1,4 +1,10 @@
-"""Matplotlib pictures of a motion clip: the 3D skeleton (arms + hands) at a few frames."""
+"""Matplotlib pictures of a motion clip: the 3D skeleton (arms + hands) at a few frames.
+
+Sides use the colours of :mod:`dextele.style` (left blue, right red; a legend says so). Matplotlib's 3D
+axes draw their tick and axis labels outside the axes box, where ``tight_layout`` does not look, so each 3D
+box is zoomed out inside its axes (:data:`BOX_ZOOM`) and the subplots are then moved in until every label
+is inside the figure (:func:`fit_inside`).
+"""
 
 from __future__ import annotations
 
@@ -11,6 +17,8 @@ from dextele.motion.skeleton import FINGER_CHAINS
 from dextele.style import SIDE_RGBA, side_hex
 
 _COLORS = {side: side_hex(side) for side in SIDE_RGBA}
+BOX_ZOOM = 0.8
+"""Size of a 3D axes box within its axes (matplotlib's default 1.0 puts the z label outside the figure)."""
 
 
 def draw_skeleton(ax, motion: Motion, t: int, frames: bool = False, axis_length: float = 0.06) -> None:
@@ -56,9 +64,66 @@ def _equal_axes(ax, points: np.ndarray) -> None:
     ax.set_xlim(mid[0] - r, mid[0] + r)
     ax.set_ylim(mid[1] - r, mid[1] + r)
     ax.set_zlim(mid[2] - r, mid[2] + r)
-    ax.set_xlabel("x fwd [m]")
-    ax.set_ylabel("y left [m]")
-    ax.set_zlabel("z up [m]")
+    ax.set_box_aspect(None, zoom=BOX_ZOOM)
+    ax.set_xlabel("x fwd [m]", labelpad=2)
+    ax.set_ylabel("y left [m]", labelpad=2)
+    ax.zaxis.set_rotate_label(False)
+    ax.set_zlabel("z up [m]", rotation=90, labelpad=2)
+    ax.tick_params(labelsize=7, pad=0)
+
+
+def _axes_of(ax) -> list:
+    """The x, y (and z) axis objects of an axes."""
+    return [ax.xaxis, ax.yaxis] + ([ax.zaxis] if hasattr(ax, "zaxis") else [])
+
+
+def fit_inside(fig, pad_px: float = 4.0, rounds: int = 4) -> None:
+    """Shrink the subplot area until every axes' drawn extent (ticks and labels included) is inside ``fig``
+    with ``pad_px`` to spare; run after ``tight_layout``."""
+    from matplotlib.transforms import Bbox
+
+    for _ in range(rounds):
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        boxes = [ax.get_tightbbox(renderer) for ax in fig.axes]
+        boxes += [axis.get_tightbbox(renderer) for ax in fig.axes for axis in _axes_of(ax)]  # 3D ticks
+        used = Bbox.union([b for b in boxes if b is not None])
+        width, height = fig.bbox.width, fig.bbox.height
+        over = [pad_px - used.x0, used.x1 - (width - pad_px), pad_px - used.y0, used.y1 - (height - pad_px)]
+        if max(over) <= 0:
+            return
+        left, right, bottom, top = (max(0.0, v) for v in over)
+        p = fig.subplotpars
+        fig.subplots_adjust(left=p.left + left / width, right=p.right - right / width,
+                            bottom=p.bottom + bottom / height, top=p.top - top / height)
+
+
+def motion_figure(motion: Motion, n_frames: int = 4, frames: bool = False,
+                  view: tuple[float, float] = (20.0, -150.0), title: str | None = None):
+    """The figure of :func:`plot_motion` (a matplotlib ``Figure``; close it with ``plt.close``) and the
+    frame indices drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    idx = sorted(set(np.linspace(0, motion.T - 1, max(1, n_frames)).round().astype(int).tolist()))
+    fig = plt.figure(figsize=(4 * len(idx), 4.4))
+    every = np.concatenate([np.concatenate([motion.arm_pos(s)[idx].reshape(-1, 3),
+                                            motion.hand_pos(s)[idx].reshape(-1, 3)]) for s in SIDES])
+    for k, t in enumerate(idx):
+        ax = fig.add_subplot(1, len(idx), k + 1, projection="3d")
+        draw_skeleton(ax, motion, t, frames=frames)
+        _equal_axes(ax, every)
+        ax.view_init(*view)
+        ax.set_title(f"frame {t} ({t / motion.fps:.2f} s)", fontsize=9)
+    fig.suptitle(title if title is not None else str(motion.meta.get("source", "")), fontsize=10)
+    fig.legend(handles=[Line2D([], [], color=_COLORS[s], lw=2.5, label=s) for s in SIDES], loc="upper right",
+               fontsize=8, frameon=False)
+    fig.tight_layout()
+    fit_inside(fig)
+    return fig, idx
 
 
 def plot_motion(motion: Motion, out: os.PathLike | str, n_frames: int = 4, frames: bool = False,
@@ -76,25 +141,11 @@ def plot_motion(motion: Motion, out: os.PathLike | str, n_frames: int = 4, frame
     Returns:
         The frame indices drawn.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from dextele.io import atomic_path
 
-    idx = sorted(set(np.linspace(0, motion.T - 1, max(1, n_frames)).round().astype(int).tolist()))
-    fig = plt.figure(figsize=(4 * len(idx), 4.4))
-    every = np.concatenate([np.concatenate([motion.arm_pos(s)[idx].reshape(-1, 3),
-                                            motion.hand_pos(s)[idx].reshape(-1, 3)]) for s in SIDES])
-    for k, t in enumerate(idx):
-        ax = fig.add_subplot(1, len(idx), k + 1, projection="3d")
-        draw_skeleton(ax, motion, t, frames=frames)
-        _equal_axes(ax, every)
-        ax.view_init(*view)
-        ax.set_title(f"frame {t} ({t / motion.fps:.2f} s)", fontsize=9)
-    fig.suptitle(title if title is not None else str(motion.meta.get("source", "")), fontsize=10)
-    fig.tight_layout()
+    fig, idx = motion_figure(motion, n_frames, frames, view, title)
     with atomic_path(out, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=90)
     plt.close(fig)
