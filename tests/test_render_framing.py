@@ -21,27 +21,31 @@ def _add_to_urdf(folder, links: str, joints: str) -> None:
     urdf.write_text(text)
 
 
-@pytest.fixture()
-def mesh_robot(tmp_path, twoarm_dir):
-    """The test robot with a head drawn by an STL box (named through package://) and a leg ending in a foot
-    box below its base, like a humanoid's."""
+@pytest.fixture(params=["stl"])
+def mesh_robot(request, tmp_path, twoarm_dir):
+    """The test robot with a head drawn by a box mesh file (named through package://) and a leg ending in a
+    foot box below its base, like a humanoid's."""
     import trimesh
 
     from dextele.robot import load_descriptor
 
+    suffix = request.param
+    if suffix == "dae":
+        pytest.importorskip("collada")
     folder = tmp_path / "twoarm"
     shutil.copytree(twoarm_dir, folder)
     (folder / "meshes").mkdir()
-    trimesh.creation.box(extents=(0.12, 0.12, 0.12)).export(folder / "meshes" / "head.stl")
+    trimesh.creation.box(extents=(0.12, 0.12, 0.12)).export(folder / "meshes" / f"head.{suffix}")
     _add_to_urdf(folder,
                  '<link name="head"><visual><origin xyz="0 0 0.08" rpy="0 0 0.3"/><geometry>'
-                 '<mesh filename="package://twoarm/meshes/head.stl"/></geometry></visual></link>'
+                 f'<mesh filename="package://twoarm/meshes/head.{suffix}"/></geometry></visual></link>'
                  '<link name="foot"><visual><geometry><box size="0.2 0.1 0.06"/></geometry></visual></link>',
                  '<joint name="leg" type="fixed"><parent link="base"/><child link="foot"/>'
                  '<origin xyz="0.05 0 -0.5"/></joint>')
     return load_descriptor(folder)
 
 
+@pytest.mark.parametrize("mesh_robot", ["stl", "obj", "dae"], indirect=True)
 def test_urdf_mesh_is_drawn(mesh_robot):
     from dextele.capture.scene import RobotScene
 
