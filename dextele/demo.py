@@ -18,8 +18,10 @@ from pathlib import Path
 
 import click
 
+from dextele.capture.native_logs import verbose_option
 from dextele.cli import echo_json, robot_path_option
 from dextele.io import atomic_write_text
+from dextele.progress import echo, printing, quiet_option, stages
 
 SAMPLE_MOTION = Path(__file__).resolve().parent / "data" / "sample_motion.npz"
 DEMO_METHODS = ("sag-gcn", "ik", "nlo")
@@ -38,8 +40,23 @@ DEMO_METHODS = ("sag-gcn", "ik", "nlo")
 @click.option("--render/--no-render", default=True, show_default=True, help="Write the side-by-side video.")
 @click.option("--grasp/--no-grasp", default=True, show_default=True, help="Run the grasp simulation.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable summary.")
+@quiet_option
+@verbose_option
 def demo_cmd(robot_name, robot_paths, motion_path, video, out_dir, methods, render, grasp, as_json) -> None:
-    """Retarget the bundled clip onto YuMi with every method, print the metric table, render, grasp."""
+    """Retarget the bundled clip onto YuMi with every method, print the metric table, render, grasp.
+
+    Progress (on a terminal, on stderr): the demo's steps, and below them each method's frames and the
+    video's frames; --quiet hides it.
+    """
+    method_list = [m for m in methods.split(",") if m]
+    steps = (["capture"] if video else []) + ["retarget"] + (["render"] if render else []) + \
+        (["grasp"] if grasp else [])
+    with stages(steps, "demo") as step:
+        _demo(step, robot_name, robot_paths, motion_path, video, out_dir, method_list, render, grasp, as_json)
+
+
+def _demo(step, robot_name, robot_paths, motion_path, video, out_dir, methods, render, grasp, as_json) -> None:
+    """The body of :func:`demo_cmd`; ``step`` is its :class:`dextele.progress.Stages`."""
     import torch
 
     from dextele.motion import load_motion
@@ -48,8 +65,9 @@ def demo_cmd(robot_name, robot_paths, motion_path, video, out_dir, methods, rend
     torch.set_num_threads(1)
     out = Path(out_dir)
     outputs: dict[str, str] = {}
-    say = (lambda *a, **k: None) if as_json else click.echo
+    say = (lambda *a, **k: None) if as_json else echo
     if video:
+        step.start(f"capture {Path(video).name}")
         from dextele.capture.capture import run_capture
 
         motion_path = str(out / f"{Path(video).stem}_motion.npz")
@@ -62,8 +80,8 @@ def demo_cmd(robot_name, robot_paths, motion_path, video, out_dir, methods, rend
     say(f"human motion: {motion_path} ({motion.T} frames, {motion.T / motion.fps:.1f} s at {motion.fps:g} fps)")
 
     trajectories = {}
-    table = evaluate_methods(robot, [(Path(motion_path).stem, motion)], [m for m in methods.split(",") if m],
-                             trajectories=trajectories)
+    step.start("retarget " + ", ".join(methods))
+    table = evaluate_methods(robot, [(Path(motion_path).stem, motion)], methods, trajectories=trajectories)
     trajectories = {method: clips[Path(motion_path).stem] for method, clips in trajectories.items()}
     for method, traj in trajectories.items():
         path = out / f"{robot.name}_{method}.npz"
@@ -75,12 +93,14 @@ def demo_cmd(robot_name, robot_paths, motion_path, video, out_dir, methods, rend
     outputs["metric_table"] = str(metrics_path)
     say(f"\nretargeting onto {robot.name} (the paper's metrics; lower is better):")
     if not as_json:
-        print_table(table)
+        with printing():
+            print_table(table)
 
     video_method = next((m for m in DEMO_METHODS if m in trajectories), next(iter(trajectories)))
     if render:
         from dextele.capture.render import render_video
 
+        step.start("render")
         path = out / f"{robot.name}_{video_method}.mp4"
         report = render_video(trajectories[video_method], robot, path, motion=motion)
         outputs["video"] = str(path)
@@ -88,6 +108,7 @@ def demo_cmd(robot_name, robot_paths, motion_path, video, out_dir, methods, rend
 
     grasp_summary = None
     if grasp:
+        step.start("grasp")
         grasp_summary = _grasp(out, outputs)
         say(f"\ngrasp: {grasp_summary['object']} with {grasp_summary['policy']}: target "
             f"{grasp_summary['target_g']:.0f} g from the '{grasp_summary['vlm']}' backend; Dev "
@@ -98,9 +119,9 @@ def demo_cmd(robot_name, robot_paths, motion_path, video, out_dir, methods, rend
         echo_json({"motion": motion_path, "robot": robot.name, "metrics": table, "grasp": grasp_summary,
                    "outputs": outputs})
         return
-    click.echo("\nwrote:")
+    echo("\nwrote:")
     for what, path in outputs.items():
-        click.echo(f"  {what:<22} {path}")
+        echo(f"  {what:<22} {path}")
 
 
 def _grasp(out: Path, outputs: dict) -> dict:

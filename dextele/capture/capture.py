@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-
-
 from dextele.capture.landmarks import LandmarkFilter, LandmarkSequence
 from dextele.capture.mediapipe_stages import AssembleStage, FrameSource, mediapipe_stages
+from dextele.capture.native_logs import native_log_filter
 from dextele.capture.pipeline import Pipeline
+from dextele.progress import advance, progress_bar
 
 
 def landmarks_to_motion(arrays: dict, source: str):
@@ -50,8 +50,14 @@ def run_capture(video=None, camera=None, output=None, landmarks_out=None, filter
     landmark_filter = LandmarkFilter(**filter_params) if filter_params is not None else None
     stages = [*mediapipe_stages(split_mediapipe), AssembleStage(source.image_wh, landmark_filter)]
     sequence = LandmarkSequence(source.fps, source.image_wh)
-    result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined).run(
-        source, sink=lambda packet: sequence.append(packet.data["landmarks"]), source_name="read")
+
+    def sink(packet) -> None:
+        sequence.append(packet.data["landmarks"])
+        advance()
+
+    with progress_bar(source.frame_count, "capture"), native_log_filter():
+        result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined).run(source, sink=sink,
+                                                                                  source_name="read")
     meta = {"input": source.name, "filter": filter_params}
     if landmarks_out:
         sequence.save(landmarks_out, meta=meta)

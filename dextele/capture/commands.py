@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 import click
 
+from dextele.capture.native_logs import verbose_option
 from dextele.cli import echo_json, no_limit_option, robot_path_option
 from dextele.errors import InputError
+from dextele.progress import quiet_option
 
 
 class CaptureOptionError(InputError):
@@ -51,6 +53,8 @@ def _print_timings(summary: dict) -> None:
 @_filter_options
 @_pipeline_options
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output (counts and per-stage timings).")
+@quiet_option
+@verbose_option
 def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, beta, split_mediapipe, max_frames,
                 sequential, queue_size, as_json) -> None:
     """Capture human arm + hand motion from VIDEO or --camera N into a DexTele motion v1 file.
@@ -98,6 +102,8 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @_pipeline_options
 @no_limit_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output (per-stage breakdown).")
+@quiet_option
+@verbose_option
 def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoint, grasp_policy, vlm, object_name,
                no_sim, output, video_out, realtime, loops, no_filter, min_cutoff, beta, split_mediapipe, max_frames,
                sequential, queue_size, no_limit, as_json) -> None:

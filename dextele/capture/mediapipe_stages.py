@@ -59,6 +59,10 @@ class FrameSource:
         self.image_wh = (int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         self.max_frames = max_frames
         self.live = video is None
+        count = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0) if video is not None else 0
+        limits = [n for n in (count if count > 0 else None, max_frames) if n is not None]
+        self.frame_count: int | None = min(limits) if limits else None
+        """Frames this source will give, as far as known (the container's count; None for a camera)."""
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         count = 0

@@ -26,7 +26,7 @@ from dextele.cli import echo_json, robot_path_option
 from dextele.errors import InputError, require
 from dextele.io import atomic_path
 from dextele.motion.skeleton import FINGER_CHAINS
-from dextele.progress import advance, progress_bar
+from dextele.progress import advance, progress_bar, quiet_option
 from dextele.style import SIDE_RGBA, side_hex
 from dextele.trajectory import Trajectory, TrajectoryError, load_trajectory
 
@@ -234,6 +234,7 @@ def render_video(traj: Trajectory, robot, output: os.PathLike | str, *, motion=N
               help="Video frame rate [Hz] (default: the trajectory's).")
 @click.option("--size", default="320x240", show_default=True, help="Size WxH of each panel [px] (even numbers).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@quiet_option
 def render_cmd(trajectory, motion_path, robot_paths, output, fps, size, as_json) -> None:
     """Render TRAJECTORY (a retargeted .npz) as a MuJoCo video of the robot, beside the human skeleton (--motion)."""
     from dextele.robot import load_robot

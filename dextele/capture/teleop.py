@@ -293,8 +293,17 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                                     object_name=object_name, video_out=video_out)
 
     recorder = SessionRecorder(robot_obj, method_name, fps)
-    result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined).run(
-        source, sink=recorder, source_name=source_name)
+    from dextele.capture.native_logs import native_log_filter
+    from dextele.progress import advance, progress_bar
+
+    def sink(packet: Packet) -> None:
+        recorder(packet)
+        advance()
+
+    total = len(source) if motion_path is not None else source.frame_count
+    with progress_bar(total, "teleop"), native_log_filter(None if motion_path is None else False):
+        result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined).run(
+            source, sink=sink, source_name=source_name)
     for stage in stages:
         finish = getattr(stage, "finish", None)
         if finish is not None:

@@ -12,6 +12,7 @@ import numpy as np
 
 from dextele.cli import echo_json
 from dextele.errors import InputError
+from dextele.progress import advance, progress_bar, quiet_option
 
 _FINGERS = ("pinky", "ring", "middle", "index", "thumb_bend")
 
@@ -151,6 +152,7 @@ def _bench_task(args):
 @_objects_option
 @_model_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@quiet_option
 def bench_cmd(trials, policies, object_names, vlm_name, jobs, catalog_path, model_path, as_json) -> None:
     """The paper's two tables for every policy, plus policy step latency p50/p95 and wall time."""
     from dextele.grasp.objects import load_catalog
@@ -164,13 +166,19 @@ def bench_cmd(trials, policies, object_names, vlm_name, jobs, catalog_path, mode
         get_registry().get("grasp_policy", p)
     tasks = [(p, o, trials, catalog_path, model_path, vlm_name) for p in names for o in objects]
     start = time.perf_counter()
-    if jobs > 1:
-        import multiprocessing
+    results = []
+    with progress_bar(len(tasks) * trials, "grasp bench", unit="trial"):
+        if jobs > 1:
+            import multiprocessing
 
-        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
-            results = pool.map(_bench_task, tasks, chunksize=1)
-    else:
-        results = [_bench_task(t) for t in tasks]
+            with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+                for result in pool.imap(_bench_task, tasks, chunksize=1):  # in order, as each finishes
+                    results.append(result)
+                    advance(trials)
+        else:
+            for task in tasks:
+                results.append(_bench_task(task))
+                advance(trials)
     wall = time.perf_counter() - start
     report = {"trials": trials, "wall_s": wall, "jobs": jobs, "policies": {}}
     for p in names:

@@ -10,7 +10,7 @@ import numpy as np
 
 from dextele.cli import echo_json, no_limit_option, robot_path_option
 from dextele.errors import InputError, MotionError
-from dextele.progress import advance, progress_bar
+from dextele.progress import advance, progress_bar, quiet_option
 from dextele.retarget.api import make_retargeter, trainable_methods
 from dextele.retarget.limiter import MotionLimits, safety_report
 
@@ -168,6 +168,7 @@ def format_metrics(m: dict) -> str:
 @click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads.")
 @no_limit_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable summary.")
+@quiet_option
 def retarget_cmd(motion_path, robot_name, robot_paths, method, checkpoint, stream, output, threads, no_limit,
                  as_json) -> None:
     """Retarget a human motion file onto a robot; writes q [T, N] with the metrics embedded."""
@@ -348,6 +349,7 @@ def print_table(table: dict) -> None:
               help="Run every method frame by frame (step(), the path teleop takes) instead of offline.")
 @no_limit_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@quiet_option
 def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds, threads, streaming, no_limit,
              as_json) -> None:
     """Compare retargeting methods on the paper's metrics (MPJPE, Quat, VE, AE, finger angles)."""
