@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import click
 
 from dextele.capture.native_logs import verbose_option
@@ -133,8 +132,41 @@ def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoin
     click.echo(f"{report['input']} -> {report['robot']} ({report['method']}"
                + (f", grasp {report['grasp_policy']}" if report.get("grasp_policy") else "") + ")")
     _print_timings(report["timings"])
+    if report.get("grasp"):
+        for line in grasp_lines(report["grasp"]):
+            click.echo(line)
+    if report.get("metrics"):
+        for line in metric_lines(report["metrics"]):
+            click.echo(line)
     for path in (output, video_out):
         if path:
             click.echo(f"wrote {path}")
-    if report.get("metrics"):
-        click.echo("metrics: " + json.dumps(report["metrics"]))
+
+
+METRIC_ROWS = (("mpjpe", "MPJPE", "m"), ("quat", "Quat", "rad"), ("ve", "VE", "m/s"), ("ae", "AE", "m/s^2"))
+
+
+def metric_lines(metrics: dict) -> list[str]:
+    """The session's metrics as a table: the paper's four, then each finger's joint error [rad]."""
+    rows = [(label, metrics[key], unit) for key, label, unit in METRIC_ROWS if key in metrics]
+    rows += [(f"{finger} finger", value, "rad") for finger, value in metrics.get("finger", {}).items()]
+    title = "metrics (commands vs the human motion" + (f", {metrics['frames']} frames)" if "frames" in metrics else ")")
+    return [title, f"  {'metric':<14}{'value':>10}  unit"] + [f"  {name:<14}{value:>10.4f}  {unit}"
+                                                                 for name, value, unit in rows]
+
+
+def grasp_lines(grasp: dict) -> list[str]:
+    """The grasp's outcome: what was grasped, the target force, and the verdict with the numbers behind it."""
+    head = f"grasp: {grasp['object']} with {grasp['policy']}"
+    if grasp.get("verdict", "no contact") == "no contact" or "first_contact_frame" not in grasp:
+        return [f"{head}: no contact (the hand never touched the object; nothing to lift)"]
+    lines = [f"{head}: first contact at frame {grasp['first_contact_frame']}, target {grasp['target_force_g']:.0f} g "
+             f"(VLM: {grasp['vlm_category']}{', fallback' if grasp.get('vlm_fallback') else ''})"]
+    if "verdict" in grasp:
+        held = "rose with the hand" if grasp["lifted"] else "did not rise with the hand"
+        slip = "<" if grasp["slip_mm"] < grasp["slip_limit_mm"] else ">="
+        crush = ">" if grasp["damaged"] else "<="
+        lines.append(f"  verdict: {grasp['verdict'].upper()} (lift test: object {held}, slip {grasp['slip_mm']:.1f} mm "
+                     f"{slip} {grasp['slip_limit_mm']:.0f} mm; peak finger force {grasp['peak_true_force_g']:.0f} g "
+                     f"{crush} damage {grasp['damage_force_g']:.0f} g)")
+    return lines

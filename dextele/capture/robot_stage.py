@@ -6,7 +6,12 @@
   the command passes through unchanged; at first contact the VLM backend is asked for the target force
   from a rendered image, the policy is reset with it, and from then on every frame's command is the
   policy's, checked by :class:`dextele.grasp.safety.SafetyFilter`. The hand's measured angles and force
-  readings go into the packet (``q_measured``, ``hand_force``).
+  readings go into the packet (``q_measured``, ``hand_force``). When the session ends the grasp gets the
+  verdict of ``dextele grasp sim`` (:mod:`dextele.grasp.trial`): the hand keeps the operator's last
+  command under the policy while the wrist lifts ``lift_m`` over ``lift_s`` and holds for ``hold_s``
+  (:class:`~dextele.grasp.trial.TrialConfig`), then *held* = the object rose with the hand and slipped
+  less than ``slip_mm`` relative to it, *damaged* = a gripping finger's true force exceeded the object's
+  damage force in any physics step of the session or the lift (:attr:`GraspStage.verdict`).
 * :class:`RobotSceneStage`: the whole robot in MuJoCo (:class:`dextele.capture.scene.RobotScene`) posed
   at the command each frame; with ``--video-out`` it also renders a frame (and the grasp camera next to
   it) and the video is written when the run ends.
@@ -93,6 +98,9 @@ class GraspStage(Stage):
         self.safety.reset(np.zeros(6))
         self.vlm = self.vlm_cls()
         self.engaged = False
+        self.true_forces: list[np.ndarray] = []  # [steps, 6] true finger forces of every physics step [g]
+        self.last_prior = np.zeros(6)
+        self.verdict: dict = {}
 
     def process(self, packet: Packet) -> Packet:
         from dextele.grasp.policy import target_vector
@@ -111,7 +119,8 @@ class GraspStage(Stage):
                            "target_force_g": target, "vlm_fallback": estimate.fallback}
         command = self.policy.step(prior, theta2, force) if self.engaged else prior
         command = self.safety.filter(command, theta2, force)
-        self.sim.step(command, 0.0, self.steps_per_frame)
+        self.last_prior = prior
+        self.true_forces.append(self.sim.step(command, 0.0, self.steps_per_frame))
         q[self.index] = command
         measured = q.copy()
         theta2, force = self.sim.read()
@@ -122,7 +131,44 @@ class GraspStage(Stage):
         return packet
 
     def close(self) -> None:
-        self.sim.close()
+        try:
+            self.verdict = self.lift_test()
+        finally:
+            self.sim.close()
+
+    def lift_test(self) -> dict:
+        """Lift and hold after the session, and judge the grasp as ``dextele grasp sim`` does.
+
+        Returns:
+            ``{"verdict": "held" | "slipped" | "damaged" | "no contact", "held", "lifted", "slip_mm",
+            "slip_limit_mm", "damaged", "peak_true_force_g", "damage_force_g", "success"}`` (forces [g]).
+        """
+        from dextele.grasp.policy import GRIP
+        from dextele.grasp.trial import TrialConfig, lift_height, windowed_peak
+        from dextele.grasp.sim import TIMESTEP_S
+
+        config = TrialConfig()
+        lifted, slip_mm = False, float("nan")
+        if self.engaged:
+            start = self.sim.object_in_hand()
+            dt = 1.0 / self.fps
+            for k in range(int(round((config.lift_s + config.hold_s) * self.fps))):
+                theta2, force = self.sim.read()
+                finite = np.all(np.isfinite(theta2)) and np.all(np.isfinite(force))
+                proposal = self.policy.step(self.last_prior, theta2, force) if finite else None
+                command = self.safety.filter(proposal, theta2, force)
+                lift = lift_height(config.lift_start_s + (k + 1) * dt, config)
+                self.true_forces.append(self.sim.step(command, lift, self.steps_per_frame))
+            slip_mm = float(np.linalg.norm(self.sim.object_in_hand() - start) * 1000)
+            lifted = bool(self.sim.object_height() > config.lift_m - config.slip_mm / 1000)
+        forces = np.concatenate(self.true_forces)[:, GRIP] if self.true_forces else np.zeros((1, int(GRIP.sum())))
+        peak = float(windowed_peak(forces, max(1, int(round(config.damage_window_s / TIMESTEP_S)))).max())
+        damaged = peak > self.obj.damage_force_g
+        held = bool(lifted and slip_mm < config.slip_mm)
+        verdict = "no contact" if not self.engaged else "damaged" if damaged else "held" if held else "slipped"
+        return {"verdict": verdict, "held": held, "lifted": lifted, "slip_mm": slip_mm,
+                "slip_limit_mm": config.slip_mm, "damaged": bool(damaged), "peak_true_force_g": peak,
+                "damage_force_g": float(self.obj.damage_force_g), "success": bool(held and not damaged)}
 
 
 class RobotSceneStage(Stage):

@@ -310,7 +310,7 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
             finish()
 
     metrics = _session_metrics(recorder, robot_obj)
-    grasp = next((dict(s.events, object=s.obj.label, policy=s.policy_name) for s in stages
+    grasp = next((dict(s.events, object=s.obj.label, policy=s.policy_name, **s.verdict) for s in stages
                   if getattr(s, "name", "") == "grasp"), None)
     if grasp is not None and recorder.hand_force:
         grasp["peak_force_g"] = np.round(np.max(np.stack(recorder.hand_force), axis=0), 1).tolist()
