@@ -131,8 +131,11 @@ class RobotScene:
         model: The compiled :class:`mujoco.MjModel`.
         data: Its :class:`mujoco.MjData`.
         camera: The :class:`mujoco.MjvCamera` used by :meth:`render` (a free camera in front of the
-            robot, looking back along -x at its arms; change ``lookat``/``distance``/``azimuth``/``elevation``).
+            robot, looking back along -x, framing the arms' whole reach; :meth:`frame` re-aims it at given
+            points, or change ``lookat``/``distance``/``azimuth``/``elevation``).
         width, height: Frame size [px].
+        floor_z: Height of the floor [m] (the robot's lowest point, see :meth:`place_floor`).
+        mesh_geoms: The URDF ``<visual>`` meshes drawn (:class:`MeshVisual`).
     """
 
     def __init__(self, robot: Robot, *, width: int = 320, height: int = 240,
@@ -304,7 +307,7 @@ class RobotScene:
         a, b, d = np.abs(rel @ right), np.abs(rel @ up), rel @ forward
         need = np.concatenate([(a + radii * np.sqrt(1 + tx * tx)) / tx - d,
                                (b + radii * np.sqrt(1 + ty * ty)) / ty - d,
-                               d * 0 + radii - d + 0.05])  # and in front of the near plane
+                               radii - d + 0.05])  # and 5 cm in front of the camera at least
         self.camera.lookat[:] = center
         self.camera.distance = max(0.3, float(need.max()))
 
