@@ -52,8 +52,6 @@ def test_render_shows_progress_on_a_terminal_only(short_trajectory, twoarm_dir, 
     assert code == 0, terminal
     assert "render:" in terminal and "/5 [" in terminal and "frame/s" in terminal
     assert stdout.startswith("wrote ") and "render:" not in stdout  # bars never on stdout
-    stdout, terminal, code = run_on_terminal([*args, "--quiet"], tmp_path)
-    assert code == 0 and "render:" not in terminal
     piped = subprocess.run([sys.executable, "-m", "dextele.cli", *map(str, args)], capture_output=True, text=True,
                            cwd=tmp_path)
     assert piped.returncode == 0 and piped.stderr == ""  # no terminal: no bar
@@ -66,6 +64,25 @@ def test_demo_shows_its_steps_and_each_method(tmp_path):
     assert "demo:" in terminal and "step/s" in terminal and "retarget ik" in terminal  # the step bar
     assert "eval ik sample_motion:" in terminal and "/150 [" in terminal             # the method's frames
     assert "MPJPE" in stdout and "demo:" not in stdout
+
+
+def test_quiet_turns_bars_off(short_trajectory, twoarm_dir, tmp_path):
+    from click.testing import CliRunner
+
+    from dextele import progress
+    from dextele.cli import cli
+
+    args = ["render", str(short_trajectory), "--robot-path", str(twoarm_dir), "-o", str(tmp_path / "v.gif"),
+            "--size", "64x48"]
+    try:
+        assert CliRunner().invoke(cli, [*args, "--quiet"]).exit_code == 0
+        bar = progress._new_bar(3, "x", "frame")
+        bar.close()
+        assert bar.disable is True  # off even on a terminal
+        assert CliRunner().invoke(cli, args).exit_code == 0
+        assert progress._quiet is False  # each command sets it again: no --quiet, bars back on terminals
+    finally:
+        progress.set_quiet(False)
 
 
 def test_stage_bar_is_not_advanced_by_frames(monkeypatch):
