@@ -246,3 +246,25 @@ def test_live_capture_conditions_with_the_one_euro_filter_by_default():
 
     assert LandmarksToMotionStage(30.0, (640, 480), "camera 0").conditioner.one_euro == OneEuroParams()
     assert LandmarksToMotionStage(30.0, (640, 480), "camera 0", one_euro=None).conditioner.one_euro is None
+
+
+def test_filled_arm_gap_without_an_orientation_stays_missing():
+    """A 5-frame gap (max_gap) in arm and hand, then a hand frame turned 120 deg (rejected as a jump): the arm
+    points fill across the gap, the hand frame cannot (6 frames), so those arm frames stay missing instead of
+    giving positions without orientations (which the motion format refuses: `capture` failed on a real video)."""
+    from dextele.motion import Motion
+
+    m = synthesize(2.0, 30.0, seed=3)
+    a = {k: v.copy() for k, v in m.arrays().items()}
+    for key in ("left_arm_pos", "left_arm_quat", "left_hand_pos"):
+        a[key][20:25] = np.nan
+    hand = a["left_hand_pos"]
+    wrist, x = hand[25, 0], (hand[25, 9] - hand[25, 0]) / np.linalg.norm(hand[25, 9] - hand[25, 0])
+    K = np.array([[0, -x[2], x[1]], [x[2], 0, -x[0]], [-x[1], x[0], 0]])
+    turn = np.eye(3) + np.sin(np.radians(120)) * K + (1 - np.cos(np.radians(120))) * K @ K
+    hand[25] = wrist + (hand[25] - wrist) @ turn.T
+    out = condition_motion(Motion(fps=m.fps, meta={"source": "test"}, **a))  # raised MotionError before
+    pos_ok = np.isfinite(out.left_arm_pos).all(axis=(1, 2))
+    assert np.array_equal(pos_ok, np.isfinite(out.left_arm_quat).all(axis=(1, 2)))
+    assert not pos_ok[20:25].any() and pos_ok[:20].all() and pos_ok[26:].all()
+    assert out.meta["conditioning"]["counts"]["gap_filled"]["left"] == 0  # nothing claimed as filled there

@@ -310,10 +310,13 @@ def condition_motion(motion: Motion, params: ConditioningParams | None = None,
         if one_euro is not None:
             arm = one_euro.make().filter_sequence(arm, motion.fps)
             hand = one_euro.make().filter_sequence(hand, motion.fps)
+        quat = _requat(arm0, quat0, hand0, arm, hand, R0, jump, p.max_gap)
+        # An arm whose points were filled across a gap but whose orientation could not be (the hand frame
+        # missing for longer than max_gap) stays missing: positions and orientations go together.
+        arm[~np.isfinite(quat).all(axis=(1, 2))] = np.nan
         missing_before = {"arm": ~np.isfinite(arm0).all(axis=(1, 2)), "hand": ~np.isfinite(hand0).all(axis=(1, 2))}
         filled = (missing_before["arm"] & np.isfinite(arm).all(axis=(1, 2))) | \
                  (missing_before["hand"] & np.isfinite(hand).all(axis=(1, 2)))
-        quat = _requat(arm0, quat0, hand0, arm, hand, R0, jump, p.max_gap)
         fields |= {f"{side}_arm_pos": arm, f"{side}_arm_quat": quat, f"{side}_hand_pos": hand}
         for reason, mask in zip(REASONS, (flip, jump, outlier, filled)):
             counts[reason][side] = int(mask.sum())
