@@ -40,11 +40,18 @@ def test_teleop_missing_motion_file_names_it(tmp_path, twoarm_dir):
     assert "nope.npz: no such file" in result.stderr
 
 
-@pytest.mark.skipif(HAS_CV2, reason="OpenCV is installed here; this checks the message without the extra")
 def test_capture_without_the_extra_names_it(tmp_path):
+    """Without OpenCV (here: an installed one hidden by a module that refuses to import)."""
+    import os
+
+    blocker = tmp_path / "blocked"
+    (blocker / "cv2").mkdir(parents=True)
+    (blocker / "cv2" / "__init__.py").write_text("raise ImportError('hidden for this test')\n")
     video = tmp_path / "v.mp4"
     video.write_bytes(b"not really a video")
-    result = dextele("capture", str(video), "-o", str(tmp_path / "m.npz"))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(blocker), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    result = subprocess.run([sys.executable, "-m", "dextele.cli", "capture", str(video), "-o", str(tmp_path / "m.npz")],
+                            capture_output=True, text=True, env=env)
     assert result.returncode == 1
     assert "pip install 'dextele[capture]'" in result.stderr
     assert not (tmp_path / "m.npz").exists()
