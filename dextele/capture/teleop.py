@@ -301,15 +301,24 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                                    f"{robot_obj.name}, the robot of this session")
         stages.append(ViewerStage(viewer))
     recorder = SessionRecorder(robot_obj, method_name, fps)
-    result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined).run(
-        source, sink=recorder, source_name=source_name)
+    from dextele.capture.native_logs import native_log_filter
+    from dextele.progress import advance, progress_bar
+
+    def sink(packet: Packet) -> None:
+        recorder(packet)
+        advance()
+
+    total = len(source) if motion_path is not None else source.frame_count
+    with progress_bar(total, "teleop"), native_log_filter(None if motion_path is None else False):
+        result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined).run(
+            source, sink=sink, source_name=source_name)
     for stage in stages:
         finish = getattr(stage, "finish", None)
         if finish is not None:
             finish()
 
     metrics = _session_metrics(recorder, robot_obj)
-    grasp = next((dict(s.events, object=s.obj.label, policy=s.policy_name) for s in stages
+    grasp = next((dict(s.events, object=s.obj.label, policy=s.policy_name, **s.verdict) for s in stages
                   if getattr(s, "name", "") == "grasp"), None)
     if grasp is not None and recorder.hand_force:
         grasp["peak_force_g"] = np.round(np.max(np.stack(recorder.hand_force), axis=0), 1).tolist()
