@@ -50,7 +50,7 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
     for label, name, options in runs:
         rt = make_retargeter(name, robot, **options)
         ready = getattr(rt, "ready", None)  # a method compiling native code in the background: timed once done
-        compiled = bool(ready(timeout=600)) if callable(ready) else None
+        compiled = ready(timeout=600) if callable(ready) else None
         rt.reset()
         for f in frames[:warmup]:
             rt.step(f)

@@ -397,13 +397,13 @@ class LatentRetargeter(Retargeter):
             q = net(g.arm, g.hand) if net is not None else self.decoder(self.encoder(g.arm, g.hand))
         return q[0].double().numpy()
 
-    def ready(self, timeout: float | None = None) -> bool:
+    def ready(self, timeout: float | None = None) -> bool | None:
         """Wait until the refinement's native code is compiled (at most ``timeout`` s; it is compiled in the
         background and used as soon as it is ready, so nothing else needs to wait): True when it runs
         compiled, False when it runs on CasADi's virtual machine (no compiler, ``DEXTELE_CODEGEN=0``, or not
-        done in time). Benchmarks call it so they time the path a long session runs."""
+        done in time), None without a refiner. Benchmarks call it so they time the path a long session runs."""
         if self.refiner is None:
-            return False
+            return None  # nothing to compile (the latent-adam inference)
         return self.refiner.compiler.wait(timeout)
 
     # ---- streaming ---------------------------------------------------------------------------------
