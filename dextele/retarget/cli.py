@@ -6,15 +6,13 @@ import time
 from pathlib import Path
 
 import click
-import numpy as np
 
 from dextele.cli import echo_json, no_limit_option, robot_path_option
 from dextele.errors import InputError, MotionError
-from dextele.progress import advance, progress_bar
+from dextele.progress import progress_bar
 from dextele.retarget.api import make_retargeter, trainable_methods
-from dextele.retarget.limiter import MotionLimits, safety_report
-
-FINGER_COLUMNS = ("thumb", "index", "middle", "ring", "pinky")
+from dextele.retarget.runner import (  # noqa: F401 (evaluate_methods, load_clips, run_method: re-exported)
+    FINGER_COLUMNS, SAFETY_COUNTS, evaluate_methods, load_clips, run_method, trajectory_metrics)
 
 
 def resolve_robot(robot_name, robot_paths):
@@ -29,27 +27,6 @@ def resolve_robot(robot_name, robot_paths):
         raise InputError(f"--robot: missing; expected a robot name, or --robot-path naming exactly one robot "
                          f"folder (got {len(dirs)})")
     return load_descriptor(dirs[0])
-
-
-def load_clips(paths) -> list[tuple[str, object]]:
-    """``(name, Motion)`` for every clip in the files: DexTele motion v1 ``.npz``, or any layout that
-    :func:`dextele.motion.readers.read_any` reads (Sign HDF5, MediaPipe landmarks, BVH, hand pickles); every
-    clip input-conditioned (:func:`dextele.motion.conditioning.condition_motion`)."""
-    from dextele.io import npz_keys
-    from dextele.motion import load_motion
-    from dextele.motion.conditioning import condition_motion
-    from dextele.motion.readers import read_any
-
-    clips = []
-    for p in paths:
-        p = Path(p)
-        if not p.is_file():
-            raise MotionError(f"{p}: no such file; expected a motion file (.npz, .h5, .bvh, .pkl)")
-        if p.suffix.lower() == ".npz" and "left_arm_pos" in npz_keys(p, MotionError, "a motion .npz"):
-            clips.append((p.stem, condition_motion(load_motion(p))))  # a no-op when already conditioned
-        else:
-            clips.extend(read_any(p).items())
-    return clips
 
 
 # --------------------------------------------------------------------------------------------------
@@ -119,26 +96,6 @@ def train_cmd(robot_name, robot_paths, data, synth_seconds, method, output, epoc
 # --------------------------------------------------------------------------------------------------
 # retarget
 # --------------------------------------------------------------------------------------------------
-def run_method(rt, motion, stream: bool) -> tuple[np.ndarray, np.ndarray | None]:
-    """``(q, unlimited)``: a retargeter's output for a clip, offline or frame by frame, and the method's own
-    output before the motion limiter (None when ``rt`` is not limited)."""
-    from dextele.retarget.limiter import LimitedRetargeter
-
-    if stream:  # each clip a new session: the method's and the limiter's state forgotten
-        getattr(rt, "restart", rt.reset)()
-        q, raw = [], []
-        for t in range(motion.T):
-            q.append(rt.step(motion.frame(t)))
-            raw.append(getattr(rt, "last_unlimited", None))
-            advance()
-        q = np.stack(q)
-        raw = np.stack(raw) if isinstance(rt, LimitedRetargeter) else None
-    else:
-        q = rt.retarget(motion)
-        raw = rt.last_unlimited if isinstance(rt, LimitedRetargeter) else None
-    return np.asarray(q, dtype=float), raw
-
-
 def format_safety(s: dict) -> str:
     """One line: what the motion limiter did and the rate figures of the commands."""
     head = (f"limiter: changed {s['binds_pct']:.1f}% of joint steps, lag {s['lag_frames']} frames; "
@@ -173,7 +130,6 @@ def retarget_cmd(motion_path, robot_name, robot_paths, method, checkpoint, strea
     """Retarget a human motion file onto a robot; writes q [T, N] with the metrics embedded."""
     import torch
 
-    from dextele.metrics import evaluate
     from dextele.plugins import default
     from dextele.trajectory import Trajectory
 
@@ -190,8 +146,7 @@ def retarget_cmd(motion_path, robot_name, robot_paths, method, checkpoint, strea
     with progress_bar(motion.T, f"retarget {method}"):
         q, raw = run_method(rt, motion, stream)
     seconds = time.perf_counter() - start
-    metrics = evaluate(motion, robot.kinematics(), q)
-    metrics["safety"] = safety_report(q, raw, MotionLimits.from_robot(robot), motion.fps)
+    metrics = trajectory_metrics(motion, robot, q, raw)
     Trajectory(robot=robot.name, method=method, fps=float(motion.fps), joint_names=robot.descriptor.actuated_joints,
                q=q, metrics=metrics).save(output)
     summary = {"output": str(output), "robot": robot.name, "method": method, "frames": int(motion.T),
@@ -209,95 +164,6 @@ def retarget_cmd(motion_path, robot_name, robot_paths, method, checkpoint, strea
 # --------------------------------------------------------------------------------------------------
 # eval
 # --------------------------------------------------------------------------------------------------
-SAFETY_COUNTS = ("steps", "raw_velocity_violations", "raw_acceleration_violations", "velocity_violations",
-                 "acceleration_violations")
-
-
-def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict | None = None, limit: bool = True,
-                     clean: dict | None = None, streaming: bool = False) -> dict:
-    """Frame-weighted mean metrics per method over clips ``[(name, Motion)]``, with the motion-safety columns.
-
-    Args:
-        robot: The robot.
-        clips: ``[(name, Motion)]``.
-        methods: Method names.
-        checkpoint: Checkpoint for the learned methods.
-        trajectories: When given, filled with ``{method: {clip name: Trajectory}}`` (metrics embedded).
-        limit: Follow every method with the motion limiter (``False``: research only).
-        clean: ``{clip name: Motion}`` noise-free versions of the clips; adds ``ve_clean``, ``ae_clean``,
-            ``mpjpe_clean``, ``quat_clean`` and (limited) ``*_clean_unlimited``: the metrics against the clean
-            motion (against the noisy input VE/AE mostly measure its noise).
-        streaming: Run each method frame by frame (``step()``, the path ``teleop`` takes) instead of offline.
-
-    Returns:
-        ``{method: row}``; a row holds the paper's metrics of the commands, ``mpjpe_unlimited`` and
-        ``quat_unlimited`` (of the method's own output), the summed limit-violation counts of the method's
-        output (``raw_*``) and of the commands, ``binds_pct``, the largest jumps, mean ``lag_frames`` and
-        ``jerk``, and ``frames_per_s``.
-    """
-    from dextele.metrics import evaluate
-    from dextele.motion.mapping import map_to_robot
-    from dextele.trajectory import Trajectory
-
-    kin = robot.kinematics()
-    limits = MotionLimits.from_robot(robot)
-    # each clip mapped into the robot's frame once, for every method and both trajectories
-    targets = [map_to_robot(motion, kin) for _, motion in clips]
-    clean_targets = {name: map_to_robot(m, kin) for name, m in (clean or {}).items()}
-    learned = trainable_methods()
-    table = {}
-    for method in methods:
-        rt = make_retargeter(method, robot, checkpoint if method in learned else None, limit=limit)
-        sums, weights, seconds, frames = {}, {}, 0.0, 0
-        safety = {k: 0 for k in SAFETY_COUNTS} | {"binds": 0.0, "raw_max_jump": 0.0, "max_jump": 0.0}
-
-        def add(key, value, weight):
-            if np.isfinite(value):
-                sums[key] = sums.get(key, 0.0) + value * weight
-                weights[key] = weights.get(key, 0) + weight
-
-        for i, (name, motion) in enumerate(clips):
-            start = time.perf_counter()
-            with progress_bar(motion.T, f"eval {method} {name}"):
-                q, raw = run_method(rt, motion, stream=streaming)
-            seconds += time.perf_counter() - start
-            frames += motion.T
-            m = evaluate(motion, kin, q, targets[i])
-            m["safety"] = sf = safety_report(q, raw, limits, motion.fps)
-            if trajectories is not None:
-                trajectories.setdefault(method, {})[name] = Trajectory(
-                    robot=robot.name, method=method, fps=float(motion.fps),
-                    joint_names=robot.descriptor.actuated_joints, q=q, metrics=m)
-            flat = {k: m[k] for k in ("mpjpe", "quat", "ve", "ae")} | {f: v for f, v in m["finger"].items()}
-            m_raw = evaluate(motion, kin, raw, targets[i]) if raw is not None else m
-            flat |= {"mpjpe_unlimited": m_raw["mpjpe"], "quat_unlimited": m_raw["quat"]}
-            if clean is not None and name in clean:
-                m_clean = evaluate(clean[name], kin, q, clean_targets[name])
-                flat |= {"ve_clean": m_clean["ve"], "ae_clean": m_clean["ae"], "mpjpe_clean": m_clean["mpjpe"],
-                         "quat_clean": m_clean["quat"]}
-                if raw is not None:
-                    m_clean_raw = evaluate(clean[name], kin, raw, clean_targets[name])
-                    flat |= {"mpjpe_clean_unlimited": m_clean_raw["mpjpe"], "quat_clean_unlimited": m_clean_raw["quat"]}
-            flat |= {"lag_frames": sf["lag_frames"], "jerk": sf["jerk"]}
-            for k, v in flat.items():
-                add(k, v, motion.T)
-            for k in SAFETY_COUNTS:
-                safety[k] += sf[k]
-            safety["binds"] += sf["binds_pct"] / 100.0 * sf["steps"]
-            safety["raw_max_jump"] = max(safety["raw_max_jump"], sf["raw_max_jump"])
-            safety["max_jump"] = max(safety["max_jump"], sf["max_jump"])
-        row = {k: sums[k] / weights[k] for k in sums}
-        fingers = [row[f] for f in FINGER_COLUMNS if f in row]
-        row["finger_mean"] = float(np.mean(fingers)) if fingers else float("nan")
-        row |= {k: safety[k] for k in SAFETY_COUNTS}
-        row["binds_pct"] = 100.0 * safety.pop("binds") / max(1, safety["steps"])
-        row |= {"raw_max_jump": safety["raw_max_jump"], "max_jump": safety["max_jump"], "limited": limit}
-        row["frames_per_s"] = frames / seconds if seconds > 0 else float("nan")
-        row["mode"] = "streaming" if streaming else "offline"
-        table[method] = row
-    return table
-
-
 def print_table(table: dict) -> None:
     """The paper's table (one row per method), then the motion-safety table."""
     cols = ["mpjpe", "quat", "ve", "ae", *FINGER_COLUMNS, "finger_mean", "frames_per_s"]
