@@ -25,6 +25,7 @@ LAZY_COMMANDS = {
     "train": "dextele.retarget.cli:train_cmd",
     "retarget": "dextele.retarget.cli:retarget_cmd",
     "eval": "dextele.retarget.cli:eval_cmd",
+    "batch": "dextele.batch.cli:batch_cmd",
     "grasp": "dextele.grasp.cli:grasp_group",
     "vlm": "dextele.vlm.cli:vlm_group",
     "capture": "dextele.capture.cli:capture_cmd",

@@ -14,6 +14,13 @@ from typing import Iterator
 from tqdm import tqdm
 
 _bars: list[tqdm] = []
+_silent = False
+
+
+def silence() -> None:
+    """No bars in this process from now on (worker processes: only the parent draws on the terminal)."""
+    global _silent
+    _silent = True
 
 
 @contextlib.contextmanager
@@ -24,7 +31,8 @@ def progress_bar(total: int, desc: str) -> Iterator[tqdm]:
         total: Frames the block will process.
         desc: Label, e.g. ``"retarget ik"``.
     """
-    bar = tqdm(total=total, desc=desc, unit="frame", disable=None, leave=False)  # None: only on a terminal
+    bar = tqdm(total=total, desc=desc, unit="frame", disable=True if _silent else None,  # None: on a terminal
+               leave=False)
     _bars.append(bar)
     try:
         yield bar

@@ -49,6 +49,16 @@ class InlineExecutor:
         pass
 
 
+def _worker_start(initializer: Callable | None, initargs: tuple) -> None:
+    """First thing in a worker process: no progress bars of its own (the parent draws them), then the
+    caller's initializer."""
+    from dextele.progress import silence
+
+    silence()
+    if initializer is not None:
+        initializer(*initargs)
+
+
 class LocalExecutor:
     """``jobs`` worker processes on this machine (started with ``spawn``: no state forked from the parent,
     so torch and MuJoCo start clean)."""
@@ -56,7 +66,7 @@ class LocalExecutor:
     def __init__(self, jobs: int, initializer: Callable | None = None, initargs: tuple = ()):
         self.workers = jobs
         self._pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=initializer, initargs=initargs)
+                                            initializer=_worker_start, initargs=(initializer, initargs))
 
     def submit(self, fn: Callable, *args) -> cf.Future:
         return self._pool.submit(fn, *args)
@@ -75,9 +85,8 @@ def _ray_task(fn: Callable, init: list, *args) -> Any:
     import ray
 
     ref = init[0]
-    if ref is not None and ref.hex() not in _ray_initialised:
-        initializer, initargs = ray.get(ref)
-        initializer(*initargs)
+    if ref.hex() not in _ray_initialised:
+        _worker_start(*ray.get(ref))
         _ray_initialised.add(ref.hex())
     return fn(*args)
 
@@ -96,15 +105,16 @@ class RayExecutor:
         self._owned = not ray.is_initialized()
         if self._owned:
             kwargs = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
-            if address is None:
-                kwargs |= {"num_cpus": num_cpus or default_jobs()}
+            if address is None:  # a new instance on this machine only, on the loopback interface
+                address = "local"
+                kwargs |= {"num_cpus": num_cpus or default_jobs(), "_node_ip_address": "127.0.0.1"}
             try:
                 ray.init(address=address, **kwargs)
             except ConnectionError as exc:
                 raise InputError(f"--ray: {address!r}: no Ray cluster there ({exc}); expected 'auto' on a node "
                                  f"of a running cluster ('ray start --head') or the head's HOST:PORT") from None
         self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
-        self._init = [ray.put((initializer, initargs)) if initializer is not None else None]
+        self._init = [ray.put((initializer, initargs))]
         self._remote = ray.remote(max_retries=max_retries, retry_exceptions=False, num_cpus=1)(_ray_task)
 
     def submit(self, fn: Callable, *args) -> cf.Future:
@@ -119,10 +129,12 @@ class RayExecutor:
 
 def make_executor(jobs: int | None = None, ray_address: str | None = None, initializer: Callable | None = None,
                   initargs: tuple = ()):
-    """The executor the options ask for: Ray when ``ray_address`` is given, else ``jobs`` local processes
-    (in this process when ``jobs`` is 1; None: :func:`default_jobs`)."""
-    if ray_address is not None:
-        return RayExecutor(ray_address, initializer, initargs)
+    """The executor the options ask for: Ray when ``ray_address`` is given (``auto``, ``HOST:PORT``, or
+    ``local`` for a private instance of ``jobs`` CPUs), else ``jobs`` local processes (in this process when
+    ``jobs`` is 1; None: :func:`default_jobs`)."""
+    if ray_address is not None:  # "local": a private Ray instance of `jobs` CPUs on this machine
+        local = ray_address == "local"
+        return RayExecutor(None if local else ray_address, initializer, initargs, num_cpus=jobs if local else None)
     jobs = default_jobs() if jobs is None else jobs
     if jobs < 1:
         raise InputError(f"--jobs: {jobs}; expected a whole number >= 1")

@@ -405,6 +405,11 @@ class LimitedRetargeter(Retargeter):
     def retarget(self, motion: Motion) -> np.ndarray:
         raw = np.asarray(self.method.retarget(motion), dtype=float)
         self.last_unlimited = raw
+        return self.limit(motion, raw)
+
+    def limit(self, motion: Motion, raw: np.ndarray) -> np.ndarray:
+        """The offline limiter alone: commands [T, N] for the method's output ``raw`` [T, N] of ``motion``
+        (what :meth:`retarget` returns; ``batch`` uses it on a clip retargeted in chunks)."""
         return smooth_trajectory(raw, self.limits, motion.fps, hold_mask(motion, self.limits))
 
     def step(self, frame: Motion) -> np.ndarray:
