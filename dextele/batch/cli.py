@@ -35,9 +35,10 @@ def jobs_option(func):
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
               help="Checkpoint for the learned method (one robot, one learned method; default: the bundled ones).")
 @jobs_option
-@click.option("--chunk-frames", default=CHUNK_FRAMES, show_default=True,
+@click.option("--chunk-frames", default="auto", show_default=True,
               help="Split DexTele motion files longer than 1.5x this into chunks of about this many frames, "
-                   "retargeted by different workers (0: never split).")
+                   f"retargeted by different workers; 0: never; auto: {CHUNK_FRAMES} when there are fewer "
+                   "items than workers, else never (docs/batch.md, 'Long files').")
 @click.option("--overlap", default=OVERLAP, show_default=True,
               help="Frames each chunk is run with on both sides, then dropped (warm-up of the trackers).")
 @click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads per worker.")
@@ -63,8 +64,9 @@ def batch_cmd(inputs, out_dir, robot_names, robot_paths, methods, checkpoint, jo
     from dextele.retarget.api import trainable_methods
     from dextele.retarget.cli import resolve_robot
 
-    if chunk_frames < 0 or overlap < 0:
-        raise InputError(f"--chunk-frames/--overlap: {chunk_frames}/{overlap}; expected whole numbers >= 0")
+    if chunk_frames != "auto" and not (chunk_frames.isdigit() and overlap >= 0):
+        raise InputError(f"--chunk-frames/--overlap: {chunk_frames}/{overlap}; expected whole numbers >= 0 "
+                         f"(--chunk-frames also 'auto')")
     files = find_inputs(inputs)
     methods = list(dict.fromkeys(methods)) or [default("retarget_method") or "sag-gcn"]
     learned = [m for m in methods if m in trainable_methods()]
@@ -75,12 +77,14 @@ def batch_cmd(inputs, out_dir, robot_names, robot_paths, methods, checkpoint, jo
     setups = [method_setup(robot, m, checkpoint if m in learned else None, not no_limit)
               for robot in robots for m in methods]
     out = Path(out_dir)
-    items = plan(files, setups, out, {"chunk_frames": chunk_frames, "overlap": overlap})
     if no_limit:
         click.echo("Warning: the motion limiter is off (research only): commands may exceed the robots' joint "
                    "velocity and acceleration limits", err=True)
     executor = make_executor(jobs, ray_address, init_worker, (setups, threads))
     try:
+        if chunk_frames == "auto":  # split only when whole files cannot keep every worker busy
+            chunk_frames = CHUNK_FRAMES if len(files) * len(setups) < executor.workers else 0
+        items = plan(files, setups, out, int(chunk_frames), overlap)
         result = run_items(items, executor, overlap, resume=not force, progress=not quiet and not as_json)
     finally:
         executor.shutdown()

@@ -155,8 +155,9 @@ def chunk_spans(frames: int, chunk_frames: int) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
 
 
-def plan(files: list[tuple[Path, Path]], setups: list[MethodSetup], out: Path, options: dict) -> list[Item]:
-    """Every (file, setup) item with its output path, key and chunks.
+def plan(files: list[tuple[Path, Path]], setups: list[MethodSetup], out: Path, chunk_frames: int = 0,
+         overlap: int = 0) -> list[Item]:
+    """Every (file, setup) item with its output path, key and chunks (``chunk_frames`` 0: none).
 
     Raises:
         InputError: two inputs would write the same output.
@@ -172,9 +173,10 @@ def plan(files: list[tuple[Path, Path]], setups: list[MethodSetup], out: Path, o
                 raise InputError(f"{source}: writes {output}, as {owners[output]} does; expected inputs whose paths "
                                  f"differ in more than the extension")
             owners[output] = source
-            item = Item(source, rel, setup, output, item_key(digest, setup, options), frames)
-            item.chunks = chunk_spans(frames, options["chunk_frames"]) if frames else [(0, 0)]
-            items.append(item)
+            chunks = chunk_spans(frames, chunk_frames) if frames else [(0, 0)]
+            split = len(chunks) > 1  # an unsplit output does not depend on the chunking options
+            options = {"chunks": chunks if split else None, "overlap": overlap if split else None}
+            items.append(Item(source, rel, setup, output, item_key(digest, setup, options), frames, chunks))
     return items
 
 

@@ -147,11 +147,15 @@ def _bench_task(args):
               help="Comma-separated policy names.")
 @click.option("--objects", "object_names", default=None, help="Comma-separated object ids (default: all).")
 @click.option("--vlm", "vlm_name", default=None, help="VLM backend.")
-@click.option("--jobs", default=2, show_default=True, help="Worker processes.")
+@click.option("--jobs", default=2, show_default=True,
+              help="Worker processes, one (policy, object) per task; the tables are the same as with 1.")
+@click.option("--ray", "ray_address", default=None, metavar="auto|HOST:PORT|local",
+              help="Run the (policy, object) tasks on Ray instead (ray extra; docs/batch.md).")
 @_objects_option
 @_model_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-def bench_cmd(trials, policies, object_names, vlm_name, jobs, catalog_path, model_path, as_json) -> None:
+def bench_cmd(trials, policies, object_names, vlm_name, jobs, ray_address, catalog_path, model_path,
+              as_json) -> None:
     """The paper's two tables for every policy, plus policy step latency p50/p95 and wall time."""
     from dextele.grasp.objects import load_catalog
 
@@ -163,14 +167,14 @@ def bench_cmd(trials, policies, object_names, vlm_name, jobs, catalog_path, mode
     for p in names:
         get_registry().get("grasp_policy", p)
     tasks = [(p, o, trials, catalog_path, model_path, vlm_name) for p in names for o in objects]
-    start = time.perf_counter()
-    if jobs > 1:
-        import multiprocessing
+    from dextele.batch.executor import make_executor, map_ordered
 
-        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
-            results = pool.map(_bench_task, tasks, chunksize=1)
-    else:
-        results = [_bench_task(t) for t in tasks]
+    start = time.perf_counter()
+    executor = make_executor(jobs, ray_address)
+    try:  # every trial is seeded by its index: the same results wherever the tasks run
+        results = map_ordered(executor, _bench_task, [(t,) for t in tasks])
+    finally:
+        executor.shutdown()
     wall = time.perf_counter() - start
     report = {"trials": trials, "wall_s": wall, "jobs": jobs, "policies": {}}
     for p in names:

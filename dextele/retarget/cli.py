@@ -212,16 +212,27 @@ def print_table(table: dict) -> None:
 @click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads.")
 @click.option("--streaming", is_flag=True,
               help="Run every method frame by frame (step(), the path teleop takes) instead of offline.")
+@click.option("--jobs", type=int, default=1, show_default=True,
+              help="Worker processes, one (method, clip) per task; the table is the same as with 1.")
+@click.option("--ray", "ray_address", default=None, metavar="auto|HOST:PORT|local",
+              help="Run the (method, clip) tasks on Ray instead (ray extra; docs/batch.md).")
+@click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False), default=None,
+              help="Summarise a 'dextele batch' manifest instead (per robot and method; no retargeting).")
 @no_limit_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds, threads, streaming, no_limit,
-             as_json) -> None:
+def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds, threads, streaming, jobs,
+             ray_address, manifest_path, no_limit, as_json) -> None:
     """Compare retargeting methods on the paper's metrics (MPJPE, Quat, VE, AE, finger angles)."""
+    if manifest_path:
+        summarise_manifest(manifest_path, as_json)
+        return
     import torch
 
     from dextele.plugins import get_registry
     from dextele.retarget.train import held_out_clips
 
+    if jobs < 1:
+        raise InputError(f"--jobs: {jobs}; expected a whole number >= 1")
     torch.set_num_threads(threads)
     clean = None
     if data:
@@ -235,7 +246,8 @@ def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds,
     methods = list(methods) or get_registry().names("retarget_method")
     if checkpoint and len(set(methods) & set(trainable_methods())) > 1:
         raise InputError("--checkpoint: given with several learned methods; expected one --method with it")
-    table = evaluate_methods(robot, motions, methods, checkpoint, limit=not no_limit, clean=clean, streaming=streaming)
+    table = evaluate_methods(robot, motions, methods, checkpoint, limit=not no_limit, clean=clean, streaming=streaming,
+                             jobs=jobs, ray_address=ray_address, threads=threads)
     mode = "streaming" if streaming else "offline"
     if as_json:
         echo_json({"robot": robot.name, "data": source, "frames": int(sum(m.T for _, m in motions)),
@@ -243,3 +255,26 @@ def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds,
         return
     click.echo(f"{robot.name}: {source}, {sum(m.T for _, m in motions)} frames, {mode}")
     print_table(table)
+
+
+def summarise_manifest(path, as_json: bool) -> None:
+    """``eval --manifest``: the metric and safety tables of a batch manifest, per robot."""
+    from dextele.batch.manifest import read_manifest, summarise
+
+    rows = read_manifest(path)
+    table = summarise(rows)
+    errors = [r for r in rows if r["status"] != "ok"]
+    if as_json:
+        echo_json({"manifest": str(path), "rows": len(rows), "failed": len(errors), "robots": table,
+                   "errors": [{"input": r["input"], "robot": r["robot"], "method": r["method"], "error": r.get("error")}
+                              for r in errors]})
+        return
+    for robot, methods in table.items():
+        ok = {m: row for m, row in methods.items() if row["clips"]}
+        click.echo(f"{robot}: {path}, " + ", ".join(f"{m} {row['clips']} clips / {row['frames']} frames"
+                                                     + (f" ({row['failed']} failed)" if row["failed"] else "")
+                                                     for m, row in methods.items()))
+        if ok:
+            print_table(ok)
+    for r in errors:
+        click.echo(f"failed: {r['input']} ({r['robot']}, {r['method']}): {r.get('error')}")
