@@ -80,7 +80,7 @@ def find_inputs(patterns) -> list[tuple[Path, Path]]:
     recursively), a glob (``**`` allowed; relative to the part before the first wildcard) or a file.
     Sorted, each file once."""
     found: dict[Path, Path] = {}
-    for pattern in patterns:
+    for pattern in map(str, patterns):
         path = Path(pattern)
         if glob.has_magic(pattern):
             root = Path(*[p for p in _prefix_parts(path)]) if _prefix_parts(path) else Path(".")
