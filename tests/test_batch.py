@@ -37,6 +37,11 @@ def rows_of(manifest: Path) -> list[dict]:
     return [json.loads(line) for line in manifest.read_text().splitlines()]
 
 
+def outputs(out: Path) -> list[Path]:
+    """The trajectory files under ``out`` (not the temporary files of a write in progress)."""
+    return [p for p in out.rglob("*.npz") if not p.name.startswith(".")]
+
+
 def comparable(rows: list[dict]) -> list[dict]:
     """Manifest rows without what depends on the run (time spent, output folder)."""
     return [{k: v for k, v in r.items() if k not in ("wall_s", "output")} for r in rows]
@@ -161,11 +166,11 @@ def test_kill_9_then_resume_gives_the_uninterrupted_manifest(twoarm_dir, tmp_pat
     env = os.environ | {"PYTHONWARNINGS": "ignore"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
-    while proc.poll() is None and len(list(out.rglob("*.npz"))) < 2 and time.monotonic() < deadline:
+    while proc.poll() is None and len(outputs(out)) < 2 and time.monotonic() < deadline:
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    finished = {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in out.rglob("*.npz")}
+    finished = {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in outputs(out)}
     assert 2 <= len(finished) < n, "the run was not interrupted half-way"
     for p in finished:
         load_trajectory(p)  # whole files only
@@ -250,7 +255,7 @@ def _kill_first_attempt(marker: str, after: bool, fn, *args):
 
 
 def test_ray_gives_the_local_outputs_and_retries_a_killed_worker(ray_local, twoarm_dir, tmp_path):
-    import cloudpickle
+    from ray import cloudpickle  # what Ray pickles tasks with
 
     from dextele.batch.context import init_worker, method_setup
     from dextele.batch.executor import InlineExecutor, RayExecutor
