@@ -107,7 +107,10 @@ class RayExecutor:
             kwargs = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
             if address is None:  # a new instance on this machine only, on the loopback interface
                 address = "local"
-                kwargs |= {"num_cpus": num_cpus or default_jobs(), "_node_ip_address": "127.0.0.1"}
+                # Ray starts its workers at nice 15; a private instance is the user's foreground job, so at the
+                # priority of local worker processes (on a shared machine nice 15 loses to everything else)
+                kwargs |= {"num_cpus": num_cpus or default_jobs(), "_node_ip_address": "127.0.0.1",
+                           "_system_config": {"worker_niceness": 0}}
             try:
                 ray.init(address=address, **kwargs)
             except ConnectionError as exc:

@@ -1,0 +1,81 @@
+"""Throughput of ``dextele batch`` (docs/batch.md, "Throughput"): the executors on the same clips, back to back.
+
+``python bench/batch_throughput.py [--clips 20] [--seconds 10] [--robot yumi] [--method ik] [--jobs 2] [--ray]``
+
+Writes ``--clips`` synthetic clips of ``--seconds`` (seeds 0..), then retargets them with ``--jobs 1`` (in this
+process), ``--jobs N`` (local processes) and, with ``--ray``, a private local Ray instance of N CPUs, each into
+its own folder, every item redone. For each executor it reports the wall time of the whole run (start-up of
+the workers included) and of a second run on the already started workers (steady state), and the speedups
+against ``--jobs 1`` measured in the same process. The per-file overhead is the steady-state wall time of
+``--jobs 1`` over the files minus the workers' own per-file time (reading, retargeting, scoring, writing):
+what planning, hashing, resume checks and bookkeeping add per file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clips", type=int, default=20)
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--robot", default="yumi")
+    ap.add_argument("--method", default="ik")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--ray", action="store_true")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+
+    from dextele.batch.context import init_worker, method_setup
+    from dextele.batch.executor import make_executor
+    from dextele.batch.run import find_inputs, plan, run_items
+    from dextele.motion import save_motion
+    from dextele.motion.synth import synthesize
+    from dextele.robot import load_robot
+
+    root = Path(tempfile.mkdtemp(prefix="dextele-batch-bench-"))
+    for i in range(args.clips):
+        save_motion(synthesize(args.seconds, 30.0, seed=i, noise=0.002), root / "in" / f"clip{i:03d}.npz")
+    files = find_inputs([root / "in"])
+    setups = [method_setup(load_robot(args.robot), args.method)]
+    frames = int(args.clips * round(args.seconds * 30))
+    runs = {"jobs 1": (1, None), f"jobs {args.jobs}": (args.jobs, None)}
+    if args.ray:
+        runs[f"ray {args.jobs} CPUs"] = (args.jobs, "local")
+    report = {"clips": args.clips, "frames": frames, "robot": args.robot, "method": args.method, "runs": {}}
+    for name, (jobs, ray) in runs.items():
+        start = time.perf_counter()
+        executor = make_executor(jobs, ray, init_worker, (setups, 1))
+        try:
+            items = plan(files, setups, root / name.replace(" ", "-"), 0, 0)
+            first = run_items(items, executor, 0, resume=False, progress=False)
+            total = time.perf_counter() - start
+            steady = run_items(items, executor, 0, resume=False, progress=False)  # workers already started
+        finally:
+            executor.shutdown()
+        assert first.failed == 0 and steady.failed == 0
+        worker_s = sum(r["wall_s"] for r in steady.rows)
+        report["runs"][name] = {"total_s": total, "steady_s": steady.wall_s, "worker_s": worker_s,
+                                "frames_per_s": frames / steady.wall_s}
+    base = report["runs"]["jobs 1"]
+    for row in report["runs"].values():
+        row["speedup_total"] = base["total_s"] / row["total_s"]
+        row["speedup_steady"] = base["steady_s"] / row["steady_s"]
+    report["overhead_ms_per_file"] = 1000.0 * (base["steady_s"] - base["worker_s"]) / args.clips
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return
+    print(f"{args.clips} clips x {args.seconds:g} s ({frames} frames), {args.method} -> {args.robot}")
+    for name, row in report["runs"].items():
+        print(f"  {name:<12} total {row['total_s']:6.1f} s (x{row['speedup_total']:.2f})  steady {row['steady_s']:6.1f} s "
+              f"(x{row['speedup_steady']:.2f}, {row['frames_per_s']:.0f} frames/s)")
+    print(f"  per-file overhead (jobs 1, steady): {report['overhead_ms_per_file']:.1f} ms")
+
+
+if __name__ == "__main__":
+    main()
