@@ -4,8 +4,9 @@
 
 Writes ``--clips`` synthetic clips of ``--seconds`` (seeds 0..), then retargets them with ``--jobs 1`` (in this
 process), ``--jobs N`` (local processes) and, with ``--ray``, a private local Ray instance of N CPUs, each into
-its own folder, every item redone. For each executor it reports the wall time of the whole run (start-up of
-the workers included) and of a second run on the already started workers (steady state), and the speedups
+its own folder, every item redone. For each executor it reports the wall time of the first run (start-up of
+the workers included) and the fastest of ``--rounds`` further runs on the already started workers (steady
+state; the executors take turns, so a machine shared with other work disturbs them alike), and the speedups
 against ``--jobs 1`` measured in the same process. The per-file overhead is the steady-state wall time of
 ``--jobs 1`` over the files minus the workers' own per-file time (reading, retargeting, scoring, writing):
 what planning, hashing, resume checks and bookkeeping add per file.
@@ -28,6 +29,7 @@ def main() -> None:
     ap.add_argument("--method", default="ik")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--ray", action="store_true")
+    ap.add_argument("--rounds", type=int, default=3, help="Steady-state runs per executor (the fastest counts).")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
@@ -47,21 +49,29 @@ def main() -> None:
     runs = {"jobs 1": (1, None), f"jobs {args.jobs}": (args.jobs, None)}
     if args.ray:
         runs[f"ray {args.jobs} CPUs"] = (args.jobs, "local")
-    report = {"clips": args.clips, "frames": frames, "robot": args.robot, "method": args.method, "runs": {}}
-    for name, (jobs, ray) in runs.items():
-        start = time.perf_counter()
-        executor = make_executor(jobs, ray, init_worker, (setups, 1))
-        try:
+    report = {"clips": args.clips, "frames": frames, "robot": args.robot, "method": args.method,
+              "rounds": args.rounds, "runs": {}}
+    executors = {}
+    try:
+        for name, (jobs, ray) in runs.items():  # start-up included: the first run on fresh workers
+            start = time.perf_counter()
+            executors[name] = make_executor(jobs, ray, init_worker, (setups, 1))
             items = plan(files, setups, root / name.replace(" ", "-"), 0, 0)
-            first = run_items(items, executor, 0, resume=False, progress=False)
-            total = time.perf_counter() - start
-            steady = run_items(items, executor, 0, resume=False, progress=False)  # workers already started
-        finally:
+            first = run_items(items, executors[name], 0, resume=False, progress=False)
+            assert first.failed == 0
+            report["runs"][name] = {"total_s": time.perf_counter() - start, "steady": []}
+        for _ in range(args.rounds):  # then the executors in turn, so that they share the machine's load alike
+            for name, executor in executors.items():
+                items = plan(files, setups, root / name.replace(" ", "-"), 0, 0)
+                steady = run_items(items, executor, 0, resume=False, progress=False)
+                assert steady.failed == 0
+                report["runs"][name]["steady"].append((steady.wall_s, sum(r["wall_s"] for r in steady.rows)))
+    finally:
+        for executor in executors.values():
             executor.shutdown()
-        assert first.failed == 0 and steady.failed == 0
-        worker_s = sum(r["wall_s"] for r in steady.rows)
-        report["runs"][name] = {"total_s": total, "steady_s": steady.wall_s, "worker_s": worker_s,
-                                "frames_per_s": frames / steady.wall_s}
+    for row in report["runs"].values():
+        row["steady_s"], row["worker_s"] = min(row.pop("steady"))  # the least disturbed round
+        row["frames_per_s"] = frames / row["steady_s"]
     base = report["runs"]["jobs 1"]
     for row in report["runs"].values():
         row["speedup_total"] = base["total_s"] / row["total_s"]

@@ -293,3 +293,35 @@ def test_ray_gives_the_local_outputs_and_retries_a_killed_worker(ray_local, twoa
     assert comparable(remote.rows) == comparable(local.rows)
     for r, l in zip(remote.rows, local.rows):
         np.testing.assert_array_equal(load_trajectory(r["output"]).q, load_trajectory(l["output"]).q)
+
+
+def test_multi_clip_file_becomes_a_folder_and_resumes(twoarm_dir, tmp_path, capsys):
+    h5py = pytest.importorskip("h5py")
+    from dextele.motion.rotations import matrix_to_quat, quat_to_matrix
+
+    slots = {"index": (5, 6, 8), "middle": (9, 10, 12), "ring": (13, 14, 16), "pinky": (17, 18, 20)}  # glove
+
+    ref = synthesize(1.0, 30, seed=4)
+    (tmp_path / "in").mkdir()
+    with h5py.File(tmp_path / "in" / "signs.h5", "w") as f:  # the Sign layout (cm, glove points in the hand frame)
+        for word in ("hello", "thanks"):
+            g = f.create_group(word)
+            for side in ("left", "right"):
+                s = side[0]
+                R_hand = quat_to_matrix(ref.arm_quat(side)[:, 2])
+                for k, part in enumerate(("up", "fr", "hd")):
+                    g[f"{s}_{part}_pos"] = ref.arm_pos(side)[:, k] * 100
+                    g[f"{s}_{part}_quat"] = matrix_to_quat(R_hand) if part == "hd" else np.tile([0.0, 0, 0, 1], (ref.T, 1))
+                local = np.einsum("tji,tpj->tpi", R_hand, ref.hand_pos(side) - ref.hand_pos(side)[:, :1])
+                fingers = [local[:, list(slots[f])] for f in ("pinky", "ring", "middle", "index")]
+                g[f"{s}_glove_pos"] = np.concatenate(fingers + [local[:, 1:5]], axis=1) * 100
+                g[f"{s}_glove_angle"] = np.zeros((ref.T, 14))
+    out = tmp_path / "out"
+    code, stdout, err = run(batch_args([tmp_path / "in"], out, twoarm_dir, "--jobs", "1"), capsys)
+    assert code in (None, 0), err
+    rows = rows_of(out / "manifest.jsonl")
+    assert [r["clip"] for r in rows] == ["hello", "thanks"]
+    assert sorted(p.name for p in outputs(out)) == ["hello.npz", "thanks.npz"]
+    assert (out / "twoarm/ik/signs/.batch.json").is_file()
+    code, stdout, _ = run(batch_args([tmp_path / "in"], out, twoarm_dir, "--jobs", "1"), capsys)
+    assert "0 done, 1 up to date" in stdout and comparable(rows_of(out / "manifest.jsonl")) == comparable(rows)

@@ -231,6 +231,7 @@ def run_file(setup_key: str, source: str, output: str, multi: bool, item_row: di
     """Retarget every clip of one input file, write the outputs, return their manifest rows (an error row
     when the file cannot be read or retargeted)."""
     from dextele.io import atomic_write_text
+    from dextele.progress import progress_bar
     from dextele.retarget.runner import run_method, trajectory_metrics
 
     start = time.perf_counter()
@@ -242,7 +243,8 @@ def run_file(setup_key: str, source: str, output: str, multi: bool, item_row: di
         rows = []
         for name, motion in clips:
             t0 = time.perf_counter()
-            q, raw = run_method(rt, motion, stream=False)
+            with progress_bar(motion.T, f"{item_row['rel']} {item_row['method']}"):  # drawn by --jobs 1 only
+                q, raw = run_method(rt, motion, stream=False)
             metrics = trajectory_metrics(motion, robot, q, raw)
             path = Path(output) / f"{name}.npz" if multi else Path(output)
             row = item_row | {"clip": name, "status": "ok", "error": None, "chunks": 1}
