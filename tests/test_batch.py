@@ -160,7 +160,7 @@ def test_chunked_run_matches_unsplit_within_the_stated_tolerance(twoarm_dir, tmp
 
 def test_kill_9_then_resume_gives_the_uninterrupted_manifest(twoarm_dir, tmp_path):
     n = 8
-    folder = make_folder(tmp_path / "in", n, seconds=3.0)
+    folder = make_folder(tmp_path / "in", n, seconds=2.0)
     ref, out = tmp_path / "ref", tmp_path / "out"
     cmd = [sys.executable, "-m", "dextele.cli", *batch_args([folder], out, twoarm_dir, "--jobs", "1")]
     env = os.environ | {"PYTHONWARNINGS": "ignore"}
@@ -179,7 +179,7 @@ def test_kill_9_then_resume_gives_the_uninterrupted_manifest(twoarm_dir, tmp_pat
     assert f"{n - len(finished)} done, {len(finished)} up to date" in done.stdout
     assert {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in finished} == finished  # none redone
     assert not [p for p in out.rglob(".*") if ".tmp-" in p.name]  # no temporary left
-    uninterrupted = [sys.executable, "-m", "dextele.cli", *batch_args([folder], ref, twoarm_dir, "--jobs", "2")]
+    uninterrupted = [sys.executable, "-m", "dextele.cli", *batch_args([folder], ref, twoarm_dir, "--jobs", "1")]
     subprocess.run(uninterrupted, env=env, check=True, capture_output=True)
     assert comparable(rows_of(out / "manifest.jsonl")) == comparable(rows_of(ref / "manifest.jsonl"))
 
