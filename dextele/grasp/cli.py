@@ -128,16 +128,21 @@ def _bench_task(args):
     from dextele.grasp.trial import TrialConfig, run_trial, sample_setup
     from dextele.vlm.config import make_backend
 
-    logging.getLogger("dextele").setLevel(logging.ERROR)
-    catalog = load_catalog(catalog_path)
-    config = TrialConfig()
-    policy = make_policy(policy_name, hand_spec(config.control_dt), model_path)
-    backend = make_backend(vlm_name)
-    out = []
-    for seed in range(trials):
-        setup = sample_setup(catalog, object_id, seed, config)
-        r = run_trial(setup, catalog.get(object_id), policy, backend, config)
-        out.append((r.summary(), r.step_ms))
+    logger = logging.getLogger("dextele")
+    level = logger.level
+    logger.setLevel(logging.ERROR)  # the trials' warnings, only while they run (--jobs 1 runs them in this process)
+    try:
+        catalog = load_catalog(catalog_path)
+        config = TrialConfig()
+        policy = make_policy(policy_name, hand_spec(config.control_dt), model_path)
+        backend = make_backend(vlm_name)
+        out = []
+        for seed in range(trials):
+            setup = sample_setup(catalog, object_id, seed, config)
+            r = run_trial(setup, catalog.get(object_id), policy, backend, config)
+            out.append((r.summary(), r.step_ms))
+    finally:
+        logger.setLevel(level)
     return policy_name, object_id, out
 
 
