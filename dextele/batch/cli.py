@@ -11,7 +11,7 @@ from dextele.errors import InputError
 
 #: defaults of the chunking options [frames]
 CHUNK_FRAMES = 1800
-OVERLAP = 60
+OVERLAP = 120
 
 
 def jobs_option(func):

@@ -374,9 +374,12 @@ def run_items(items: list[Item], executor, overlap: int, resume: bool = True, pr
                     if any(r is None for r in chunk_out[i]):
                         continue
                     raws, seconds = zip(*chunk_out.pop(i))
-                    futures[executor.submit(finish_chunks, item.setup.key, str(item.source), str(item.output),
-                                            item.row(), list(raws), float(sum(seconds)))] = ("finish", i, None)
-                    continue
+                    try:
+                        futures[executor.submit(finish_chunks, item.setup.key, str(item.source), str(item.output),
+                                                item.row(), list(raws), float(sum(seconds)))] = ("finish", i, None)
+                        continue
+                    except Exception as exc:  # noqa: BLE001 (the executor is gone, e.g. a local worker crashed)
+                        result = [_error_row(item.row() | {"clip": None}, exc)]
             elif isinstance(result, Exception):
                 result = [_error_row(item.row() | {"clip": None}, result)]
             if i in bars:
