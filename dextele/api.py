@@ -51,7 +51,7 @@ def load_motion(path: os.PathLike | str, condition: bool = True) -> Motion:
             ``dextele.motion.readers.read_any``, which returns ``{name: Motion}``).
     """
     from dextele.errors import MotionError
-    from dextele.retarget.cli import load_clips
+    from dextele.retarget.runner import load_clips
 
     if not condition:
         return _load_motion_v1(path)
@@ -83,13 +83,9 @@ def evaluate(motion: Motion, robot: Robot, q: np.ndarray, unlimited: np.ndarray 
         ``{"mpjpe": m, "quat": rad, "ve": m/s, "ae": m/s², "finger": {finger: rad}, "frames": T,
         "safety": {...}}`` (docs/formats.md, "Retargeted trajectory"; docs/retargeting.md, "Motion limiter").
     """
-    from dextele.metrics import evaluate as _evaluate
-    from dextele.retarget.limiter import MotionLimits, safety_report
+    from dextele.retarget.runner import trajectory_metrics
 
-    q = np.asarray(q, dtype=float)
-    metrics = _evaluate(motion, robot.kinematics(), q)
-    metrics["safety"] = safety_report(q, unlimited, MotionLimits.from_robot(robot), motion.fps)
-    return metrics
+    return trajectory_metrics(motion, robot, np.asarray(q, dtype=float), unlimited)
 
 
 def retarget_motion(motion: Motion, robot: Robot | str, method: str = "sag-gcn", stream: bool = False,
@@ -108,7 +104,7 @@ def retarget_motion(motion: Motion, robot: Robot | str, method: str = "sag-gcn",
     Returns:
         The :class:`Trajectory` (``q`` [T, N], ``metrics`` as :func:`evaluate`), ready to ``save``.
     """
-    from dextele.retarget.cli import run_method
+    from dextele.retarget.runner import run_method
 
     robot = load_robot(robot) if isinstance(robot, (str, os.PathLike)) else robot
     rt = make_retargeter(method, robot, checkpoint, limit=limit, **options)

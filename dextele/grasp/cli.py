@@ -129,16 +129,21 @@ def _bench_task(args):
     from dextele.grasp.trial import TrialConfig, run_trial, sample_setup
     from dextele.vlm.config import make_backend
 
-    logging.getLogger("dextele").setLevel(logging.ERROR)
-    catalog = load_catalog(catalog_path)
-    config = TrialConfig()
-    policy = make_policy(policy_name, hand_spec(config.control_dt), model_path)
-    backend = make_backend(vlm_name)
-    out = []
-    for seed in range(trials):
-        setup = sample_setup(catalog, object_id, seed, config)
-        r = run_trial(setup, catalog.get(object_id), policy, backend, config)
-        out.append((r.summary(), r.step_ms))
+    logger = logging.getLogger("dextele")
+    level = logger.level
+    logger.setLevel(logging.ERROR)  # the trials' warnings, only while they run (--jobs 1 runs them in this process)
+    try:
+        catalog = load_catalog(catalog_path)
+        config = TrialConfig()
+        policy = make_policy(policy_name, hand_spec(config.control_dt), model_path)
+        backend = make_backend(vlm_name)
+        out = []
+        for seed in range(trials):
+            setup = sample_setup(catalog, object_id, seed, config)
+            r = run_trial(setup, catalog.get(object_id), policy, backend, config)
+            out.append((r.summary(), r.step_ms))
+    finally:
+        logger.setLevel(level)
     return policy_name, object_id, out
 
 
@@ -148,12 +153,16 @@ def _bench_task(args):
               help="Comma-separated policy names.")
 @click.option("--objects", "object_names", default=None, help="Comma-separated object ids (default: all).")
 @click.option("--vlm", "vlm_name", default=None, help="VLM backend.")
-@click.option("--jobs", default=2, show_default=True, help="Worker processes.")
+@click.option("--jobs", default=2, show_default=True,
+              help="Worker processes, one (policy, object) per task; the tables are the same as with 1.")
+@click.option("--ray", "ray_address", default=None, metavar="auto|HOST:PORT|local",
+              help="Run the (policy, object) tasks on Ray instead (ray extra; docs/batch.md).")
 @_objects_option
 @_model_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @quiet_option
-def bench_cmd(trials, policies, object_names, vlm_name, jobs, catalog_path, model_path, as_json) -> None:
+def bench_cmd(trials, policies, object_names, vlm_name, jobs, ray_address, catalog_path, model_path,
+              as_json) -> None:
     """The paper's two tables for every policy, plus policy step latency p50/p95 and wall time."""
     from dextele.grasp.objects import load_catalog
 
@@ -165,20 +174,15 @@ def bench_cmd(trials, policies, object_names, vlm_name, jobs, catalog_path, mode
     for p in names:
         get_registry().get("grasp_policy", p)
     tasks = [(p, o, trials, catalog_path, model_path, vlm_name) for p in names for o in objects]
-    start = time.perf_counter()
-    results = []
-    with progress_bar(len(tasks) * trials, "grasp bench", unit="trial"):
-        if jobs > 1:
-            import multiprocessing
+    from dextele.batch.executor import make_executor, map_ordered
 
-            with multiprocessing.get_context("spawn").Pool(jobs) as pool:
-                for result in pool.imap(_bench_task, tasks, chunksize=1):  # in order, as each finishes
-                    results.append(result)
-                    advance(trials)
-        else:
-            for task in tasks:
-                results.append(_bench_task(task))
-                advance(trials)
+    start = time.perf_counter()
+    executor = make_executor(jobs, ray_address)
+    try:  # every trial is seeded by its index: the same results wherever the tasks run
+        with progress_bar(len(tasks) * trials, "grasp bench", unit="trial"):
+            results = map_ordered(executor, _bench_task, [(t,) for t in tasks], on_done=lambda i, r: advance(trials))
+    finally:
+        executor.shutdown()
     wall = time.perf_counter() - start
     report = {"trials": trials, "wall_s": wall, "jobs": jobs, "policies": {}}
     for p in names:
