@@ -707,16 +707,26 @@ def view_cmd(trajectory, motion_path, robot_paths, host, port, layout, play) -> 
     per-frame metrics. Serves until Ctrl-C."""
     player = open_trajectory(trajectory, motion_path, robot_paths, host=host, port=port, layout=layout, play=play)
     click.echo(f"viewer: {player.viewer.url}  ({player.T} frames at {player.fps:g} fps; Ctrl-C to stop)")
+
+    def close() -> None:
+        player.stop()
+        player.viewer.close()
+
+    serve_until_interrupted(close)
+
+
+def serve_until_interrupted(close) -> None:
+    """Block until Ctrl-C or SIGTERM (a terminated viewer closes like one stopped with Ctrl-C), then call
+    ``close()``: what ``dextele view`` and ``teleop --view`` do once the page is served."""
     sys.stdout.flush()
-    signal.signal(signal.SIGTERM, _interrupt)  # a terminated viewer closes like one stopped with Ctrl-C
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
         pass
     finally:
-        player.stop()
-        player.viewer.close()
+        close()
 
 
 def _interrupt(signum, frame) -> None:

@@ -159,23 +159,10 @@ def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoin
 
 def _serve_until_interrupted(viewer) -> None:
     """Keep the viewer (now holding the session on its timeline) open until Ctrl-C or SIGTERM."""
-    import signal
-    import sys
-    import time
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
+    from dextele.viewer import serve_until_interrupted
 
     click.echo(f"viewer: the session is on the timeline at {viewer.url}; Ctrl-C to stop", err=True)
-    sys.stdout.flush()
-    signal.signal(signal.SIGTERM, interrupt)
-    try:
-        while True:
-            time.sleep(3600)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        viewer.close()
+    serve_until_interrupted(viewer.close)
 
 
 METRIC_ROWS = (("mpjpe", "MPJPE", "m"), ("quat", "Quat", "rad"), ("ve", "VE", "m/s"), ("ae", "AE", "m/s^2"))
