@@ -16,6 +16,7 @@ convention, so no rotation is applied. Per side:
 
 from __future__ import annotations
 
+import bisect
 import weakref
 from collections import deque
 from dataclasses import dataclass
@@ -128,7 +129,8 @@ class HumanLengths:
 
     def __init__(self, window: int = 900):
         self.window = int(window)
-        self._seen: dict[tuple[str, str], deque] = {}
+        self._order: dict[tuple[str, str], deque] = {}  # the window's values, oldest first
+        self._sorted: dict[tuple[str, str], list] = {}  # the same values, sorted (the median in O(1))
 
     def update(self, motion: Motion, kin) -> dict:
         """Add the frames of ``motion`` (usually one) and return ``{side: {"arm": m, "hand": m}}`` for
@@ -140,9 +142,15 @@ class HumanLengths:
                          "hand": _hand_lengths(motion.hand_pos(side), lengths[side]["fingers"])}
             out[side] = {}
             for kind, values in per_frame.items():
-                seen = self._seen.setdefault((side, kind), deque(maxlen=self.window))
-                seen.extend(values[np.isfinite(values)].tolist())
-                out[side][kind] = float(np.median(seen)) if seen else float("nan")
+                order = self._order.setdefault((side, kind), deque())
+                ranked = self._sorted.setdefault((side, kind), [])
+                for value in values[np.isfinite(values)].tolist():
+                    bisect.insort(ranked, value)
+                    order.append(value)
+                    if len(order) > self.window:
+                        del ranked[bisect.bisect_left(ranked, order.popleft())]
+                n = len(ranked)
+                out[side][kind] = (0.5 * (ranked[(n - 1) // 2] + ranked[n // 2])) if n else float("nan")
         return out
 
 

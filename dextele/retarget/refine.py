@@ -303,7 +303,7 @@ class GaussNewtonRefiner:
     def evaluate(self, q: np.ndarray, params: np.ndarray):
         """``(JᵀJ [B, N, N], Jᵀr [B, N], cost [B] (data terms), arm points [B, 2, 3, 3])`` at ``q`` [B, N]."""
         H, g, c, arm, ends, pen = self._outputs(q, params)
-        if self.has_collision:
+        if self.has_collision and (pen > 0).any():  # most evaluations have no touching pair
             Hc, gc, cc = self._collision(q, ends, pen)
             H, g, c = H + Hc, g + gc, c + cc
         return H, g, c, arm
