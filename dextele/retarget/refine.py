@@ -250,8 +250,10 @@ class GaussNewtonRefiner:
         rows = self._cap_link[caps]
         unique, idx = np.unique(rows, return_inverse=True)
         origin, _, J = self._cap_fk.frame_jacobians(q, unique)
-        lever = points - origin[idx]  # [K, 3]
-        return J[idx, :3] - np.cross(lever[:, :, None], J[idx, 3:], axis=1)
+        lx, ly, lz = (points - origin[idx]).T[:, :, None]  # the lever c − p_link, [K, 1] each
+        Jv, (wx, wy, wz) = J[idx, :3], J[idx, 3:].transpose(1, 0, 2)  # [K, 3, N]; ω rows [K, N]
+        # J_v − lever × J_ω, the cross product written out (np.cross with axes costs more than the arithmetic)
+        return Jv - np.stack([ly * wz - lz * wy, lz * wx - lx * wz, lx * wy - ly * wx], axis=1)
 
     def _function(self, B: int):
         """The normal-equation function over B frames (CasADi map, cached per B) bound to numpy buffers:
