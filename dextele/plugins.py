@@ -203,7 +203,8 @@ def build_registry(robot_paths: Iterable[os.PathLike | str] = (), *, use_env: bo
 
     Raises:
         PluginError: a plugin fails to import or its hook fails (naming the ``DEXTELE_DISABLE_PLUGINS``
-            value that switches it off), or a name is provided twice.
+            value that switches it off), implements a hook that does not exist (a misspelt name), or a name
+            is provided twice.
     """
     pm = pluggy.PluginManager("dextele")
     pm.add_hookspecs(hookspecs)
@@ -237,6 +238,8 @@ def build_registry(robot_paths: Iterable[os.PathLike | str] = (), *, use_env: bo
                               f"{_switch_off_hint(dist)}") from exc
         register(obj, f"ep:{dist}:{ep.name}", f"entry point {dist}", dist)
 
+    _check_hook_names(pm, origins, switch_names)
+
     paths = [Path(p) for p in robot_paths]
     if use_env:
         paths += [Path(p) for p in os.environ.get(ROBOT_PATH_ENV, "").split(os.pathsep) if p]
@@ -261,6 +264,25 @@ def build_registry(robot_paths: Iterable[os.PathLike | str] = (), *, use_env: bo
                 if name is not None and name not in off:
                     registry.add(PluginInfo(kind, name, origin, value))
     return registry
+
+
+def _check_hook_names(pm: pluggy.PluginManager, origins: dict[int, str], switch_names: dict[int, str]) -> None:
+    """Refuse a plugin whose ``@hookimpl`` names no DexTele hook (a misspelt hook would otherwise be silently
+    ignored: the plugin loads and provides nothing)."""
+    import difflib
+
+    hooks = sorted(name for name in dir(hookspecs) if name.startswith("dextele_"))
+    try:
+        pm.check_pending()
+    except pluggy.PluginValidationError as exc:
+        plugin = exc.plugin
+        wrong = sorted(name for name in dir(plugin) if name.startswith("dextele_") and name not in hooks
+                       and callable(getattr(plugin, name)))
+        name = wrong[0] if wrong else "?"
+        close = difflib.get_close_matches(name, hooks, n=1)
+        raise PluginError(f"{origins.get(id(plugin), 'a plugin')}: @hookimpl {name!r} is not a DexTele hook; "
+                          f"{f'did you mean {close[0]!r}? ' if close else ''}expected one of {', '.join(hooks)}; "
+                          f"{_switch_off_hint(switch_names.get(id(plugin), '?'))}") from None
 
 
 def _robot_name(folder: Path, off: frozenset[str]) -> str | None:

@@ -220,3 +220,32 @@ def test_headless_linux_defaults_mujoco_to_egl():
     env["MUJOCO_GL"] = "osmesa"  # an explicit choice is kept
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert out.stdout.strip() == "osmesa"
+
+
+def test_misspelt_hook_is_refused_with_the_nearest_name(tmp_path, twoarm_dir):
+    """pluggy would load a plugin whose hook name is misspelt and never call it; the registry refuses it."""
+    site = tmp_path / "site"
+    (site / "typo_dextele").mkdir(parents=True)
+    _robot_copy(twoarm_dir, site / "typo_dextele" / "typo_bot", "typo-bot")
+    (site / "typo_dextele" / "__init__.py").write_text(textwrap.dedent('''
+        from pathlib import Path
+
+        from dextele import hookimpl
+
+
+        @hookimpl
+        def dextele_robot_dir():
+            return [Path(__file__).parent / "typo_bot"]
+        '''))
+    info = site / "dextele_typo-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: dextele-typo\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[dextele]\ntypo = typo_dextele\n")
+    (info / "RECORD").write_text("")
+    out = _dextele("plugins", env_extra={"PYTHONPATH": str(site)})
+    assert out.returncode != 0
+    line = out.stderr.strip().splitlines()[-1]
+    assert "entry point dextele-typo" in line and "'dextele_robot_dir' is not a DexTele hook" in line, line
+    assert "did you mean 'dextele_robot_dirs'?" in line and "DEXTELE_DISABLE_PLUGINS" in line, line
+    ok = _dextele("plugins", env_extra={"PYTHONPATH": str(site), "DEXTELE_DISABLE_PLUGINS": "dextele-typo"})
+    assert ok.returncode == 0, ok.stderr
