@@ -25,6 +25,7 @@ import numpy as np
 from dextele.errors import require
 from dextele.grasp.objects import GraspObject
 from dextele.grasp.policy import ACTUATORS, FORCE_LIMIT_G, HandSpec
+from dextele.motion.rotations import quat_to_matrix
 
 G = 9.81
 LEVER_M = 0.05
@@ -96,7 +97,7 @@ class HandSim:
         base = spec.body(ih.base_link(SIDE))
         base.pos = HAND_BASE_POS.tolist()
         base.quat = HAND_BASE_QUAT.tolist()
-        R_world_base = _quat_to_mat(HAND_BASE_QUAT)
+        R_world_base = quat_to_matrix(np.roll(HAND_BASE_QUAT, -1))  # MuJoCo's w, x, y, z -> DexTele's x, y, z, w
         z_in_base = R_world_base.T @ np.array([0.0, 0.0, 1.0])
         base.add_joint(name="lift", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=z_in_base.tolist(),
                        range=[-0.02, 0.2], damping=[40.0, 0.0, 0.0])
@@ -253,10 +254,3 @@ class HandSim:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-
-
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
