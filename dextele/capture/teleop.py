@@ -352,6 +352,9 @@ class ViewerStage(Stage):
         self.viewer = viewer
         self.drawn = self.skipped = 0
         self._latest = None
+        from dextele.motion.mapping import HumanLengths
+
+        self._lengths = HumanLengths()  # the skeleton scaled like the retargeter's stream, not frame by frame
         self._ready = threading.Condition()
         self._open = False
         self._error: BaseException | None = None
@@ -407,7 +410,7 @@ class ViewerStage(Stage):
         human = None
         if motion_frame is not None:
             kin = self.viewer.kin
-            targets = map_to_robot(motion_frame, kin)
+            targets = map_to_robot(motion_frame, kin, self._lengths.update(motion_frame, kin))
             human = Skeleton.from_targets(targets, 0)
             m = per_frame(motion_frame, kin, q[None], targets)
             for side in ("left", "right"):
