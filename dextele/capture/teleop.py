@@ -182,7 +182,8 @@ class SessionRecorder:
         robot: retargeted arms, hands after the grasp policy), ``metrics`` (JSON), and
         ``q_retarget`` [T, N] (before the grasp policy), ``t`` [T] input time stamps [s], ``frame_index``
         [T], ``latency_ms`` [T] (input to command), ``session`` (JSON: stage timings, fps, options);
-        when a simulation ran also ``q_measured`` [T, N] and ``hand_force`` [T, 6] [g] (the grasping hand's six actuators).
+        when a simulation ran also ``q_measured`` [T, N] and ``hand_force`` [T, 6] [g] (the grasping hand's
+        six actuators).
 
         Raises:
             TeleopInputError: nothing was recorded.
