@@ -7,6 +7,7 @@ modules:
   - dextele_plugins.vlm_backends.catalog
   - dextele.retarget.ik
   - dextele.retarget.builtin
+  - dextele.motion.builtin_readers
   - dextele_plugins.grasp_policies.baselines
   - dextele_plugins.grasp_policies.mpc_rf
   - dextele_plugins.grasp_policies.mpc_casadi

@@ -70,3 +70,19 @@ def dextele_retarget_methods() -> Mapping[str, type]:
     Returns:
         ``{name: cls}`` where ``cls`` subclasses :class:`dextele.retarget.base.Retargeter`.
     """
+
+
+# --------------------------------------------------------------------------------------------------
+# Motion readers
+# --------------------------------------------------------------------------------------------------
+@hookspec
+def dextele_motion_readers() -> Mapping[str, type]:
+    """Readers of human-motion file formats this plugin provides (``--from NAME``, and found by extension).
+
+    Returns:
+        ``{name: cls}`` where ``cls`` subclasses :class:`dextele.motion.readers.MotionReader`: a class
+        attribute ``suffixes`` (the file extensions it reads, lower case with the dot), optionally
+        ``claims(path) -> bool`` (a cheap look at the file, for extensions several readers share), and
+        ``read(path, fps=None, side="right") -> {clip name: Motion}`` (DexTele motion v1 in the torso frame,
+        metres, NaN for a missing part-frame).
+    """

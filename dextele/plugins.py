@@ -33,12 +33,13 @@ from dextele.errors import DescriptorError, PluginError, first_line
 ENTRY_POINT_GROUP = "dextele"
 ROBOT_PATH_ENV = "DEXTELE_ROBOT_PATH"
 DISABLE_ENV = "DEXTELE_DISABLE_PLUGINS"
-KINDS = ("robot", "grasp_policy", "vlm_backend", "retarget_method")
+KINDS = ("robot", "grasp_policy", "vlm_backend", "retarget_method", "motion_reader")
 _HOOK_OF_KIND = {
     "robot": "dextele_robot_dirs",
     "grasp_policy": "dextele_grasp_policies",
     "vlm_backend": "dextele_vlm_backends",
     "retarget_method": "dextele_retarget_methods",
+    "motion_reader": "dextele_motion_readers",
 }
 
 

@@ -249,3 +249,50 @@ def test_misspelt_hook_is_refused_with_the_nearest_name(tmp_path, twoarm_dir):
     assert "did you mean 'dextele_robot_dirs'?" in line and "DEXTELE_DISABLE_PLUGINS" in line, line
     ok = _dextele("plugins", env_extra={"PYTHONPATH": str(site), "DEXTELE_DISABLE_PLUGINS": "dextele-typo"})
     assert ok.returncode == 0, ok.stderr
+
+
+def _docs_reader_package(site: Path) -> None:
+    """The reader of docs/plugins.md ("dextele_motion_readers"), installed as the distribution 'dextele-csv'."""
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "plugins.md").read_text()
+    section = docs[docs.index("### dextele_motion_readers"):]
+    code = section[section.index("```python\n") + 10:section.index("\n```", section.index("```python"))]
+    (site / "csv_dextele").mkdir(parents=True)
+    (site / "csv_dextele" / "__init__.py").write_text(code + "\n")
+    info = site / "dextele_csv-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: dextele-csv\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[dextele]\ncsv = csv_dextele\n")
+    (info / "RECORD").write_text("")
+
+
+def test_third_party_motion_reader_from_the_docs(tmp_path):
+    """The documented example reader, installed as a package, reads its format through every command."""
+    import numpy as np
+
+    from dextele.motion.synth import synthesize
+
+    site = tmp_path / "site"
+    _docs_reader_package(site)
+    clip = synthesize(2.0, 30.0, seed=3)
+    data = tmp_path / "grasp.handcsv"
+    np.savetxt(data, clip.right_hand_pos.reshape(clip.T, 63), delimiter=",")
+    env = {"PYTHONPATH": str(site)}
+    listed = _dextele("plugins", "--json", env_extra=env)
+    assert listed.returncode == 0, listed.stderr
+    rows = {(r["kind"], r["name"]): r for r in json.loads(listed.stdout)}
+    assert rows[("motion_reader", "hand-csv")]["origin"] == "entry point dextele-csv"
+    assert ("motion_reader", "bvh") in rows  # the built-ins, through the same hook
+    info = _dextele("motion", "info", str(data), "--json", env_extra=env)
+    assert info.returncode == 0, info.stderr
+    summary = json.loads(info.stdout)
+    assert summary["frames"] == clip.T and summary["missing"]["right_hand"] == 0
+    assert summary["missing"]["left_arm"] == clip.T
+    out = tmp_path / "traj.npz"
+    ret = _dextele("retarget", str(data), "--robot", "yumi", "--method", "ik", "-o", str(out), env_extra=env)
+    assert ret.returncode == 0, ret.stderr
+    assert np.load(out)["q"].shape[0] == clip.T
+    conv = _dextele("motion", "convert", str(data), "--from", "no-such", "-o", str(tmp_path / "x.npz"), env_extra=env)
+    assert conv.returncode == 2 and "--from 'no-such': unknown; expected auto, " in conv.stderr
+    assert "hand-csv" in conv.stderr
+    unknown = _dextele("motion", "info", str(tmp_path / "clip.xyz"), env_extra=env)
+    assert unknown.returncode == 2

@@ -30,8 +30,11 @@ from dextele import __version__
 from dextele.batch.context import MethodSetup, loaded
 from dextele.errors import DexTeleError, InputError, first_line
 
-#: what the readers take (``dextele.retarget.runner.load_clips``)
-MOTION_SUFFIXES = (".npz", ".h5", ".hdf5", ".bvh", ".pkl", ".pickle", ".npy")
+def motion_suffixes() -> tuple[str, ...]:
+    """File extensions a folder is searched for: motion v1 ``.npz`` and every registered reader's."""
+    from dextele.motion.readers import motion_readers
+
+    return tuple(sorted({".npz", *(x for r in motion_readers().values() for x in r.suffixes)}))
 #: inputs that hold several clips: one output folder per file
 MULTI_CLIP_SUFFIXES = (".h5", ".hdf5")
 #: the member of a trajectory file holding its manifest row (with the key)
@@ -88,11 +91,11 @@ def find_inputs(patterns) -> list[tuple[Path, Path]]:
                 raise InputError(f"{pattern}: matches no file; expected a glob of motion files")
         elif path.is_dir():
             root = path
-            files = [f for f in path.rglob("*") if f.is_file() and f.suffix.lower() in MOTION_SUFFIXES
+            suffixes = motion_suffixes()
+            files = [f for f in path.rglob("*") if f.is_file() and f.suffix.lower() in suffixes
                      and not f.name.startswith(".")]
             if not files:
-                raise InputError(f"{path}: holds no motion file; expected files ending in "
-                                 f"{', '.join(MOTION_SUFFIXES)}")
+                raise InputError(f"{path}: holds no motion file; expected files ending in {', '.join(suffixes)}")
         elif path.is_file():
             root, files = path.parent, [path]
         else:

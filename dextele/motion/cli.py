@@ -7,8 +7,7 @@ from pathlib import Path
 import click
 
 from dextele.cli import echo_json
-
-READERS = ("auto", "sign", "mediapipe", "bvh", "hand-joints", "dexycb")
+from dextele.errors import MotionError
 
 
 @click.group("motion")
@@ -45,18 +44,46 @@ def synth_cmd(seconds, fps, seed, noise, dropout, height, output, as_json) -> No
                    f"{len(motion.meta['timeline'])} gestures")
 
 
+def _read_clips(file) -> dict:
+    """``{name: Motion}`` of a motion v1 file or of any layout a registered reader takes (as read: no
+    conditioning, so ``info`` can say what conditioning would repair)."""
+    from dextele.io import npz_keys
+    from dextele.motion import load_motion
+    from dextele.motion.readers import read_any
+
+    path = Path(file)
+    if not path.is_file():
+        raise MotionError(f"{path}: no such file; expected a motion file")
+    if path.suffix.lower() == ".npz" and "left_arm_pos" in npz_keys(path, MotionError, "a motion .npz"):
+        return {path.stem: load_motion(path)}
+    return read_any(path)
+
+
 @motion_group.command("info")
 @click.argument("file", type=click.Path(dir_okay=False))
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def info_cmd(file, as_json) -> None:
-    """Frames, fps, duration, missing frames per part and ranges of a motion file."""
-    from dextele.motion import load_motion
+    """Frames, fps, duration, missing frames per part and ranges of a motion file (motion v1 or any layout a
+    registered reader takes; a file of several clips: each)."""
     from dextele.motion.summary import summarise
 
-    s = summarise(load_motion(file))
+    clips = _read_clips(file)
+    if len(clips) > 1:
+        summaries = {name: summarise(m) for name, m in clips.items()}
+        if as_json:
+            echo_json(summaries)
+            return
+        for name, s in summaries.items():
+            _print_info(f"{file} [{name}]", s)
+        return
+    s = summarise(next(iter(clips.values())))
     if as_json:
         echo_json(s)
         return
+    _print_info(file, s)
+
+
+def _print_info(file, s: dict) -> None:
     source = s["source"] if s["source"] is not None else "not recorded"
     click.echo(f"{file}: {s['frames']} frames at {s['fps']:g} fps ({s['duration_s']:.2f} s), source {source}")
     click.echo("  missing frames: " + ", ".join(f"{p} {n}" for p, n in s["missing"].items()))
@@ -93,9 +120,10 @@ def plot_cmd(file, output, n_frames, axes) -> None:
 
 @motion_group.command("convert")
 @click.argument("source", type=click.Path(exists=True, dir_okay=False))
-@click.option("--from", "kind", type=click.Choice(READERS), default="auto", show_default=True,
-              help="Input layout: Sign-dataset HDF5, MediaPipe landmarks .npz, BVH, a 21-joint hand pickle or "
-                   ".npy [T, 21, 3] (hand-joints), or the DexYCB pickle (dexycb); auto picks by extension/content.")
+@click.option("--from", "kind", default="auto", show_default=True, metavar="auto|READER",
+              help="Input layout, a registered reader (built in: sign = Sign-dataset HDF5, mediapipe = MediaPipe "
+                   "landmarks .npz, bvh, hand-joints = a 21-joint hand pickle or .npy [T, 21, 3], dexycb = the "
+                   "DexYCB pickle; `dextele plugins` lists all); auto picks by extension and content.")
 @click.option("-o", "--output", type=click.Path(), required=True,
               help="Output .npz (for Sign HDF5: a folder, one <word>.npz per sign word).")
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=None,

@@ -680,37 +680,147 @@ def _check_pickled(root, path: Path) -> None:
 
 
 # --------------------------------------------------------------------------------------------------
+class MotionReader:
+    """A human-motion file format (registered through the ``dextele_motion_readers`` hook).
+
+    Subclasses set :attr:`suffixes` and implement :meth:`read`; :meth:`claims` decides between readers that
+    share an extension (by default a reader takes every file with one of its suffixes).
+    """
+
+    suffixes: tuple[str, ...] = ()
+    """File extensions it reads, lower case with the dot (``(".bvh",)``)."""
+
+    def claims(self, path: Path) -> bool:
+        """Whether this reader is the one for ``path``: a cheap look at the file that raises nothing."""
+        return True
+
+    def read(self, path: Path, fps: float | None = None, side: str = "right") -> dict[str, Motion]:
+        """``{clip name: Motion}`` of the file (``fps`` for formats that record none; ``side``: the hand of a
+        hand-only format). Bad input raises :class:`~dextele.errors.MotionError` (one line: file, field)."""
+        raise NotImplementedError
+
+
+class SignReader(MotionReader):
+    """Sign-dataset HDF5: one clip per sign word (:func:`read_sign_h5`)."""
+
+    suffixes = (".h5", ".hdf5")
+
+    def read(self, path, fps=None, side="right"):
+        return read_sign_h5(path, fps=fps or 30.0)
+
+
+class MediaPipeReader(MotionReader):
+    """MediaPipe world landmarks ``.npz`` (:func:`read_mediapipe`; ``capture --landmarks-out``)."""
+
+    suffixes = (".npz",)
+
+    def read(self, path, fps=None, side="right"):
+        m = read_mediapipe(path)
+        return {Path(path).stem: m if fps is None else m.replace(fps=fps)}
+
+
+class BvhReader(MotionReader):
+    """BVH arm joints (:func:`read_bvh`)."""
+
+    suffixes = (".bvh",)
+
+    def read(self, path, fps=None, side="right"):
+        m = read_bvh(path)
+        return {Path(path).stem: m if fps is None else m.replace(fps=fps)}
+
+
+class HandJointsReader(MotionReader):
+    """21-joint hand points [T, 21, 3] in a pickle or ``.npy`` (:func:`read_hand_pickle`)."""
+
+    suffixes = (".pkl", ".pickle", ".npy")
+
+    def claims(self, path: Path) -> bool:
+        if Path(path).suffix.lower() == ".npy":
+            return True
+        try:
+            return not isinstance(_pickle_once(path), dict)
+        except MotionError:
+            return True  # a broken pickle: this reader (the last for .pkl) says why
+
+    def read(self, path, fps=None, side="right"):
+        path = Path(path)
+        if path.suffix.lower() == ".npy":
+            return {path.stem: read_hand_pickle(path, fps=fps or 30.0, side=side)}
+        return {path.stem: _hand_joints_motion(path, _pickle_once(path), fps or 30.0, side)}
+
+
+class DexYCBReader(MotionReader):
+    """The DexYCB sample pickle, a dict with ``world_hand_joints`` (:func:`read_dexycb_pickle`)."""
+
+    suffixes = (".pkl", ".pickle")
+
+    def claims(self, path: Path) -> bool:
+        try:
+            return isinstance(_pickle_once(path), dict)
+        except MotionError:
+            return False
+
+    def read(self, path, fps=None, side="right"):
+        path = Path(path)
+        return {path.stem: _dexycb_motion(path, _pickle_once(path), fps or 30.0, side)}
+
+
+_PICKLE_CACHE: dict = {}
+
+
+def _pickle_once(path) -> object:
+    """:func:`load_data_pickle` of ``path``, kept for the next call on the same unchanged file (so a reader's
+    ``claims`` and ``read`` unpickle it once)."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except OSError:
+        return load_data_pickle(path)  # its own one-line error
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    if key not in _PICKLE_CACHE:
+        data = load_data_pickle(path)
+        _PICKLE_CACHE.clear()
+        _PICKLE_CACHE[key] = data
+    return _PICKLE_CACHE[key]
+
+
+def motion_readers() -> dict[str, MotionReader]:
+    """Every registered reader, by name: third parties' first (a plugin's reader of a shared extension is
+    asked before the built-ins), then the built-ins in registration order (the most general last)."""
+    from dextele.plugins import get_registry
+
+    entries = list(get_registry().entries["motion_reader"].items())
+    ordered = [e for e in entries if e[1].origin != "builtin"] + [e for e in entries if e[1].origin == "builtin"]
+    return {name: info.value() for name, info in ordered}  # ``value`` is the class: one instance each
+
+
+def reader_for(path: os.PathLike | str, kind: str = "auto") -> MotionReader:
+    """The reader of ``path``: the one named ``kind``, or (``auto``) the first reader of
+    :func:`motion_readers` with the file's extension that claims it (the last such reader without asking).
+
+    Raises:
+        MotionError: no such reader, or none has this extension (the line lists what is registered).
+    """
+    path = Path(path)
+    readers = motion_readers()
+    if kind != "auto":
+        if kind not in readers:
+            raise MotionError(f"{path}: --from {kind!r}: unknown; expected auto, {', '.join(readers)}")
+        return readers[kind]
+    suffix = path.suffix.lower()
+    candidates = [r for r in readers.values() if suffix in r.suffixes]
+    if not candidates:
+        known = sorted({x for r in readers.values() for x in r.suffixes})
+        raise MotionError(f"{path}: cannot tell the layout from the extension {suffix!r}; expected one of "
+                          f"{', '.join(known)}, or pass --from {'|'.join(readers)}")
+    for reader in candidates[:-1]:
+        if reader.claims(path):
+            return reader
+    return candidates[-1]  # the last candidate reads the file, or says in its own words why it cannot
+
+
 def read_any(path: os.PathLike | str, kind: str = "auto", fps: float | None = None,
              side: str = "right") -> dict[str, Motion]:
-    """Read any supported layout into ``{name: Motion}`` (``kind``: see ``dextele motion convert --help``)."""
-    path = Path(path)
-    if kind == "auto":
-        suffix = path.suffix.lower()
-        if suffix in (".h5", ".hdf5"):
-            kind = "sign"
-        elif suffix == ".bvh":
-            kind = "bvh"
-        elif suffix == ".npz":
-            kind = "mediapipe"
-        elif suffix in (".pkl", ".pickle"):
-            data = load_data_pickle(path)  # read once; the layout follows from what it holds
-            reader = _dexycb_motion if isinstance(data, dict) else _hand_joints_motion
-            return {path.stem: reader(path, data, fps or 30.0, side)}
-        elif suffix == ".npy":
-            kind = "hand-joints"
-        else:
-            raise MotionError(f"{path}: cannot tell the layout from the extension {suffix!r}; pass --from "
-                              f"sign|mediapipe|bvh|hand-joints|dexycb")
-    if kind == "sign":
-        return read_sign_h5(path, fps=fps or 30.0)
-    if kind == "mediapipe":
-        m = read_mediapipe(path)
-        return {path.stem: m if fps is None else m.replace(fps=fps)}
-    if kind == "bvh":
-        m = read_bvh(path)
-        return {path.stem: m if fps is None else m.replace(fps=fps)}
-    if kind == "hand-joints":
-        return {path.stem: read_hand_pickle(path, fps=fps or 30.0, side=side)}
-    if kind == "dexycb":
-        return {path.stem: read_dexycb_pickle(path, fps=fps or 30.0, side=side)}
-    raise MotionError(f"{path}: --from {kind!r}: unknown; expected auto, sign, mediapipe, bvh, hand-joints, dexycb")
+    """Read any registered layout into ``{name: Motion}`` (``kind``: a reader's name, or ``auto`` to pick by
+    extension and content; ``dextele plugins`` lists the readers)."""
+    return reader_for(path, kind).read(Path(path), fps=fps, side=side)
