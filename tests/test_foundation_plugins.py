@@ -38,11 +38,14 @@ def _fake_distribution(site: Path, twoarm_dir: Path) -> None:
         import numpy as np
 
         from dextele import hookimpl
+        from dextele.grasp.policy import GraspPolicy
         from dextele.vlm.base import ForceEstimate, VLMBackend
 
 
-        class SqueezeHarder:
+        class SqueezeHarder(GraspPolicy):
             """A grasp policy that always closes a bit more."""
+
+            name = "acme-squeeze"
 
             def reset(self, target_force):
                 self.target = target_force
@@ -296,3 +299,13 @@ def test_third_party_motion_reader_from_the_docs(tmp_path):
     assert "hand-csv" in conv.stderr
     unknown = _dextele("motion", "info", str(tmp_path / "clip.xyz"), env_extra=env)
     assert unknown.returncode == 2
+
+
+def test_grasp_bench_runs_third_party_policies_by_default(tmp_path, twoarm_dir):
+    site = tmp_path / "site"
+    _fake_distribution(site, twoarm_dir)
+    out = _dextele("grasp", "bench", "--trials", "1", "--objects", "beer-can", "--jobs", "1", "--json",
+                   env_extra={"PYTHONPATH": str(site)})
+    assert out.returncode == 0, out.stderr
+    policies = json.loads(out.stdout)["policies"]
+    assert "acme-squeeze" in policies and {"mpc-rf", "position"} <= set(policies), sorted(policies)

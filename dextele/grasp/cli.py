@@ -149,8 +149,8 @@ def _bench_task(args):
 
 @grasp_group.command("bench")
 @click.option("--trials", default=10, show_default=True, help="Trials per object and policy.")
-@click.option("--policies", default="mpc-rf,mpc-casadi,fixed-threshold,position", show_default=True,
-              help="Comma-separated policy names.")
+@click.option("--policies", default=None,
+              help="Comma-separated policy names (default: every registered policy, third parties' included).")
 @click.option("--objects", "object_names", default=None, help="Comma-separated object ids (default: all).")
 @click.option("--vlm", "vlm_name", default=None, help="VLM backend.")
 @click.option("--jobs", default=2, show_default=True,
@@ -168,8 +168,10 @@ def bench_cmd(trials, policies, object_names, vlm_name, jobs, ray_address, catal
 
     catalog = load_catalog(catalog_path)
     objects = [catalog.id_of(n) for n in object_names.split(",")] if object_names else catalog.names()
-    names = [p.strip() for p in policies.split(",") if p.strip()]
     from dextele.plugins import get_registry
+
+    names = [p.strip() for p in policies.split(",") if p.strip()] if policies else \
+        get_registry().names("grasp_policy")
 
     for p in names:
         get_registry().get("grasp_policy", p)
