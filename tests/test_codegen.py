@@ -58,7 +58,7 @@ def test_second_refiner_loads_the_cached_library_without_compiling(twoarm, compi
     def no_compiler(*args, **kwargs):
         raise AssertionError("compiled again instead of loading the cached library")
 
-    monkeypatch.setattr(subprocess, "run", no_compiler)
+    monkeypatch.setattr(subprocess, "Popen", no_compiler)
     assert _refiner(twoarm).compiler.wait(60)
 
 
@@ -78,3 +78,41 @@ def test_codegen_off_by_environment(twoarm, monkeypatch):
     monkeypatch.setenv("DEXTELE_CODEGEN", "0")
     ref = _refiner(twoarm)
     assert not codegen.enabled() and ref.compiler._thread is None and not ref.compiler.wait(0)
+
+
+def test_a_compile_outlives_the_process_that_started_it(twoarm, compiling):
+    """A short command that exits while the compiler runs still leaves the library for the next one."""
+    import subprocess as sp
+    import sys
+    import textwrap
+    import time
+
+    script = textwrap.dedent(f"""
+        import os
+        os.environ["DEXTELE_CODEGEN"] = "1"
+        from dextele.robot import load_descriptor
+        from dextele.retarget.losses import SAG_WEIGHTS, RetargetLoss
+        from dextele.retarget.refine import GaussNewtonRefiner
+        kin = load_descriptor({str(twoarm.folder)!r}).kinematics()
+        GaussNewtonRefiner(RetargetLoss(kin), kin, SAG_WEIGHTS)
+        import time; time.sleep(0.5)  # the compiler has started; exit long before it is done
+        os._exit(0)
+        """)
+    sp.run([sys.executable, "-c", script], check=True, timeout=120)
+    deadline = time.time() + 120
+    while not list(compiling.glob("gauss_newton-*.so")) and time.time() < deadline:
+        time.sleep(0.5)
+    assert list(compiling.glob("gauss_newton-*.so")), "the detached compile left no library"
+    time.sleep(0.5)
+    assert not list(compiling.glob("*.c")) and not list(compiling.glob("*.tmp")) and not list(compiling.glob("*.log"))
+    assert _refiner(twoarm).compiler.wait(60)  # and the next process loads it
+
+
+def test_a_failing_compiler_warns_and_keeps_the_virtual_machine(twoarm, compiling, monkeypatch):
+    monkeypatch.setattr(codegen, "find_compiler", lambda: "/bin/false")
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        ref = _refiner(twoarm)
+        assert not ref.compiler.wait(60)
+    assert ref.compiler.error.startswith("false failed")
+    assert not list(compiling.glob("*"))  # nothing half-written left in the cache

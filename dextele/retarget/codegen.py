@@ -5,7 +5,9 @@ with the system's C compiler runs about 4x faster (the Gauss–Newton refiner's 
 once: 0.29 ms -> 0.07 ms on one core). Compiling takes seconds, so :class:`BackgroundCompiler` does it in a
 thread (the compiler is a separate process, so Python keeps running) while the caller goes on with the
 virtual machine, and swaps the compiled function in when it is ready. The library is cached by the hash
-of its C source (and CasADi's version), so each robot compiles once per machine.
+of its C source (and CasADi's version), so each robot compiles once per machine; the compiler runs in a
+session of its own and moves its library into the cache itself, so a command that ends first still leaves
+it for the next.
 
 Off with ``DEXTELE_CODEGEN=0``. No compiler (``$CC``, else ``cc``/``gcc``/``clang`` on the PATH) or a
 failed compile: the virtual machine stays, with one warning naming the reason. The cache folder is
@@ -52,33 +54,49 @@ def find_compiler() -> str | None:
 def compile_function(f, compiler: str | None = None):
     """``f`` (a CasADi Function) as a compiled external Function, from the cache when it holds it.
 
+    The compiler runs as a process of its own session that also moves the finished library into the cache:
+    a short command that exits while it compiles (a ``retarget`` of a few seconds) still leaves the library
+    for the next one, which then runs compiled from its first frame.
+
     Raises:
         RuntimeError: no compiler, or the compiler failed (its first error line).
     """
     import casadi as ca
 
     compiler = compiler or find_compiler()
+    name = f.name()
     with tempfile.TemporaryDirectory(prefix="dextele-codegen-") as tmp:
-        name = f.name()
         gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         gen.add(f)
         gen.generate(tmp + os.sep)
-        source = Path(tmp) / f"{name}.c"
-        digest = hashlib.sha256(source.read_bytes() + ca.__version__.encode() + " ".join(COMPILE_FLAGS).encode())
-        library = cache_dir() / f"{name}-{digest.hexdigest()[:20]}.so"
-        if not library.is_file():
-            if compiler is None:
-                raise RuntimeError("no C compiler found (set CC, or install cc/gcc/clang)")
-            built = Path(tmp) / "out.so"
-            done = subprocess.run([compiler, *COMPILE_FLAGS, str(source), "-o", str(built)], capture_output=True,
-                                  text=True, timeout=COMPILE_TIMEOUT_S)
-            if done.returncode != 0:
-                first = next((ln for ln in done.stderr.splitlines() if "error" in ln), done.stderr.strip()[:200])
-                raise RuntimeError(f"{Path(compiler).name} failed: {first}")
-            library.parent.mkdir(parents=True, exist_ok=True)
-            staged = library.with_suffix(f".{os.getpid()}.tmp")
-            shutil.copyfile(built, staged)
-            os.replace(staged, library)  # atomic: a concurrent process sees the whole library or none
+        code = (Path(tmp) / f"{name}.c").read_bytes()
+    digest = hashlib.sha256(code + ca.__version__.encode() + " ".join(COMPILE_FLAGS).encode()).hexdigest()[:20]
+    library = cache_dir() / f"{name}-{digest}.so"
+    if not library.is_file():
+        if compiler is None:
+            raise RuntimeError("no C compiler found (set CC, or install cc/gcc/clang)")
+        library.parent.mkdir(parents=True, exist_ok=True)
+        stem = f"{library.stem}-{os.getpid()}-{threading.get_ident()}"  # one per compiling thread
+        source, staged, log = (library.with_name(stem + x) for x in (".c", ".so.tmp", ".log"))
+        source.write_bytes(code)
+        # compile, then rename into place (atomic: a concurrent process sees the whole library or none)
+        script = ('cc="$1"; shift; "$cc" "$@" && mv -f "$STAGED" "$LIBRARY" && rm -f "$LOG"; status=$?; '
+                  'rm -f "$SOURCE" "$STAGED"; exit $status')
+        with open(log, "wb") as err:
+            proc = subprocess.Popen(["sh", "-c", script, "sh", compiler, *COMPILE_FLAGS, str(source), "-o", str(staged)],
+                                    stdout=subprocess.DEVNULL, stderr=err, start_new_session=True,
+                                    env=os.environ | {"STAGED": str(staged), "LIBRARY": str(library),
+                                                      "SOURCE": str(source), "LOG": str(log)})
+        try:
+            proc.wait(timeout=COMPILE_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise RuntimeError(f"{Path(compiler).name} took over {COMPILE_TIMEOUT_S} s") from None
+        message = log.read_text(errors="replace") if log.exists() else ""
+        log.unlink(missing_ok=True)
+        if not library.is_file():  # (a concurrent compile of the same source may have put it there first)
+            first = next((ln for ln in message.splitlines() if "error" in ln), message.strip()[:200])
+            raise RuntimeError(f"{Path(compiler).name} failed: {first}")
     return ca.external(name, str(library))
 
 
