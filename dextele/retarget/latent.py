@@ -158,7 +158,6 @@ class LatentRetargeter(Retargeter):
 
             self.refiner = GaussNewtonRefiner(self.loss, self.kin, self.refine_weights | self.cfg["gn_weights"],
                                               prior=self.cfg["prior"])
-        self.neutral = torch.as_tensor(robot.neutral, dtype=torch.float32)
         self.max_velocity = torch.as_tensor(robot.max_velocity, dtype=torch.float32)
         self.motion_limits = MotionLimits.from_robot(robot)
         k = float(self.cfg["rate_box_scale"])
@@ -171,20 +170,27 @@ class LatentRetargeter(Retargeter):
         self.reset()
 
     # ---- helpers ------------------------------------------------------------------------------------
-    def _hold_missing(self, q: torch.Tensor, tg) -> torch.Tensor:
-        """Joints of parts missing in a frame set to the neutral pose (q [B, N])."""
-        q = q.clone()
-        present = {"left_arm": tg.arm_valid[:, 0], "right_arm": tg.arm_valid[:, 1],
-                   "left_hand": tg.finger_valid[:, 0], "right_hand": tg.finger_valid[:, 1]}
+    def _present_joints(self, valid: dict) -> np.ndarray:
+        """bool [N, ...]: the joints of the parts ``valid`` marks present (``{part: bool or [T] bool}``, from
+        :meth:`~dextele.retarget.refine.GaussNewtonRefiner.part_valid` or :meth:`_target_valid`)."""
+        out = np.zeros((self.kin.n, *np.shape(valid["left_arm"])), dtype=bool)
         for part, sl in self.slices.items():
-            if sl.stop > sl.start:
-                miss = ~present[part]
-                q[miss, sl] = self.neutral[sl].to(q.dtype)
-        return q
+            out[sl] = valid[part]
+        return out
 
-    def _finish(self, q: torch.Tensor) -> np.ndarray:
+    @staticmethod
+    def _target_valid(tg) -> dict:
+        """Which parts the frames of :class:`~dextele.retarget.losses.Targets` have (``{part: [T] bool}``; a
+        hand counts when its finger points are present)."""
+        arm, fingers = np.asarray(tg.arm_valid), np.asarray(tg.finger_valid)
+        return {"left_arm": arm[:, 0], "right_arm": arm[:, 1], "left_hand": fingers[:, 0], "right_hand": fingers[:, 1]}
+
+    def _held(self, q, valid: dict) -> np.ndarray:
+        """Poses [T, N] (array or tensor) as float64 within the limits, with the joints of parts missing in a
+        frame at the neutral pose (``valid``: ``{part: [T] bool}``)."""
+        q = q.detach().double().numpy() if hasattr(q, "detach") else np.asarray(q, dtype=float)
         lim = self.robot.limits
-        return np.clip(q.detach().double().numpy(), lim[:, 0], lim[:, 1])
+        return np.clip(np.where(self._present_joints(valid).T, q, self.robot.neutral), lim[:, 0], lim[:, 1])
 
     def _loss(self, q, tg, prev=None, state=None):
         terms = self.loss_terms(self.loss, q, tg, prev=prev, state=state)
@@ -210,9 +216,9 @@ class LatentRetargeter(Retargeter):
                 q = self.decoder(z, per_joint=True)
                 last = {k: v[-1:] for k, v in self.loss.robot_state(q[-1:]).items()}
             prev, prev_q = (last, t[-1:]), q[-1:]
-            out.append(self._hold_missing(q, t))
+            out.append(q)
             advance(b - a)
-        return self._finish(torch.cat(out))
+        return self._held(torch.cat(out), self._target_valid(tg))
 
     def _retarget_gauss_newton(self, motion) -> np.ndarray:
         """Offline v2: decode every frame in batches, then track the clip frame by frame with the
@@ -225,14 +231,7 @@ class LatentRetargeter(Retargeter):
                 q_dec.append(self.decoder(self.encoder(g.arm, g.hand)))
         q_dec = torch.cat(q_dec).double().numpy()
         params = self.refiner.pack(tg)
-        return self._held(self._track_clip(q_dec, params, motion.fps), params)
-
-    def _held(self, q: np.ndarray, params: np.ndarray) -> np.ndarray:
-        """Refined poses [T, N] with the joints of parts missing in a frame at the neutral pose, within the
-        limits (``params`` [P, T]: the frames' pack columns; numpy twin of :meth:`_hold_missing`)."""
-        present = self._tracked_joints(params).T if params.ndim > 1 else self._tracked_joints(params)[None]
-        lim = self.robot.limits
-        return np.clip(np.where(present, q, self.robot.neutral), lim[:, 0], lim[:, 1])
+        return self._held(self._track_clip(q_dec, params, motion.fps), self.refiner.part_valid(params))
 
     def _track_clip(self, q_dec: np.ndarray, params: np.ndarray, fps: float) -> np.ndarray:
         """[T, N]: :meth:`_track_frame` over the frames of a clip, in order."""
@@ -326,11 +325,7 @@ class LatentRetargeter(Retargeter):
     def _tracked_joints(self, params: np.ndarray) -> np.ndarray:
         """[N] bool: joints of the parts present in a frame (its :meth:`~GaussNewtonRefiner.pack` column
         [P]); [N, T] for columns [P, T]."""
-        valid = self.refiner.part_valid(params)
-        out = np.zeros((self.kin.n, *params.shape[1:]), dtype=bool)
-        for part, sl in self.slices.items():
-            out[sl] = valid[part]
-        return out
+        return self._present_joints(self.refiner.part_valid(params))
 
     def optimise(self, z0: torch.Tensor, tg, iters: int, lr: float, prev=None, rate=None) -> torch.Tensor:
         """Adam on the latent codes ``z0`` [B, N, Z] (per joint) or [B, 4, Z] (per part) for at most ``iters`` iterations (early stop after
@@ -424,7 +419,7 @@ class LatentRetargeter(Retargeter):
             q_dec = self._decode_frame(human_graphs(frame))
             params = self.refiner.pack(make_targets(frame, self.kin, lengths, as_numpy=True))
             q, self._track = self._track_frame(q_dec, params[:, 0], self._track, frame.fps)
-            return self._held(q[None], params)[0]
+            return self._held(q[None], self.refiner.part_valid(params))[0]
         tg = make_targets(frame, self.kin, lengths)
         encode, decode = self.encoder, lambda z: self.decoder(z, per_joint=True)
         e = None
@@ -454,7 +449,7 @@ class LatentRetargeter(Retargeter):
             q, state = q.detach(), {k: v.detach() for k, v in state.items()}
         self._z_prev, self._e_prev = z.detach().clone(), e
         self._prev = ({"arm": state["arm"]}, tg)
-        return self._finish(self._hold_missing(q, tg))[0]
+        return self._held(q, self._target_valid(tg))[0]
 
 
 class SAGGCNRetargeter(LatentRetargeter):

@@ -165,15 +165,24 @@ def _mean_weights(mask: torch.Tensor) -> torch.Tensor:
     return m / m.sum().clamp(min=1.0)
 
 
+def segment_parameters(d1, d2, r, dot, unit_clip, at_least):
+    """``(s, t)`` of the closest points ``p1 + s d1`` and ``p2 + t d2`` of two segments (``r = p1 − p2``):
+    the clamped solution, written once for every backend that needs it (torch here, numpy and CasADi in
+    :mod:`dextele.retarget.refine`), given that backend's ``dot(x, y)`` (over the last axis),
+    ``unit_clip(x)`` (into [0, 1]) and ``at_least(x, eps)``."""
+    a, e = at_least(dot(d1, d1), 1e-12), at_least(dot(d2, d2), 1e-12)
+    b, c, f = dot(d1, d2), dot(d1, r), dot(d2, r)
+    s = unit_clip((b * f - c * e) / at_least(a * e - b * b, 1e-12))
+    t = unit_clip((b * s + f) / e)
+    s = unit_clip((b * t - c) / a)
+    return s, t
+
+
 def segment_distance(p1, q1, p2, q2) -> torch.Tensor:
     """Closest distance [...] between segments ``p1``–``q1`` and ``p2``–``q2`` (points [..., 3])."""
-    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a, e = (d1 * d1).sum(-1).clamp(min=1e-12), (d2 * d2).sum(-1).clamp(min=1e-12)
-    b, c, f = (d1 * d2).sum(-1), (d1 * r).sum(-1), (d2 * r).sum(-1)
-    denom = (a * e - b * b).clamp(min=1e-12)
-    s = ((b * f - c * e) / denom).clamp(0.0, 1.0)
-    t = ((b * s + f) / e).clamp(0.0, 1.0)
-    s = ((b * t - c) / a).clamp(0.0, 1.0)
+    d1, d2 = q1 - p1, q2 - p2
+    s, t = segment_parameters(d1, d2, p1 - p2, lambda x, y: (x * y).sum(-1), lambda x: x.clamp(0.0, 1.0),
+                              lambda x, eps: x.clamp(min=eps))
     diff = (p1 + d1 * s[..., None]) - (p2 + d2 * t[..., None])
     return torch.sqrt((diff * diff).sum(-1) + 1e-12)
 

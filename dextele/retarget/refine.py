@@ -41,7 +41,7 @@ from __future__ import annotations
 import numpy as np
 
 from dextele.retarget.codegen import BackgroundCompiler
-from dextele.retarget.losses import COLLISION_MARGIN
+from dextele.retarget.losses import COLLISION_MARGIN, segment_parameters
 
 TERMS = ("ee", "ori", "norm", "elbow", "shoulder", "d", "fin1", "fin2", "col")
 
@@ -93,28 +93,18 @@ def _plane_normal(ca, s, e, w):
 
 
 def _segment_distance(ca, p1, q1, p2, q2):
-    """SX distance of two segments (3-vectors): :func:`segment_closest`'s clamped solution in CasADi."""
-    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a, e = ca.fmax(ca.dot(d1, d1), 1e-12), ca.fmax(ca.dot(d2, d2), 1e-12)
-    b, c, f = ca.dot(d1, d2), ca.dot(d1, r), ca.dot(d2, r)
-    clip = lambda x: ca.fmin(ca.fmax(x, 0.0), 1.0)  # noqa: E731
-    s = clip((b * f - c * e) / ca.fmax(a * e - b * b, 1e-12))
-    t = clip((b * s + f) / e)
-    s = clip((b * t - c) / a)
+    """SX distance of two segments (3-vectors): :func:`~dextele.retarget.losses.segment_parameters` in CasADi."""
+    d1, d2 = q1 - p1, q2 - p2
+    s, t = segment_parameters(d1, d2, p1 - p2, ca.dot, lambda x: ca.fmin(ca.fmax(x, 0.0), 1.0), ca.fmax)
     return ca.sqrt(ca.sumsqr((p1 + d1 * s) - (p2 + d2 * t)) + 1e-12)
 
 
 def segment_closest(p1, q1, p2, q2):
     """Closest points ``c1 = p1 + s (q1 − p1)`` and ``c2 = p2 + t (q2 − p2)`` of two segments (points
-    [..., 3]), their distance, ``s`` and ``t`` (the clamped solution of
-    :func:`dextele.retarget.losses.segment_distance`)."""
-    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a, e = np.maximum((d1 * d1).sum(-1), 1e-12), np.maximum((d2 * d2).sum(-1), 1e-12)
-    b, c, f = (d1 * d2).sum(-1), (d1 * r).sum(-1), (d2 * r).sum(-1)
-    denom = np.maximum(a * e - b * b, 1e-12)
-    s = np.clip((b * f - c * e) / denom, 0.0, 1.0)
-    t = np.clip((b * s + f) / e, 0.0, 1.0)
-    s = np.clip((b * t - c) / a, 0.0, 1.0)
+    [..., 3]), their distance, ``s`` and ``t`` (:func:`~dextele.retarget.losses.segment_parameters` in numpy)."""
+    d1, d2 = q1 - p1, q2 - p2
+    s, t = segment_parameters(d1, d2, p1 - p2, lambda x, y: (x * y).sum(-1), lambda x: np.clip(x, 0.0, 1.0),
+                              np.maximum)
     c1, c2 = p1 + d1 * s[..., None], p2 + d2 * t[..., None]
     return c1, c2, np.sqrt(((c1 - c2) ** 2).sum(-1) + 1e-12), s, t
 
