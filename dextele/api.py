@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dextele.motion.format import Motion, load_motion as _load_motion_v1, save_motion
+from dextele.motion.format import Motion, save_motion
 from dextele.robot import Robot, load_robot
 from dextele.retarget.api import make_retargeter, trainable_methods
 from dextele.trajectory import Trajectory, load_trajectory
@@ -43,8 +43,9 @@ def load_motion(path: os.PathLike | str, condition: bool = True) -> Motion:
     Args:
         path: A DexTele motion v1 ``.npz``, or a file :func:`dextele.motion.readers.read_any` reads
             (MediaPipe landmarks ``.npz``, BVH, Sign HDF5 with one clip, hand-joint and DexYCB pickles).
-        condition: Input-condition it (palm-frame flips, outlier keypoints, short gaps;
-            :func:`dextele.motion.conditioning.condition_motion`), as every command does.
+        condition: Input-condition a motion v1 clip (palm-frame flips, outlier keypoints, short gaps;
+            :func:`dextele.motion.conditioning.condition_motion`), as every command does; the readers of
+            other layouts condition what they convert.
 
     Raises:
         MotionError: the file is missing, malformed, or holds more than one clip (then read it with
@@ -53,9 +54,7 @@ def load_motion(path: os.PathLike | str, condition: bool = True) -> Motion:
     from dextele.errors import MotionError
     from dextele.retarget.runner import load_clips
 
-    if not condition:
-        return _load_motion_v1(path)
-    clips = load_clips([path])
+    clips = load_clips([path], condition=condition)
     if len(clips) != 1:
         raise MotionError(f"{path}: holds {len(clips)} clips; expected one (dextele.motion.readers.read_any "
                           f"returns them all)")

@@ -7,7 +7,6 @@ from pathlib import Path
 import click
 
 from dextele.cli import echo_json
-from dextele.errors import MotionError
 
 
 @click.group("motion")
@@ -44,21 +43,6 @@ def synth_cmd(seconds, fps, seed, noise, dropout, height, output, as_json) -> No
                    f"{len(motion.meta['timeline'])} gestures")
 
 
-def _read_clips(file) -> dict:
-    """``{name: Motion}`` of a motion v1 file or of any layout a registered reader takes (as read: no
-    conditioning, so ``info`` can say what conditioning would repair)."""
-    from dextele.io import npz_keys
-    from dextele.motion import load_motion
-    from dextele.motion.readers import read_any
-
-    path = Path(file)
-    if not path.is_file():
-        raise MotionError(f"{path}: no such file; expected a motion file")
-    if path.suffix.lower() == ".npz" and "left_arm_pos" in npz_keys(path, MotionError, "a motion .npz"):
-        return {path.stem: load_motion(path)}
-    return read_any(path)
-
-
 @motion_group.command("info")
 @click.argument("file", type=click.Path(dir_okay=False))
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
@@ -66,8 +50,9 @@ def info_cmd(file, as_json) -> None:
     """Frames, fps, duration, missing frames per part and ranges of a motion file (motion v1 or any layout a
     registered reader takes; a file of several clips: each)."""
     from dextele.motion.summary import summarise
+    from dextele.retarget.runner import load_clips
 
-    clips = _read_clips(file)
+    clips = dict(load_clips([file], condition=False))  # as read, so it can say what conditioning would repair
     if len(clips) > 1:
         summaries = {name: summarise(m) for name, m in clips.items()}
         if as_json:

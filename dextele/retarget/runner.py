@@ -11,10 +11,11 @@ from dextele.errors import MotionError
 from dextele.progress import advance
 
 
-def load_clips(paths) -> list[tuple[str, object]]:
+def load_clips(paths, condition: bool = True) -> list[tuple[str, object]]:
     """``(name, Motion)`` for every clip in the files: DexTele motion v1 ``.npz``, or any layout that
-    :func:`dextele.motion.readers.read_any` reads (Sign HDF5, MediaPipe landmarks, BVH, hand pickles); every
-    clip input-conditioned (:func:`dextele.motion.conditioning.condition_motion`)."""
+    :func:`dextele.motion.readers.read_any` reads (Sign HDF5, MediaPipe landmarks, BVH, hand pickles, a
+    plugin's format); a motion v1 clip input-conditioned (:func:`dextele.motion.conditioning.condition_motion`)
+    unless ``condition`` is False (the other readers condition what they convert)."""
     from dextele.io import npz_keys
     from dextele.motion import load_motion
     from dextele.motion.conditioning import condition_motion
@@ -26,7 +27,8 @@ def load_clips(paths) -> list[tuple[str, object]]:
         if not p.is_file():
             raise MotionError(f"{p}: no such file; expected a motion file (.npz, .h5, .bvh, .pkl)")
         if p.suffix.lower() == ".npz" and "left_arm_pos" in npz_keys(p, MotionError, "a motion .npz"):
-            clips.append((p.stem, condition_motion(load_motion(p))))  # a no-op when already conditioned
+            motion = load_motion(p)
+            clips.append((p.stem, condition_motion(motion) if condition else motion))  # no-op if conditioned
         else:
             clips.extend(read_any(p).items())
     return clips
