@@ -22,7 +22,8 @@ _quiet = False
 
 
 def set_quiet(quiet: bool) -> None:
-    """Turn every bar off (True) or back to "on a terminal only" (False)."""
+    """Turn every bar off (True; ``--quiet``, and worker processes, where only the parent draws on the
+    terminal) or back to "on a terminal only" (False)."""
     global _quiet
     _quiet = bool(quiet)
 
@@ -32,13 +33,6 @@ def quiet_option(func):
     return click.option("--quiet", is_flag=True, expose_value=False, is_eager=True,
                         callback=lambda ctx, param, value: set_quiet(value),
                         help="No progress bars.")(func)
-_silent = False
-
-
-def silence() -> None:
-    """No bars in this process from now on (worker processes: only the parent draws on the terminal)."""
-    global _silent
-    _silent = True
 
 
 @contextlib.contextmanager
@@ -75,7 +69,7 @@ def echo(message: str = "") -> None:
 
 def _new_bar(total: int | None, desc: str, unit: str) -> tqdm:
     # disable=None: only on a terminal; each open bar on its own line
-    return tqdm(total=total, desc=desc, unit=unit, disable=True if _quiet or _silent else None, leave=False,
+    return tqdm(total=total, desc=desc, unit=unit, disable=True if _quiet else None, leave=False,
                 position=len(_outer) + len(_bars))
 
 

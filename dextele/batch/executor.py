@@ -52,9 +52,9 @@ class InlineExecutor:
 def _worker_start(initializer: Callable | None, initargs: tuple) -> None:
     """First thing in a worker process: no progress bars of its own (the parent draws them), then the
     caller's initializer."""
-    from dextele.progress import silence
+    from dextele.progress import set_quiet
 
-    silence()
+    set_quiet(True)
     if initializer is not None:
         initializer(*initargs)
 
