@@ -88,17 +88,14 @@ def checkpoint_path(method: str, robot, checkpoint) -> Path | None:
     """The checkpoint a method will load for ``robot``: ``checkpoint`` if given, else the bundled one of a
     learned method (None for a method without checkpoints, or a robot without a bundled one)."""
     from dextele.retarget.api import trainable_methods
-    from dextele.retarget.checkpoint import bundled_checkpoint
 
     learned = trainable_methods()
     if method not in learned:
         return None
-    if checkpoint is not None:
-        path = Path(checkpoint)
-        if not path.is_file():
-            raise InputError(f"--checkpoint: {path}: no such file; expected a checkpoint from 'dextele train'")
-        return path
-    return bundled_checkpoint(learned[method].checkpoint_file(robot.name))
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise InputError(f"--checkpoint: {checkpoint}: no such file; expected a checkpoint from 'dextele train'")
+    path = learned[method].resolve_checkpoint(robot.name, checkpoint)
+    return None if path is None else Path(path)
 
 
 def method_setup(robot, method: str, checkpoint=None, limit: bool = True) -> MethodSetup:

@@ -98,6 +98,14 @@ class LatentRetargeter(Retargeter):
         return f"{robot_name}-{cls.name}.pt"
 
     @classmethod
+    def resolve_checkpoint(cls, robot_name: str, checkpoint=None):
+        """The checkpoint a retargeter of this method loads: ``checkpoint`` when given, None for ``False``
+        (explicitly untrained, what a robot without a checkpoint gets), else the bundled one, if any."""
+        if checkpoint is False:
+            return None
+        return checkpoint if checkpoint is not None else bundled_checkpoint(cls.checkpoint_file(robot_name))
+
+    @classmethod
     def build_networks(cls, robot, config: dict, collision: bool = True):
         """Encoder, decoder and loss module of this method for ``robot`` (sizes from ``config``)."""
         kin = robot.kinematics()
@@ -119,10 +127,7 @@ class LatentRetargeter(Retargeter):
         super().__init__(robot, checkpoint=checkpoint, **options)
         self.cfg = DEFAULTS | self.option_defaults | options
         self.kin = robot.kinematics()
-        if checkpoint is False:  # explicitly untrained (what a robot without a checkpoint gets)
-            path = None
-        else:
-            path = checkpoint if checkpoint is not None else bundled_checkpoint(self.checkpoint_file(robot.name))
+        path = self.resolve_checkpoint(robot.name, checkpoint)
         state = load_checkpoint(path, self.kin, self.name) if path is not None else None
         self.checkpoint_path = path
         self.trained = state is not None
