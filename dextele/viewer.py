@@ -173,7 +173,7 @@ def robot_geometry(robot) -> RobotGeometry:
     import trimesh
     import yourdfpy
 
-    from dextele.robot.urdf_file import check_urdf, resolve_mesh
+    from dextele.robot.urdf_file import check_urdf, load_mesh, resolve_mesh
 
     check_urdf(robot.urdf_path)
     log = logging.getLogger("yourdfpy.urdf")
@@ -209,17 +209,14 @@ def robot_geometry(robot) -> RobotGeometry:
                 visuals.append(Visual(link.name, "sphere", mesh, T, rgb or BONE_RGB))
             elif g.mesh is not None:
                 path = resolve_mesh(g.mesh.filename, robot.urdf_path, robot.folder)
-                try:
+                try:  # a preview goes on without a piece it cannot find or read
                     if path is None:
                         raise FileNotFoundError("not found")
-                    mesh = trimesh.load(str(path), force="mesh")
-                    if len(getattr(mesh, "faces", ())) == 0:
-                        raise ValueError("no faces")
-                except Exception as exc:  # trimesh raises many kinds; a preview goes on without this piece
-                    missing.append(f"link {link.name!r}: mesh {g.mesh.filename!r} ({type(exc).__name__}: {exc})")
+                    mesh = load_mesh(path, g.mesh.scale)
+                except (FileNotFoundError, ValueError) as exc:
+                    reason = f"FileNotFoundError: {exc}" if isinstance(exc, FileNotFoundError) else str(exc)
+                    missing.append(f"link {link.name!r}: mesh {g.mesh.filename!r} ({reason})")
                     continue
-                if g.mesh.scale is not None:
-                    mesh.apply_scale(np.broadcast_to(np.asarray(g.mesh.scale, dtype=float), (3,)))
                 visuals.append(Visual(link.name, "mesh", mesh, T, rgb, source=str(path)))
     for joint in urdf.robot.joints:
         T = np.asarray(joint.origin if joint.origin is not None else np.eye(4), dtype=float)

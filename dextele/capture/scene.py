@@ -34,7 +34,7 @@ import numpy as np
 
 from dextele.errors import InputError, require
 from dextele.robot import Robot
-from dextele.robot.urdf_file import mesh_free_root, parse_urdf_xml, resolve_mesh
+from dextele.robot.urdf_file import load_mesh, mesh_free_root, parse_urdf_xml, resolve_mesh
 
 ROBOT_GROUP = 1
 """MuJoCo geom group of the robot's geoms (hide it with ``render(show_robot=False)``)."""
@@ -86,22 +86,16 @@ def mesh_visuals(urdf_path: os.PathLike | str, robot_folder: os.PathLike | str) 
 
 
 def load_mesh_arrays(path: Path, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices [V, 3] [m], faces [F, 3]) of a mesh file, scaled; a file holding a scene is merged.
+    """(vertices [V, 3] [m], faces [F, 3]) of a mesh file, scaled (:func:`~dextele.robot.urdf_file.load_mesh`).
 
     Raises:
-        ValueError: trimesh cannot read it, or it holds no triangles.
+        ValueError: trimesh cannot read it, or it holds no triangles (MuJoCo needs 4 vertices at least).
     """
-    import trimesh
-
-    try:
-        loaded = trimesh.load(str(path), force="mesh")
-    except Exception as exc:  # trimesh raises many types for unreadable files (and ImportError for DAE without pycollada)
-        raise ValueError(f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
-    vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=float)
-    faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
-    if len(vertices) < 4 or len(faces) == 0:
+    mesh = load_mesh(path, scale)
+    vertices, faces = np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int64)
+    if len(vertices) < 4:
         raise ValueError("no triangles")
-    return vertices * scale, faces
+    return vertices, faces
 
 
 def _rpy_quat(rpy: np.ndarray) -> list[float]:

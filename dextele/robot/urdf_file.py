@@ -288,6 +288,28 @@ def resolve_mesh(filename: str, urdf_path: Path, robot_folder: Path) -> Optional
     return next((p for p in mesh_candidates(filename, urdf_path, robot_folder) if p.is_file()), None)
 
 
+def load_mesh(path: Path, scale=None):
+    """A mesh file (STL, OBJ, DAE...) as one ``trimesh.Trimesh`` (a file holding a scene is merged), scaled
+    by ``scale`` (a number or [3]; None: as stored): what ``render`` and ``view`` draw.
+
+    Raises:
+        ValueError: trimesh cannot read it (``"<exception type>: <its first line>"``), or it holds no
+            triangles.
+    """
+    import numpy as np
+    import trimesh
+
+    try:
+        mesh = trimesh.load(str(path), force="mesh")
+    except Exception as exc:  # trimesh raises many types for unreadable files (and ImportError for DAE without pycollada)
+        raise ValueError(f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
+    if len(getattr(mesh, "faces", ())) == 0:
+        raise ValueError("no triangles")
+    if scale is not None:
+        mesh.apply_scale(np.broadcast_to(np.asarray(scale, dtype=float), (3,)))
+    return mesh
+
+
 def check_meshes(urdf_path: Path, robot_folder: Path) -> None:
     """Every ``<mesh filename>`` of the URDF resolves (see :func:`mesh_candidates`).
 
