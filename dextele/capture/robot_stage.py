@@ -144,8 +144,7 @@ class GraspStage(Stage):
             "slip_limit_mm", "damaged", "peak_true_force_g", "damage_force_g", "success"}`` (forces [g]).
         """
         from dextele.grasp.policy import GRIP
-        from dextele.grasp.trial import TrialConfig, lift_height, windowed_peak
-        from dextele.grasp.sim import TIMESTEP_S
+        from dextele.grasp.trial import TrialConfig, lift_height, lift_outcome, peak_grip_force
 
         config = TrialConfig()
         lifted, slip_mm = False, float("nan")
@@ -159,10 +158,9 @@ class GraspStage(Stage):
                 command = self.safety.filter(proposal, theta2, force)
                 lift = lift_height(config.lift_start_s + (k + 1) * dt, config)
                 self.true_forces.append(self.sim.step(command, lift, self.steps_per_frame))
-            slip_mm = float(np.linalg.norm(self.sim.object_in_hand() - start) * 1000)
-            lifted = bool(self.sim.object_height() > config.lift_m - config.slip_mm / 1000)
-        forces = np.concatenate(self.true_forces)[:, GRIP] if self.true_forces else np.zeros((1, int(GRIP.sum())))
-        peak = float(windowed_peak(forces, max(1, int(round(config.damage_window_s / TIMESTEP_S)))).max())
+            slip_mm, lifted = lift_outcome(self.sim, start, config)
+        peak = peak_grip_force(np.concatenate(self.true_forces) if self.true_forces else np.zeros((1, len(GRIP))),
+                               config)
         damaged = peak > self.obj.damage_force_g
         held = bool(lifted and slip_mm < config.slip_mm)
         verdict = "no contact" if not self.engaged else "damaged" if damaged else "held" if held else "slipped"

@@ -341,8 +341,9 @@ class ViewerStage(Stage):
     The stage only hands each frame to a drawing thread and returns, so the loop does not wait for drawing:
     the thread draws at most :attr:`MAX_DRAW_HZ` frames a second, the newest one each time (``drawn`` and
     ``skipped`` count them); it still shares the CPU with the loop (docs/viewer.md has the measured cost).
-    The live figures map each frame with that frame's own arm and hand lengths (a live session has no whole
-    clip to take medians over), so they can differ slightly from the session's metrics, which map the clip.
+    The live figures map each frame with the stream's running arm and hand lengths
+    (:class:`~dextele.motion.mapping.HumanLengths`, as the retargeter does), so they can differ slightly from
+    the session's metrics, which map the whole clip.
     """
 
     name = "view"

@@ -127,6 +127,21 @@ def windowed_peak(force: np.ndarray, n: int) -> np.ndarray:
     return ((c[n:] - c[:-n]) / n).max(axis=0)
 
 
+def peak_grip_force(forces: np.ndarray, config: TrialConfig) -> float:
+    """The damage criterion's force [g]: the largest mean over ``damage_window_s`` of any gripping finger's
+    true force, from the readings [steps, 6] of every physics step."""
+    return float(windowed_peak(forces[:, GRIP], max(1, int(round(config.damage_window_s / TIMESTEP_S)))).max())
+
+
+def lift_outcome(sim: HandSim, start_in_hand: np.ndarray | None, config: TrialConfig) -> tuple[float, bool]:
+    """``(slip [mm], lifted)`` after a lift: how far the object moved relative to the hand since it was at
+    ``start_in_hand`` (inf when None: the lift never began), and whether it rose with the hand (within the
+    slip allowance of the lift height). Secure is ``lifted and slip < config.slip_mm``."""
+    slip = float(np.linalg.norm(sim.object_in_hand() - start_in_hand) * 1000) if start_in_hand is not None \
+        else float("inf")
+    return slip, bool(sim.object_height() > config.lift_m - config.slip_mm / 1000)
+
+
 def lift_height(t: float, config: TrialConfig) -> float:
     """Wrist height command [m] at time ``t`` [s]."""
     s = min(max((t - config.lift_start_s) / config.lift_s, 0.0), 1.0)
@@ -236,11 +251,10 @@ def run_trial(setup: TrialSetup, obj: GraspObject, policy: GraspPolicy, backend,
             engaged_count += sim.contacts()
         for key, val in zip(keys, (prior, command, theta2, force, sim.true_force())):
             trace[key][k] = val
-    slip_mm = float(np.linalg.norm(sim.object_in_hand() - p_lift) * 1000) if p_lift is not None else float("inf")
-    lifted = sim.object_height() > config.lift_m - config.slip_mm / 1000
-    f_2ms = np.concatenate(forces_2ms)[:, GRIP]
-    peak_force = float(windowed_peak(f_2ms, max(1, int(round(config.damage_window_s / TIMESTEP_S)))).max())
-    spike_force = float(f_2ms.max())
+    slip_mm, lifted = lift_outcome(sim, p_lift, config)
+    f_2ms = np.concatenate(forces_2ms)
+    peak_force = peak_grip_force(f_2ms, config)
+    spike_force = float(f_2ms[:, GRIP].max())
     damaged = peak_force > obj.damage_force_g
     secure = bool(lifted and slip_mm < config.slip_mm)
     window = trace["force_true"][hold_cycle:]
