@@ -746,7 +746,7 @@ class HandJointsReader(MotionReader):
         path = Path(path)
         if path.suffix.lower() == ".npy":
             return {path.stem: read_hand_pickle(path, fps=fps or 30.0, side=side)}
-        return {path.stem: _hand_joints_motion(path, _pickle_once(path), fps or 30.0, side)}
+        return {path.stem: _hand_joints_motion(path, _pickle_once(path, keep=False), fps or 30.0, side)}
 
 
 class DexYCBReader(MotionReader):
@@ -762,26 +762,27 @@ class DexYCBReader(MotionReader):
 
     def read(self, path, fps=None, side="right"):
         path = Path(path)
-        return {path.stem: _dexycb_motion(path, _pickle_once(path), fps or 30.0, side)}
+        return {path.stem: _dexycb_motion(path, _pickle_once(path, keep=False), fps or 30.0, side)}
 
 
 _PICKLE_CACHE: dict = {}
 
 
-def _pickle_once(path) -> object:
-    """:func:`load_data_pickle` of ``path``, kept for the next call on the same unchanged file (so a reader's
-    ``claims`` and ``read`` unpickle it once)."""
+def _pickle_once(path, keep: bool = True) -> object:
+    """:func:`load_data_pickle` of ``path``, kept (``keep``) for the next call on the same unchanged file, so
+    a reader's ``claims`` and ``read`` unpickle it once; ``read`` takes it out (``keep=False``), so no file's
+    data outlives its reading."""
     path = Path(path)
     try:
         st = path.stat()
     except OSError:
         return load_data_pickle(path)  # its own one-line error
     key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
-    if key not in _PICKLE_CACHE:
-        data = load_data_pickle(path)
-        _PICKLE_CACHE.clear()
+    data = _PICKLE_CACHE.pop(key) if key in _PICKLE_CACHE else load_data_pickle(path)
+    _PICKLE_CACHE.clear()
+    if keep:
         _PICKLE_CACHE[key] = data
-    return _PICKLE_CACHE[key]
+    return data
 
 
 def motion_readers() -> dict[str, MotionReader]:
