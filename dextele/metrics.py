@@ -56,21 +56,29 @@ def quat_error(q_pred: np.ndarray, q_target: np.ndarray, valid: np.ndarray | Non
     return _mean(quat_angle(q_pred[m], q_target[m]))
 
 
+def _difference_errors(pred: np.ndarray, target: np.ndarray, fps: float, order: int) -> np.ndarray:
+    """[T − order, J] norms of the ``order``-th differences × fps^order of [T, J, 3] positions, robot − target."""
+    return np.linalg.norm((np.diff(pred, n=order, axis=0) - np.diff(target, n=order, axis=0)) * fps ** order,
+                          axis=-1)
+
+
 def velocity_error(pred: np.ndarray, target: np.ndarray, fps: float, valid: np.ndarray | None = None) -> float:
     """Mean error [m/s] of first differences × fps of [T, J, 3] positions; pairs with both frames valid."""
     m = _mask(valid, len(pred))
-    ok = m[1:] & m[:-1]
-    d = (np.diff(pred, axis=0) - np.diff(target, axis=0)) * fps
-    return _mean(np.linalg.norm(d[ok], axis=-1))
+    return _mean(_difference_errors(pred, target, fps, 1)[m[1:] & m[:-1]])
 
 
 def acceleration_error(pred: np.ndarray, target: np.ndarray, fps: float,
                        valid: np.ndarray | None = None) -> float:
     """Mean error [m/s²] of second differences × fps² of [T, J, 3] positions; triples all valid."""
     m = _mask(valid, len(pred))
-    ok = m[2:] & m[1:-1] & m[:-2]
-    d = (np.diff(pred, n=2, axis=0) - np.diff(target, n=2, axis=0)) * fps ** 2
-    return _mean(np.linalg.norm(d[ok], axis=-1))
+    return _mean(_difference_errors(pred, target, fps, 2)[m[2:] & m[1:-1] & m[:-2]])
+
+
+def _finger_angle_errors(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """[T] |Δ| [rad] of the three-point angles of [T, 3, 3] finger points (base, middle, tip)."""
+    return np.abs(three_point_angle(pred[:, 0], pred[:, 1], pred[:, 2])
+                  - three_point_angle(target[:, 0], target[:, 1], target[:, 2]))
 
 
 def finger_angle_error(pred: np.ndarray, target: np.ndarray, valid: np.ndarray | None = None) -> float:
@@ -82,9 +90,7 @@ def finger_angle_error(pred: np.ndarray, target: np.ndarray, valid: np.ndarray |
         valid: bool [T].
     """
     m = _mask(valid, len(pred))
-    a = three_point_angle(pred[m, 0], pred[m, 1], pred[m, 2])
-    b = three_point_angle(target[m, 0], target[m, 1], target[m, 2])
-    return _mean(np.abs(a - b))
+    return _mean(_finger_angle_errors(pred[m], target[m]))
 
 
 def robot_points(kin, q: np.ndarray) -> dict:
@@ -211,18 +217,15 @@ def per_frame(motion: Motion, kin, q: np.ndarray, targets: RobotTargets | None =
         out["hand_angle"][s] = np.where(valid, angle, np.nan)
         v = np.full((T, 3), np.nan)
         a = np.full((T, 3), np.nan)
-        d1 = (np.diff(robot["arm_pos"][s], axis=0) - np.diff(targets.arm_pos[s], axis=0)) * motion.fps
-        d2 = (np.diff(robot["arm_pos"][s], n=2, axis=0) - np.diff(targets.arm_pos[s], n=2, axis=0)) * motion.fps ** 2
-        v[1:] = np.where((valid[1:] & valid[:-1])[:, None], np.linalg.norm(d1, axis=-1), np.nan)
-        a[2:] = np.where((valid[2:] & valid[1:-1] & valid[:-2])[:, None], np.linalg.norm(d2, axis=-1), np.nan)
+        v[1:] = np.where((valid[1:] & valid[:-1])[:, None],
+                         _difference_errors(robot["arm_pos"][s], targets.arm_pos[s], motion.fps, 1), np.nan)
+        a[2:] = np.where((valid[2:] & valid[1:-1] & valid[:-2])[:, None],
+                         _difference_errors(robot["arm_pos"][s], targets.arm_pos[s], motion.fps, 2), np.nan)
         ve.append(v)
         ae.append(a)
         hand_valid = motion.valid(f"{s}_hand")
-        errs = []
-        for f, points in robot["fingers"][s].items():
-            human = motion.hand_pos(s)[:, list(FINGER_ANGLE_POINTS[f])]
-            errs.append(np.abs(three_point_angle(points[:, 0], points[:, 1], points[:, 2])
-                               - three_point_angle(human[:, 0], human[:, 1], human[:, 2])))
+        errs = [_finger_angle_errors(points, motion.hand_pos(s)[:, list(FINGER_ANGLE_POINTS[f])])
+                for f, points in robot["fingers"][s].items()]
         finger = np.mean(errs, axis=0) if errs else np.full(T, np.nan)
         out["finger"][s] = np.where(hand_valid, finger, np.nan)
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
