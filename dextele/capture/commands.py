@@ -84,13 +84,20 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @click.option("--camera", type=click.IntRange(min=0), default=None, help="Input: camera N (capture extra).")
 @click.option("--motion", "motion_path", type=click.Path(dir_okay=False), default=None,
               help="Input: a motion v1 file replayed frame by frame as if live (no MediaPipe needed).")
+@click.option("--scripted", is_flag=True,
+              help="Input: the scripted reach-grasp-lift-place session (no camera; each hand reaches its object).")
 @click.option("--robot", required=True, help="Robot name (dextele robots list) or robot folder.")
 @robot_path_option
 @click.option("--method", default=None, help="Retargeting method (default: registry default, falling back to ik).")
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Checkpoint for the method.")
 @click.option("--grasp-policy", default=None, help="Grasp policy for the hands (dextele plugins); adds an object.")
 @click.option("--vlm", default=None, help="VLM backend asked for the target force at first contact.")
-@click.option("--object", "object_name", default=None, help="Object of the grasp catalog to place (with a policy).")
+@click.option("--object", "object_name", default=None,
+              help="Object of the grasp catalog placed in front of each grasping hand (with a policy).")
+@click.option("--hands", type=click.Choice(["both", "left", "right"]), default="both", show_default=True,
+              help="Which hands grasp (each gets a table and the object; with a policy).")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="With --scripted: draws the operator's grasp posture of each hand.")
 @click.option("--no-sim", is_flag=True, help="No MuJoCo simulation (capture -> robot command only).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Session trajectory .npz.")
 @click.option("--video-out", type=click.Path(dir_okay=False), default=None, help="Video of the simulated robot.")
@@ -108,8 +115,8 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output (per-stage breakdown).")
 @quiet_option
 @verbose_option
-def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoint, grasp_policy, vlm, object_name,
-               no_sim, output, video_out, realtime, loops, no_filter, min_cutoff, beta, split_mediapipe, max_frames,
+def teleop_cmd(video, camera, motion_path, scripted, robot, robot_paths, method, checkpoint, grasp_policy, vlm,
+               object_name, hands, seed, no_sim, output, video_out, realtime, loops, no_filter, min_cutoff, beta, split_mediapipe, max_frames,
                sequential, queue_size, no_limit, view, view_port, as_json) -> None:
     """Run the live loop: capture -> streaming retarget -> grasp policy -> simulated robot.
 
@@ -117,9 +124,9 @@ def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoin
     """
     from dextele.capture.teleop import run_teleop
 
-    inputs = [x for x in (video, camera, motion_path) if x is not None]
+    inputs = [x for x in (video, camera, motion_path, scripted or None) if x is not None]
     if len(inputs) != 1:
-        raise CaptureOptionError("teleop: give exactly one input: --video FILE, --camera N or --motion FILE")
+        raise CaptureOptionError("teleop: give exactly one input: --video FILE, --camera N, --motion FILE or --scripted")
     if (vlm or object_name) and not grasp_policy:
         raise CaptureOptionError("teleop: --vlm and --object need --grasp-policy NAME")
     if video_out and no_sim:
@@ -137,7 +144,8 @@ def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoin
         output=output, video_out=video_out, realtime=realtime, loops=loops,
         filter_params=None if no_filter else {"min_cutoff": min_cutoff, "beta": beta},
         max_frames=max_frames, pipelined=not sequential, queue_size=queue_size, split_mediapipe=split_mediapipe,
-        limit=not no_limit, viewer=viewer)
+        limit=not no_limit, viewer=viewer, scripted=scripted,
+        hands=("left", "right") if hands == "both" else (hands,), seed=seed)
     if viewer is not None:  # once the report is printed, serve the session until Ctrl-C
         click.get_current_context().call_on_close(lambda: _serve_until_interrupted(viewer))
     if as_json:
@@ -178,17 +186,25 @@ def metric_lines(metrics: dict) -> list[str]:
 
 
 def grasp_lines(grasp: dict) -> list[str]:
-    """The grasp's outcome: what was grasped, the target force, and the verdict with the numbers behind it."""
-    head = f"grasp: {grasp['object']} with {grasp['policy']}"
-    if grasp.get("verdict", "no contact") == "no contact" or "first_contact_frame" not in grasp:
-        return [f"{head}: no contact (the hand never touched the object; nothing to lift)"]
-    lines = [f"{head}: first contact at frame {grasp['first_contact_frame']}, target {grasp['target_force_g']:.0f} g "
-             f"(VLM: {grasp['vlm_category']}{', fallback' if grasp.get('vlm_fallback') else ''})"]
-    if "verdict" in grasp:
-        held = "rose with the hand" if grasp["lifted"] else "did not rise with the hand"
-        slip = "<" if grasp["slip_mm"] < grasp["slip_limit_mm"] else ">="
-        crush = ">" if grasp["damaged"] else "<="
-        lines.append(f"  verdict: {grasp['verdict'].upper()} (lift test: object {held}, slip {grasp['slip_mm']:.1f} mm "
-                     f"{slip} {grasp['slip_limit_mm']:.0f} mm; peak finger force {grasp['peak_true_force_g']:.0f} g "
-                     f"{crush} damage {grasp['damage_force_g']:.0f} g)")
+    """The grasp's outcome per hand: the target force at first contact and the verdict with its numbers."""
+    from dextele.grasp.hand_control import LIFT_MIN_M
+
+    lines = [f"grasp: {grasp['object']} with {grasp['policy']}"]
+    for side, v in grasp.get("hands", {}).items():
+        if not v.get("engaged"):
+            lines.append(f"  {side} hand: no contact (the hand never touched its object; nothing to lift)")
+            continue
+        lines.append(f"  {side} hand: first contact at frame {v['first_contact_frame']}, target {v['target_force_g']:.0f} g "
+                     f"(VLM: {v['vlm_category']}{', fallback' if v.get('vlm_fallback') else ''})")
+        if v["lift_m"] < LIFT_MIN_M:
+            lift = f"not lifted (hand rose {v['lift_m'] * 1000:.0f} mm)"
+        else:
+            rose = "rose with the hand" if v["lifted"] else "did not rise with the hand"
+            slip = "<" if v["slip_mm"] < v["slip_limit_mm"] else ">="
+            lift = (f"lifted {v['lift_m'] * 1000:.0f} mm, object {rose}, slip {v['slip_mm']:.1f} mm {slip} "
+                    f"{v['slip_limit_mm']:.0f} mm")
+        crush = ">" if v["damaged"] else "<="
+        placed = {None: "", True: "; placed back upright", False: "; not placed upright"}[v.get("placed")]
+        lines.append(f"    verdict: {v['verdict'].upper()} ({lift}; peak finger force {v['peak_true_force_g']:.0f} g "
+                     f"{crush} damage {v['damage_force_g']:.0f} g{placed})")
     return lines

@@ -1,23 +1,22 @@
-"""The robot end of the live loop: the grasp policy on a simulated hand, the robot scene, the session video.
+"""The robot end of the live loop: both of the robot's own hands grasp in one MuJoCo scene; the session video.
 
-* :class:`GraspStage` (with ``--grasp-policy``): the operator's retargeted right-hand command goes through
-  the grasp policy onto a physically simulated Inspire hand with a catalog object in front of it
-  (:class:`dextele.grasp.sim.HandSim`, the same scene as ``dextele grasp sim``). Before the first contact
-  the command passes through unchanged; at first contact the VLM backend is asked for the target force
-  from a rendered image, the policy is reset with it, and from then on every frame's command is the
-  policy's, checked by :class:`dextele.grasp.safety.SafetyFilter`. The hand's measured angles and force
-  readings go into the packet (``q_measured``, ``hand_force``). When the session ends the grasp gets the
-  verdict of ``dextele grasp sim`` (:mod:`dextele.grasp.trial`): the hand keeps the operator's last
-  command under the policy while the wrist lifts ``lift_m`` over ``lift_s`` and holds for ``hold_s``
-  (:class:`~dextele.grasp.trial.TrialConfig`), then *held* = the object rose with the hand and slipped
-  less than ``slip_mm`` relative to it, *damaged* = a gripping finger's true force exceeded the object's
-  damage force in any physics step of the session or the lift (:attr:`GraspStage.verdict`).
-* :class:`RobotSceneStage`: the whole robot in MuJoCo (:class:`dextele.capture.scene.RobotScene`) posed
-  at the command each frame; with ``--video-out`` it also renders a frame (and the grasp camera next to
-  it) and the video is written when the run ends.
+* :class:`GraspStage` (with ``--grasp-policy``): the whole robot in MuJoCo with a table and a catalog object
+  in front of each hand (:class:`dextele.grasp.robot_scene.RobotGraspScene`). The arms' joints are position
+  servos tracking the limited command; each hand runs :class:`dextele.grasp.hand_control.HandGrasp`: the
+  operator's hand command passes through until a finger reads contact, then the VLM backend is asked for
+  the target force from that hand's camera image and the grasp policy drives the hand, under
+  :class:`dextele.grasp.safety.SafetyFilter`, until the operator opens the hand. The measured joints, each
+  hand's readings and the grasp events go into the packet (``q_measured``, ``hands``, ``events``,
+  ``hand_force`` = the right hand's readings). When the session ends each hand gets its verdict
+  (:class:`~dextele.grasp.hand_control.GraspVerdict`: held, slipped, damaged, placed), judged on what the
+  operator did: a lift with the object in the hand.
+* :class:`RobotSceneStage`: with ``--video-out`` (or a recording) a frame of the scene per packet
+  (``scene_image``): the grasp scene as simulated when a policy runs, else the robot posed at the command
+  in a kinematic :class:`dextele.capture.scene.RobotScene`; the video is written when the run ends.
 
-The arms are posed kinematically (position-controlled robot arms, tracking assumed); only the grasping
-hand is simulated dynamically, because that is where the force control acts.
+The objects stand where :func:`dextele.grasp.robot_scene.plan_grasp` puts them for each hand, within the
+arm's reach; the scripted session (``dextele teleop --scripted``, :mod:`dextele.grasp.scripted`) reaches
+exactly there, an operator has to.
 """
 
 from __future__ import annotations
@@ -26,147 +25,95 @@ from __future__ import annotations
 import numpy as np
 
 from dextele.capture.pipeline import Packet, Stage
-from dextele.errors import InputError
+from dextele.grasp.robot_scene import SIDES, RobotGraspError, hand_actuator_indices
 
+GraspSetupError = RobotGraspError
+"""The robot, object or policy cannot form a grasp session (another name of
+:class:`~dextele.grasp.robot_scene.RobotGraspError`)."""
 
-class GraspSetupError(InputError):
-    """The robot, object or policy cannot form a grasp session."""
-
-
-def inspire_actuator_indices(robot, side: str = "right") -> np.ndarray:
-    """Indices into ``q`` [N] of the robot's ``side`` hand joints, in the Inspire actuator order.
-
-    Raises:
-        GraspSetupError: the robot has no Inspire hand on that side.
-    """
-    from dextele.robot.parts import inspire_hand as ih
-
-    names = robot.descriptor.actuated_joints
-    hand = set(robot.descriptor.hand_joints(side))
-    out = []
-    for joint in ih.actuated_joints(side):
-        match = [i for i, n in enumerate(names) if n in hand and (n == joint or n.endswith("_" + joint) or n.endswith(joint))]
-        if len(match) != 1:
-            raise GraspSetupError(
-                f"robot {robot.name}: hands.{side}.joints: no joint matching the Inspire actuator {joint!r} "
-                f"(got {sorted(hand) or 'no hand'}); grasp policies drive an Inspire hand")
-        out.append(match[0])
-    return np.asarray(out)
+inspire_actuator_indices = hand_actuator_indices
 
 
 class GraspStage(Stage):
-    """``q_retarget`` -> ``q_command`` with the right hand under the grasp policy on a simulated hand.
+    """``q_retarget`` -> ``q_command``: the robot's hands under the grasp policy, in the robot's own scene.
 
     Args:
-        robot: The robot (needs an Inspire right hand).
+        robot: The robot (Inspire hands).
         policy_name: Grasp policy (kind ``grasp_policy``).
         vlm_name: VLM backend (kind ``vlm_backend``; None: the registry default).
-        object_name: Catalog object (None: the catalog's first).
-        fps: Frame rate of the loop [1/s]; the hand is simulated for ``1 / fps`` per frame.
-        render_wh: Size of the grasp camera frames kept for the video (None: no frames).
+        object_name: Catalog object in front of each grasping hand (None: the catalog's first).
+        fps: Frame rate of the loop [1/s]; the scene is simulated for ``1 / fps`` per frame.
+        sides: The hands that grasp (each gets a table and a copy of the object).
+        render: Put a frame of the scene in every packet (``scene_image``).
     """
 
     name = "grasp"
 
     def __init__(self, robot, policy_name: str, vlm_name: str | None, object_name: str | None, fps: float,
-                 render_wh: tuple[int, int] | None = None):
+                 sides=SIDES, render: bool = False):
         from dextele.grasp.objects import load_catalog
         from dextele.plugins import default, get_registry
 
         self.robot = robot
-        self.index = inspire_actuator_indices(robot, "right")
+        self.sides = tuple(s for s in SIDES if s in sides)
+        self.index = {side: hand_actuator_indices(robot, side) for side in SIDES}
         registry = get_registry()
         self.policy_cls = registry.get("grasp_policy", policy_name).value
         self.policy_name = policy_name
         self.vlm_name = vlm_name or default("vlm_backend")
         self.vlm_cls = registry.get("vlm_backend", self.vlm_name).value
-        catalog = load_catalog()
-        self.obj = catalog.get(object_name or catalog.names()[0])
+        self.catalog = load_catalog()
+        self.obj = self.catalog.get(object_name or self.catalog.names()[0])
         self.fps = float(fps)
-        self.render_wh = render_wh
-        self.events: dict = {}
+        self.render = render
+        self.verdicts: dict[str, dict] = {}
 
     def open(self) -> None:
-        from dextele.grasp import sim as hand_sim
-        from dextele.grasp.safety import SafetyFilter
+        from dextele.grasp.hand_control import HandGrasp
+        from dextele.grasp.robot_scene import RobotGraspScene, physics_steps
+        from dextele.grasp.sim import hand_spec
 
-        self.sim = hand_sim.HandSim(self.obj)
-        self.steps_per_frame = max(1, int(round(1.0 / (self.fps * hand_sim.TIMESTEP_S))))
-        self.hand = hand_sim.hand_spec(dt=1.0 / self.fps)
-        self.policy = self.policy_cls(self.hand)
-        self.safety = SafetyFilter(self.hand)
-        self.safety.reset(np.zeros(6))
-        self.vlm = self.vlm_cls()
-        self.engaged = False
-        self.true_forces: list[np.ndarray] = []  # [steps, 6] true finger forces of every physics step [g]
-        self.last_prior = np.zeros(6)
-        self.verdict: dict = {}
+        self.scene = RobotGraspScene(self.robot, {side: self.obj for side in self.sides})
+        self.scene.frame_camera()
+        self.steps_per_frame = physics_steps(self.fps)
+        vlm = self.vlm_cls()
+        object_id = self.catalog.id_of(self.obj.label)
+        self.hands = {side: HandGrasp(self.scene, side, self.policy_cls(hand_spec(dt=1.0 / self.fps)), vlm,
+                                      object_id=object_id) for side in self.sides}
+        self._events_seen = {side: 0 for side in self.sides}
+        self.verdicts = {}
 
     def process(self, packet: Packet) -> Packet:
-        from dextele.grasp.policy import target_vector
-        from dextele.vlm.base import GraspContext
-        from dextele.vlm.fallback import ask_with_fallback
-
         q = packet.data["q_retarget"].copy()
-        prior = self.hand.clip(q[self.index])
-        theta2, force = self.sim.read()
-        if not self.engaged and self.sim.contacts().any():
-            estimate = ask_with_fallback(self.vlm, self.sim.render(), GraspContext(object_hint=self.obj.label))
-            target = self.safety.clamp_target(estimate.force_g)
-            self.policy.reset(target_vector(target))
-            self.engaged = True
-            self.events = {"first_contact_frame": packet.index, "vlm_category": estimate.category,
-                           "target_force_g": target, "vlm_fallback": estimate.fallback}
-        command = self.policy.step(prior, theta2, force) if self.engaged else prior
-        command = self.safety.filter(command, theta2, force)
-        self.last_prior = prior
-        self.true_forces.append(self.sim.step(command, 0.0, self.steps_per_frame))
-        q[self.index] = command
-        measured = q.copy()
-        theta2, force = self.sim.read()
-        measured[self.index] = theta2
-        packet.data.update(q_command=q, q_measured=measured, hand_force=force)
-        if self.render_wh is not None:
-            packet.data["grasp_image"] = self.sim.render(*self.render_wh)
+        for side, hand in self.hands.items():
+            q[self.index[side]] = hand.command(q[self.index[side]], packet.index)
+        forces = self.scene.step(q, self.steps_per_frame)
+        hands, events = {}, []
+        for side, hand in self.hands.items():
+            hand.observe(forces[side])
+            theta, force = self.scene.read(side)
+            hands[side] = {"force": force, "theta": theta, "command": q[self.index[side]].copy(),
+                           "contact": self.scene.contacts(side), "engaged": hand.engaged,
+                           "target_force_g": hand.verdict.target_force_g}
+            new = hand.verdict.events[self._events_seen[side]:]
+            events += [e for e in new if e.get("frame") is not None]
+            self._events_seen[side] = len(hand.verdict.events)
+        packet.data.update(q_command=q, q_measured=self.scene.q(), hands=hands, events=events)
+        if "right" in hands:
+            packet.data["hand_force"] = hands["right"]["force"]
+        if self.render:
+            packet.data["scene_image"] = self.scene.render()
         return packet
 
     def close(self) -> None:
         try:
-            self.verdict = self.lift_test()
+            self.verdicts = {side: hand.finish().summary() for side, hand in self.hands.items()}
         finally:
-            self.sim.close()
+            self.scene.close()
 
-    def lift_test(self) -> dict:
-        """Lift and hold after the session, and judge the grasp as ``dextele grasp sim`` does.
-
-        Returns:
-            ``{"verdict": "held" | "slipped" | "damaged" | "no contact", "held", "lifted", "slip_mm",
-            "slip_limit_mm", "damaged", "peak_true_force_g", "damage_force_g", "success"}`` (forces [g]).
-        """
-        from dextele.grasp.policy import GRIP
-        from dextele.grasp.trial import TrialConfig, lift_height, lift_outcome, peak_grip_force
-
-        config = TrialConfig()
-        lifted, slip_mm = False, float("nan")
-        if self.engaged:
-            start = self.sim.object_in_hand()
-            dt = 1.0 / self.fps
-            for k in range(int(round((config.lift_s + config.hold_s) * self.fps))):
-                theta2, force = self.sim.read()
-                finite = np.all(np.isfinite(theta2)) and np.all(np.isfinite(force))
-                proposal = self.policy.step(self.last_prior, theta2, force) if finite else None
-                command = self.safety.filter(proposal, theta2, force)
-                lift = lift_height(config.lift_start_s + (k + 1) * dt, config)
-                self.true_forces.append(self.sim.step(command, lift, self.steps_per_frame))
-            slip_mm, lifted = lift_outcome(self.sim, start, config)
-        peak = peak_grip_force(np.concatenate(self.true_forces) if self.true_forces else np.zeros((1, len(GRIP))),
-                               config)
-        damaged = peak > self.obj.damage_force_g
-        held = bool(lifted and slip_mm < config.slip_mm)
-        verdict = "no contact" if not self.engaged else "damaged" if damaged else "held" if held else "slipped"
-        return {"verdict": verdict, "held": held, "lifted": lifted, "slip_mm": slip_mm,
-                "slip_limit_mm": config.slip_mm, "damaged": bool(damaged), "peak_true_force_g": peak,
-                "damage_force_g": float(self.obj.damage_force_g), "success": bool(held and not damaged)}
+    def report(self) -> dict:
+        """The session's grasp: object, policy and each hand's verdict."""
+        return {"object": self.obj.label, "policy": self.policy_name, "hands": self.verdicts}
 
 
 class RobotSceneStage(Stage):
@@ -174,36 +121,40 @@ class RobotSceneStage(Stage):
 
     Args:
         robot: The robot.
-        video_out: Video file written by :meth:`finish` (None: no rendering).
+        video_out: Video file written by :meth:`finish` (None: no video).
         fps: Frame rate of the video [1/s].
         width, height: Frame size [px].
+        posed_by_grasp: A :class:`GraspStage` before this one simulates and renders the scene
+            (``scene_image``); this stage only keeps its frames.
+        render: Put a frame in every packet (``scene_image``) even without a video (a recording needs it).
     """
 
     name = "robot"
 
-    def __init__(self, robot, video_out: str | None, fps: float, width: int = 320, height: int = 240):
+    def __init__(self, robot, video_out: str | None, fps: float, width: int = 320, height: int = 240,
+                 posed_by_grasp: bool = False, render: bool = False):
         self.robot, self.video_out, self.fps = robot, video_out, float(fps)
         self.width, self.height = width, height
+        self.posed_by_grasp, self.render = posed_by_grasp, render
         self.frames: list[np.ndarray] = []
 
     def open(self) -> None:
         from dextele.capture.scene import RobotScene
 
-        self.scene = RobotScene(self.robot, width=self.width, height=self.height)
+        self.scene = None if self.posed_by_grasp else RobotScene(self.robot, width=self.width, height=self.height)
 
     def process(self, packet: Packet) -> Packet:
-        q = packet.data.get("q_command", packet.data["q_retarget"])
-        self.scene.set_q(q)
-        if self.video_out:
-            image = self.scene.render()
-            extra = packet.data.pop("grasp_image", None)
-            if extra is not None:
-                image = np.concatenate([image, extra], axis=1)
-            self.frames.append(image)
+        if self.scene is not None:
+            self.scene.set_q(packet.data.get("q_command", packet.data["q_retarget"]))
+            if self.video_out or self.render:
+                packet.data["scene_image"] = self.scene.render()
+        if self.video_out and "scene_image" in packet.data:
+            self.frames.append(packet.data["scene_image"])
         return packet
 
     def close(self) -> None:
-        self.scene.close()
+        if self.scene is not None:
+            self.scene.close()
 
     def finish(self) -> None:
         """Write the video (atomically) when one was asked for."""
@@ -222,11 +173,14 @@ def write_video(path, frames: list[np.ndarray], fps: float) -> None:
 
 
 def make_robot_stages(robot, fps: float, grasp_policy: str | None, vlm: str | None, object_name: str | None,
-                      video_out: str | None) -> list[Stage]:
-    """The stages after retargeting: the grasp stage (with a policy) and the robot scene."""
+                      video_out: str | None, sides=SIDES, render: bool = False) -> list[Stage]:
+    """The stages after retargeting: the grasp stage (with a policy) and the robot scene.
+
+    ``sides`` are the hands that grasp; ``render`` puts a scene frame in every packet (for a recording).
+    """
     stages: list[Stage] = []
+    render = bool(render or video_out)
     if grasp_policy:
-        stages.append(GraspStage(robot, grasp_policy, vlm, object_name, fps,
-                                 render_wh=(320, 240) if video_out else None))
-    stages.append(RobotSceneStage(robot, video_out, fps))
+        stages.append(GraspStage(robot, grasp_policy, vlm, object_name, fps, sides=sides, render=render))
+    stages.append(RobotSceneStage(robot, video_out, fps, posed_by_grasp=bool(grasp_policy), render=render))
     return stages

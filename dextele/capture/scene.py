@@ -38,6 +38,9 @@ from dextele.robot.urdf_file import load_mesh, mesh_free_root, parse_urdf_xml, r
 
 ROBOT_GROUP = 1
 """MuJoCo geom group of the robot's geoms (hide it with ``render(show_robot=False)``)."""
+COLLISION_GROUP = 3
+"""MuJoCo geom group of the URDF's ``<collision>`` geoms when the scene keeps them apart
+(``RobotScene(..., keep_collision=True)``); not drawn (MuJoCo draws groups 0-2)."""
 
 BONE_RADIUS = 0.012
 ROBOT_RGBA = (0.55, 0.62, 0.72, 1.0)
@@ -133,7 +136,7 @@ class RobotScene:
     """
 
     def __init__(self, robot: Robot, *, width: int = 320, height: int = 240,
-                 edit_spec: Callable[[object], None] | None = None):
+                 edit_spec: Callable[[object], None] | None = None, keep_collision: bool = False):
         """Load the robot.
 
         Args:
@@ -141,6 +144,9 @@ class RobotScene:
             width: Frame width [px].
             height: Frame height [px].
             edit_spec: Called with the :class:`mujoco.MjSpec` before compiling (add objects, actuators...).
+            keep_collision: Keep the URDF's ``<collision>`` geoms apart from its visuals, in
+                :data:`COLLISION_GROUP` (not drawn; still without contacts: ``edit_spec`` turns on the
+                ones a simulation needs). False draws both, as a preview should.
         """
         mujoco = require("mujoco", "sim")
         self._mj = mujoco
@@ -151,7 +157,7 @@ class RobotScene:
         except (ValueError, ET.ParseError) as exc:
             raise InputError(f"{robot.urdf_path}: MuJoCo cannot load this URDF: {str(exc).splitlines()[0]}") from None
         self.mesh_geoms = self._add_meshes(spec)
-        self._decorate(spec, skip_bones={m.link for m in self.mesh_geoms})
+        self._decorate(spec, skip_bones={m.link for m in self.mesh_geoms}, keep_collision=keep_collision)
         if edit_spec is not None:
             edit_spec(spec)
         self.model = spec.compile()
@@ -164,7 +170,7 @@ class RobotScene:
         self.set_q(robot.neutral)
         self.floor_z = self.place_floor()
         self.camera = self._default_camera()
-        self._renderer = mujoco.Renderer(self.model, height=self.height, width=self.width)
+        self._renderer = None       # made on first use (a GL context costs seconds in software GL)
         self._option = mujoco.MjvOption()
 
     # ---- building ----------------------------------------------------------------------------------
@@ -196,13 +202,18 @@ class RobotScene:
             drawn.append(visual)
         return drawn
 
-    def _decorate(self, spec, skip_bones: set[str] = frozenset()) -> None:
-        """Robot geoms into :data:`ROBOT_GROUP` without contacts; bones (except for links in
-        ``skip_bones``, drawn by their meshes), light, floor and sky added."""
+    def _decorate(self, spec, skip_bones: set[str] = frozenset(), keep_collision: bool = False) -> None:
+        """Robot geoms into :data:`ROBOT_GROUP` (the URDF's collision geoms into :data:`COLLISION_GROUP`
+        with ``keep_collision``), all without contacts; bones (except for links in ``skip_bones``, drawn by
+        their meshes), light, floor and sky added."""
         mj = self._mj
         for geom in spec.geoms:
-            geom.group, geom.contype, geom.conaffinity = ROBOT_GROUP, 0, 0
-            geom.rgba = VISUAL_RGBA
+            # MuJoCo's URDF reader puts <collision> geoms in group 0 with contacts, <visual> ones in group 1.
+            collision = keep_collision and geom.group == 0 and geom.contype != 0
+            geom.group = COLLISION_GROUP if collision else ROBOT_GROUP
+            geom.contype, geom.conaffinity = 0, 0
+            if not collision:
+                geom.rgba = VISUAL_RGBA
         for body in spec.bodies:
             if body.name == "world" or body.name in skip_bones:
                 continue
@@ -321,8 +332,9 @@ class RobotScene:
     def project(self, points: np.ndarray) -> np.ndarray:
         """[K, 2] pixel coordinates (x right, y down) of world points [K, 3] through the camera as MuJoCo
         sets it up for :meth:`render` (its own frustum), for checks and overlays."""
-        self._renderer.update_scene(self.data, camera=self.camera)
-        scene = self._renderer.scene
+        renderer = self.renderer
+        renderer.update_scene(self.data, camera=self.camera)
+        scene = renderer.scene
         cam = self._mj.mjv_averageCamera(scene.camera[0], scene.camera[1])  # the two eyes' mean: mono view
         pos, fwd, up = np.array(cam.pos), np.array(cam.forward), np.array(cam.up)
         right = np.cross(fwd, up)
@@ -371,8 +383,9 @@ class RobotScene:
         if q is not None:
             self.set_q(q)
         self._option.geomgroup[ROBOT_GROUP] = 1 if show_robot else 0
-        self._renderer.update_scene(self.data, camera=self.camera, scene_option=self._option)
-        scene = self._renderer.scene
+        renderer = self.renderer
+        renderer.update_scene(self.data, camera=self.camera, scene_option=self._option)
+        scene = renderer.scene
         # Software GL (EGL on Mesa): shadows and reflections would cost ~4x the frame time.
         scene.flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
         scene.flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
@@ -387,7 +400,14 @@ class RobotScene:
                             np.asarray(rgba, dtype=np.float32))
             mj.mjv_connector(geom, mj.mjtGeom.mjGEOM_CAPSULE, float(radius), start, end)
             scene.ngeom += 1
-        return self._renderer.render().copy()
+        return renderer.render().copy()
+
+    @property
+    def renderer(self):
+        """The :class:`mujoco.Renderer` of ``width`` x ``height`` frames (made on first use)."""
+        if self._renderer is None:
+            self._renderer = self._mj.Renderer(self.model, height=self.height, width=self.width)
+        return self._renderer
 
     def close(self) -> None:
         """Free the renderer's GL context."""

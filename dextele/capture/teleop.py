@@ -58,6 +58,70 @@ class MotionReplaySource:
             yield {"motion": self.motion.frame(k % self.motion.T), "t": k / self.fps}
 
 
+class ScriptedSource:
+    """The scripted reach-grasp-lift-place session (:mod:`dextele.grasp.scripted`) as a live source: each
+    frame carries the script's joint targets (``q_target`` [N]) instead of a human motion.
+
+    Args:
+        robot: The robot.
+        sides: The hands that reach and grasp (the others stay neutral).
+        fps: Frame rate [1/s].
+        seed: Draws the operator's grasp posture of each hand (as ``dextele grasp sim`` draws it).
+        realtime: Release frame k no earlier than ``k / fps`` seconds after the first.
+        max_frames: Stop after this many frames (None: the whole script).
+    """
+
+    def __init__(self, robot, sides, fps: float = 30.0, seed: int = 0, realtime: bool = False,
+                 max_frames: int | None = None):
+        from dextele.grasp.objects import load_catalog
+        from dextele.grasp.robot_scene import plan_grasp
+        from dextele.grasp.scripted import script
+        from dextele.grasp.trial import sample_setup
+
+        catalog = load_catalog()
+        plans = {side: plan_grasp(robot, side) for side in sides}
+        postures = {side: sample_setup(catalog, catalog.names()[0], seed * 2 + (side == "right")).operator_posture
+                    for side in sides}
+        self.targets, self.phases = script(robot, plans, postures, fps)
+        self.fps, self.realtime, self.max_frames = float(fps), realtime, max_frames
+        self.live = False
+
+    def __len__(self) -> int:
+        n = len(self.targets)
+        return n if self.max_frames is None else min(n, self.max_frames)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        t0 = time.perf_counter()
+        for k in range(len(self)):
+            if self.realtime:
+                delay = t0 + k / self.fps - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+            yield {"q_target": self.targets[k], "t": k / self.fps}
+
+
+class LimitStage(Stage):
+    """``data["q_target"]`` [N] -> ``data["q_retarget"]`` [N] through the robot's motion limiter
+    (:class:`dextele.retarget.limiter.MotionLimiter`, from the neutral pose), for sources of joint targets."""
+
+    name = "limit"
+
+    def __init__(self, robot, fps: float, limit: bool = True):
+        from dextele.retarget.limiter import MotionLimiter, MotionLimits
+
+        self.robot, self.fps, self.limit = robot, float(fps), limit
+        self._limits = MotionLimits.from_robot(robot)
+        self._make = MotionLimiter
+
+    def open(self) -> None:
+        self.limiter = self._make(self._limits, self.fps, start=self.robot.neutral)
+
+    def process(self, packet: Packet) -> Packet:
+        target = np.asarray(packet.data.pop("q_target"), dtype=float)
+        packet.data["q_retarget"] = self.limiter.step(target) if self.limit else target
+        return packet
+
+
 class RetargetStage(Stage):
     """``data["motion"]`` (one frame) -> ``data["q_retarget"]`` [N] through ``retargeter.step``.
 
@@ -154,8 +218,9 @@ class SessionRecorder:
         self.q_command.append(data.get("q_command", q))
         if "q_measured" in data:
             self.q_measured.append(data["q_measured"])
-        if "hand_force" in data:
-            self.hand_force.append(data["hand_force"])
+        if "hands" in data:
+            self.hand_force.append(np.stack([data["hands"][side]["force"] if side in data["hands"]
+                                             else np.full(6, np.nan) for side in ("left", "right")]))
         if "motion" in data:
             self.motion_frames.append(data["motion"])
         self.t.append(float(data["t"]))
@@ -182,8 +247,9 @@ class SessionRecorder:
         robot: retargeted arms, hands after the grasp policy), ``metrics`` (JSON), and
         ``q_retarget`` [T, N] (before the grasp policy), ``t`` [T] input time stamps [s], ``frame_index``
         [T], ``latency_ms`` [T] (input to command), ``session`` (JSON: stage timings, fps, options);
-        when a simulation ran also ``q_measured`` [T, N] and ``hand_force`` [T, 6] [g] (the grasping hand's
-        six actuators).
+        when a simulation ran also ``q_measured`` [T, N], and with a grasp policy ``hand_force`` [T, 2, 6] [g]
+        (the left and right hands' six force readings, Inspire actuator order; NaN for a hand that does not
+        grasp).
 
         Raises:
             TeleopInputError: nothing was recorded.
@@ -245,7 +311,8 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                checkpoint=None, grasp_policy=None, vlm=None, object_name=None, sim=True, output=None,
                video_out=None, realtime=False, loops=1, filter_params: dict | None = None,
                max_frames: int | None = None, pipelined: bool = True, queue_size: int = 2,
-               retargeter=None, split_mediapipe: bool = False, limit: bool = True, viewer=None) -> dict:
+               retargeter=None, split_mediapipe: bool = False, limit: bool = True, viewer=None,
+               scripted: bool = False, hands=("left", "right"), seed: int = 0) -> dict:
     """Assemble and run one teleoperation session (see ``dextele teleop --help`` for the options).
 
     ``retargeter`` (an object with ``step(frame)`` and ``reset()``) replaces the registry lookup of
@@ -255,6 +322,9 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
     neutral pose, so the first frames ramp there; ``limit=False`` is for research only.
     ``viewer`` (a :class:`dextele.viewer.Viewer` of the same robot) shows every frame live (:class:`ViewerStage`)
     and, once the loop ends, holds the recorded session on a timeline (:func:`replay_session`).
+    ``scripted`` replaces the human input by the scripted reach-grasp-lift-place session of ``hands``
+    (:class:`ScriptedSource`, ``seed`` draws the operator's grasp postures); with a grasp policy each hand in
+    ``hands`` grasps its own object in the robot's scene.
 
     Returns:
         ``{"input", "robot", "method", "grasp_policy", "timings", "metrics", "output", "video_out"}``;
@@ -264,7 +334,11 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
     from dextele.robot import load_robot
 
     stages: list[Stage] = []
-    if motion_path is not None:
+    robot_obj = load_robot(robot, robot_paths)
+    if scripted:
+        source = ScriptedSource(robot_obj, hands, fps=30.0, seed=seed, realtime=realtime, max_frames=max_frames)
+        input_name, source_name, fps = "scripted reach-grasp-lift-place", "script", source.fps
+    elif motion_path is not None:
         from dextele.motion import load_motion
 
         source = MotionReplaySource(load_motion(motion_path), max_frames=max_frames, realtime=realtime, loops=loops)
@@ -277,9 +351,10 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
         one_euro = OneEuroParams(**filter_params) if filter_params is not None else None
         stages += [*mediapipe_stages(split_mediapipe), AssembleStage(source.image_wh, None),
                    LandmarksToMotionStage(fps, source.image_wh, source.name, one_euro=one_euro)]
-    robot_obj = load_robot(robot, robot_paths)
     options = {"checkpoint": checkpoint} if checkpoint else {}
-    if retargeter is None:
+    if scripted:
+        method_name = "scripted"
+    elif retargeter is None:
         retargeter, method_name = make_retargeter(robot_obj, method, robot_paths, limit=limit,
                                                   start=robot_obj.neutral, **options)
     else:
@@ -289,12 +364,12 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
         if limit and not isinstance(retargeter, LimitedRetargeter):
             retargeter = LimitedRetargeter(retargeter, start=robot_obj.neutral, robot=robot_obj)
     n = len(robot_obj.descriptor.actuated_joints)
-    stages.append(RetargetStage(retargeter, n))
+    stages.append(LimitStage(robot_obj, fps, limit) if scripted else RetargetStage(retargeter, n))
     if sim or grasp_policy or video_out:
         from dextele.capture.robot_stage import make_robot_stages
 
         stages += make_robot_stages(robot_obj, fps=fps, grasp_policy=grasp_policy, vlm=vlm,
-                                    object_name=object_name, video_out=video_out)
+                                    object_name=object_name, video_out=video_out, sides=hands)
 
     if viewer is not None:
         if viewer.robot.name != robot_obj.name:
@@ -309,7 +384,7 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
         recorder(packet)
         advance()
 
-    total = len(source) if motion_path is not None else source.frame_count
+    total = len(source) if motion_path is not None or scripted else source.frame_count
     with progress_bar(total, "teleop"), native_log_filter(None if motion_path is None else False):
         result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined).run(
             source, sink=sink, source_name=source_name)
@@ -319,10 +394,7 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
             finish()
 
     metrics = _session_metrics(recorder, robot_obj)
-    grasp = next((dict(s.events, object=s.obj.label, policy=s.policy_name, **s.verdict) for s in stages
-                  if getattr(s, "name", "") == "grasp"), None)
-    if grasp is not None and recorder.hand_force:
-        grasp["peak_force_g"] = np.round(np.max(np.stack(recorder.hand_force), axis=0), 1).tolist()
+    grasp = next((s.report() for s in stages if getattr(s, "name", "") == "grasp"), None)
     if viewer is not None and len(recorder):
         replay_session(viewer, recorder)
     if output:
@@ -440,7 +512,7 @@ def replay_session(viewer, recorder: SessionRecorder):
         skeletons = [Skeleton.from_targets(targets, t) for t in range(len(q))]
     extra = {"latency_ms": np.asarray(recorder.latency_ms)}
     if len(recorder.hand_force) == len(q):
-        extra["hand_force"] = np.stack(recorder.hand_force)
+        extra["hand_force"] = np.stack(recorder.hand_force)[:, 1]   # the viewer draws the right hand's
     figures = frame_figures(recorder.robot, q, recorder.fps, motion, targets, extra)
     return TrajectoryPlayer(viewer, q, recorder.fps, skeletons, figures)
 

@@ -1,0 +1,601 @@
+"""The robot's own hands grasp: the whole robot in MuJoCo, a table and an object in front of each hand.
+
+:class:`RobotGraspScene` is :class:`dextele.capture.scene.RobotScene` made physical:
+
+* **Arms**: every arm joint has a position servo (stiffness :data:`ARM_KP`, damping :data:`ARM_KV`) that
+  tracks the commanded angle, and every robot link is gravity-compensated, as a position-controlled
+  industrial arm is. Joints that are neither arm nor hand (a humanoid's legs and torso) are held where they
+  are by the same servos.
+* **Hands**: each hand's actuated joints have the servos of the free-floating grasp scene
+  (:mod:`dextele.grasp.sim`: the same stiffness, force limit, damping and force reading in grams), the
+  couplings follow the URDF's ``<mimic>`` tags (MuJoCo joint equalities), and the hand's links collide
+  with the objects and tables through the URDF's ``<collision>`` geoms. Arm links do not collide.
+* **Objects**: for each hand a table and a catalog object, placed where the hand reaches them
+  (:func:`plan_grasp`): the object stands relative to the hand exactly as it does in ``dextele grasp sim``
+  (the right hand's scene, mirrored for the left hand), so the two simulations test the same grasp, one on
+  a free wrist and one at the end of the robot's arm.
+
+Frames: the robot root frame is the world frame (z up). Each hand has a *table frame*: the world frame of
+:mod:`dextele.grasp.sim` (table top at z = 0, palm facing +x) placed in the robot root frame at the planned
+grasp pose (:attr:`HandPlan.T_root_table`). Hands are found from the robot descriptor; the scene needs
+hands whose six actuated joints are an Inspire RH56's (the hand model the grasp policies and the force
+model are built for).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+
+from dextele.errors import InputError, require
+from dextele.grasp.objects import GraspObject
+from dextele.grasp.policy import ACTUATORS, FORCE_LIMIT_G
+from dextele.grasp.sim import (G, HAND_BASE_POS, HAND_BASE_QUAT, JOINT_DAMPING, LEVER_M, OBJECT_Y, TIMESTEP_S,
+                               Placement, _SERVO_KP)
+from dextele.motion.rotations import quat_to_matrix
+from dextele.style import SIDE_RGBA
+
+SIDES = ("left", "right")
+ARM_KP = 800.0         # [N m/rad] arm joint position servo
+ARM_KV = 40.0          # [N m s/rad]
+ARM_ARMATURE = 0.05    # [kg m^2] reflected rotor inertia of an arm joint (keeps the stiff servo stable)
+ROLLING_FRICTION_M = 0.01      # [m] object-table rolling friction: an object stands where it was put
+# Contact bits (type, affinity): hands touch tables and objects, objects touch each other, the floor and the
+# hands; an object and its table touch through an explicit pair that adds rolling friction.
+_HAND, _TABLE, _OBJECT = 1, 2, 4
+TABLE_HALF = (0.1, 0.1, 0.1)    # [m] half-size of each hand's table: deep, so a soft object never sinks through it
+
+# The right hand's base in its table frame is dextele.grasp.sim's; the left hand is its mirror image
+# (index finger on +z of the left base instead of -z), so its scene is the right one mirrored in y.
+_R_TABLE_BASE = {
+    "right": quat_to_matrix(np.roll(HAND_BASE_QUAT, -1)),          # pi about y
+    "left": np.diag([-1.0, -1.0, 1.0]),                              # pi about z
+}
+_MIRROR = {"right": np.array([1.0, 1.0, 1.0]), "left": np.array([1.0, -1.0, 1.0])}
+
+
+class RobotGraspError(InputError):
+    """The robot cannot form the two-hand grasp scene (no hands, not an Inspire hand, out of reach)."""
+
+
+def T_table_base(side: str) -> np.ndarray:
+    """[4, 4] pose of the ``side`` hand's base in its table frame (the grasp scene's, mirrored for the left)."""
+    T = np.eye(4)
+    T[:3, :3] = _R_TABLE_BASE[side]
+    T[:3, 3] = HAND_BASE_POS * _MIRROR[side]
+    return T
+
+
+def object_pose_in_table(obj: GraspObject, side: str, placement: Placement = Placement()) -> np.ndarray:
+    """[4, 4] the object's pose in the ``side`` table frame (on the table, in front of the lower palm)."""
+    m = _MIRROR[side]
+    yaw = placement.yaw * m[1]
+    T = np.eye(4)
+    T[:3, :3] = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    T[:3, 3] = [obj.half_depth + placement.dx, (OBJECT_Y + placement.dy) * m[1], obj.half_height + 0.0005]
+    return T
+
+
+def hand_base_link(robot, side: str) -> str:
+    """The link the ``side`` hand's fingers hang from: the deepest common ancestor of its finger base links."""
+    d = robot.descriptor
+    if not d.hands or side not in d.hands:
+        raise RobotGraspError(f"robot {robot.name}: hands.{side}: missing; the grasp scene needs both hands")
+    info = robot.urdf_info
+    chains = [[info.joints[j].parent for j in info.ancestors_of_link(f.base)] for f in d.hands[side].fingers.values()]
+    common = [link for link in chains[0] if all(link in c for c in chains[1:])]
+    return common[0]
+
+
+def hand_actuator_indices(robot, side: str) -> np.ndarray:
+    """[6] indices into the robot's actuated ``q`` of the ``side`` hand's joints, in the Inspire actuator order.
+
+    Raises:
+        RobotGraspError: the robot has no Inspire hand on that side.
+    """
+    from dextele.robot.parts import inspire_hand as ih
+
+    names = robot.descriptor.actuated_joints
+    hand = set(robot.descriptor.hand_joints(side)) if robot.descriptor.hands else set()
+    out = []
+    for joint in ih.actuated_joints(side):
+        match = [i for i, n in enumerate(names) if n in hand and n.endswith(joint)]
+        if len(match) != 1:
+            raise RobotGraspError(
+                f"robot {robot.name}: hands.{side}.joints: no joint matching the Inspire actuator {joint!r} "
+                f"(got {sorted(hand) or 'no hand'}); grasp policies drive an Inspire hand")
+        out.append(match[0])
+    return np.asarray(out)
+
+
+# --------------------------------------------------------------------------------------------- planning
+@dataclass(frozen=True)
+class HandPlan:
+    """Where one hand grasps: the arm configuration and the table frame it defines.
+
+    Attributes:
+        side: ``"left"`` or ``"right"``.
+        q_grasp: [N] actuated configuration with this hand at its grasp pose (other joints neutral).
+        T_root_table: [4, 4] the hand's table frame in the robot root frame (z up).
+        T_root_base: [4, 4] the hand base at ``q_grasp`` in the robot root frame.
+        up_error_deg: Angle between the hand's table-up axis at ``q_grasp`` and the world's z [deg]
+            (0 for arms with enough joints; an arm of fewer than six joints may not reach exactly).
+    """
+
+    side: str
+    q_grasp: np.ndarray
+    T_root_table: np.ndarray
+    T_root_base: np.ndarray
+    up_error_deg: float
+
+
+class ArmIK:
+    """Damped least squares on one arm's joints for its hand base frame (Pinocchio kinematics).
+
+    Args:
+        robot: The robot.
+        side: Which arm.
+    """
+
+    def __init__(self, robot, side: str):
+        from dextele.robot.kinematics import PinocchioFK
+
+        self.robot, self.side = robot, side
+        self.kin = robot.kinematics()
+        self.base = hand_base_link(robot, side)
+        self.fk = PinocchioFK(self.kin, frames=[self.base])
+        names = robot.descriptor.actuated_joints
+        self.arm = np.array([names.index(j) for j in robot.descriptor.arm_joints(side)])
+        self.limits = robot.limits[self.arm]
+
+    def pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Hand base position [3], rotation [3, 3] and arm Jacobian [6, n_arm] (world-aligned) at ``q`` [N]."""
+        pos, rot, jac = self.fk.frame_jacobians(q, [0])
+        return pos[0], rot[0], jac[0][:, self.arm]
+
+    def solve(self, q0: np.ndarray, residual, iterations: int = 200, damping: float = 1e-3) -> tuple[np.ndarray, float]:
+        """Minimise ``|residual(p, R, J, q_arm)|^2`` over the arm joints from ``q0`` [N], within the limits.
+
+        Args:
+            residual: ``(p [3], R [3, 3], J [6, n], q_arm [n]) -> (r [m], dr/dq_arm [m, n])``.
+
+        Returns:
+            ``(q [N], cost)``.
+        """
+        q = np.array(q0, dtype=float)
+        q[self.arm] = np.clip(q[self.arm], self.limits[:, 0], self.limits[:, 1])
+        lam = damping
+        r, Jr = residual(*self.pose(q), q[self.arm])
+        cost = float(r @ r)
+        for _ in range(iterations):
+            H = Jr.T @ Jr
+            step = np.linalg.solve(H + lam * (np.diag(np.diag(H)) + np.eye(len(self.arm))), -Jr.T @ r)
+            trial = q.copy()
+            trial[self.arm] = np.clip(q[self.arm] + step, self.limits[:, 0], self.limits[:, 1])
+            r_t, J_t = residual(*self.pose(trial), trial[self.arm])
+            cost_t = float(r_t @ r_t)
+            if cost_t < cost:
+                q, r, Jr, cost, lam = trial, r_t, J_t, cost_t, max(lam / 3, 1e-7)
+                if np.linalg.norm(step) < 1e-9:
+                    break
+            else:
+                lam *= 4
+                if lam > 1e6:
+                    break
+        return q, cost
+
+    def reach(self, q0: np.ndarray, p_target: np.ndarray, R_target: np.ndarray, w_pos: float = 10.0,
+              w_rot: float = 1.0) -> np.ndarray:
+        """[N] the configuration nearest ``q0`` that puts the hand base at ``(p_target, R_target)`` (weighted)."""
+        from pinocchio import log3
+
+        def residual(p, R, J, q_arm):
+            e_rot = log3(R @ R_target.T)              # world-frame rotation error [rad]
+            r = np.concatenate([w_pos * (p - p_target), w_rot * e_rot, 1e-3 * (q_arm - q0[self.arm])])
+            Jr = np.vstack([w_pos * J[:3], w_rot * J[3:], 1e-3 * np.eye(len(q_arm))])
+            return r, Jr
+
+        return self.solve(q0, residual)[0]
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def plan_grasp(robot, side: str, seeds: int = 12, rng_seed: int = 0) -> HandPlan:
+    """Choose where the ``side`` hand grasps, in front of the robot within the arm's reach.
+
+    The grasp pose keeps the hand's table-up axis vertical (so the object stands upright under the hand as
+    in the free-hand scene), the palm facing the robot's midline (fingers forward, thumb up, the way a
+    person reaches for a bottle), and the hand base near a point ahead of and below the shoulder (55 % and
+    35 % of the arm's length, at the shoulder's width). Damped least squares from the neutral pose and
+    from ``seeds`` random configurations; the best is kept.
+
+    Returns:
+        The plan; :attr:`HandPlan.T_root_table` is levelled (z up) even when the arm cannot hold the hand
+        exactly level.
+    """
+    ik = ArmIK(robot, side)
+    q_neutral = robot.neutral.copy()
+    d = robot.descriptor
+    points, _ = ik.kin.pin_fk(q_neutral, [getattr(d.arms[side].frames, p) for p in ("shoulder", "elbow", "wrist")])
+    shoulder = points[0]
+    length = float(np.linalg.norm(points[1] - points[0]) + np.linalg.norm(points[2] - points[1]))
+    p_nominal = shoulder + np.array([0.55 * length, 0.0, -0.35 * length])
+    R_tb = _R_TABLE_BASE[side]
+    up_in_base = R_tb.T @ np.array([0.0, 0.0, 1.0])        # the table's z in the base frame
+    palm_in_base = np.array([-1.0, 0.0, 0.0])             # the palm normal in the base frame
+    inward = np.array([0.0, 1.0 if side == "right" else -1.0, 0.0])
+
+    def residual(p, R, J, q_arm):
+        up, palm = R @ up_in_base, R @ palm_in_base
+        r = np.concatenate([10.0 * (up - [0.0, 0.0, 1.0]), 1.0 * (palm - inward), 3.0 * (p - p_nominal),
+                            0.02 * (q_arm - q_neutral[ik.arm])])
+        Jr = np.vstack([10.0 * -_skew(up) @ J[3:], 1.0 * -_skew(palm) @ J[3:], 3.0 * J[:3],
+                        0.02 * np.eye(len(q_arm))])
+        return r, Jr
+
+    rng = np.random.default_rng(rng_seed)
+    best, best_cost = None, np.inf
+    lo, hi = ik.limits[:, 0], ik.limits[:, 1]
+    for k in range(seeds + 1):
+        q0 = q_neutral.copy()
+        if k:
+            q0[ik.arm] = rng.uniform(lo, hi)
+        q, cost = ik.solve(q0, residual)
+        if cost < best_cost:
+            best, best_cost = q, cost
+    p, R, _ = ik.pose(best)
+    T_root_base = np.eye(4)
+    T_root_base[:3, :3], T_root_base[:3, 3] = R, p
+    T_raw = T_root_base @ np.linalg.inv(T_table_base(side))
+    x = T_raw[:3, 0].copy()
+    x[2] = 0.0
+    x /= np.linalg.norm(x)
+    T_root_table = np.eye(4)
+    T_root_table[:3, :3] = np.column_stack([x, np.cross([0.0, 0.0, 1.0], x), [0.0, 0.0, 1.0]])
+    T_root_table[:3, 3] = T_raw[:3, 3]
+    up_error = float(np.degrees(np.arccos(np.clip((R @ up_in_base)[2], -1.0, 1.0))))
+    return HandPlan(side, best, T_root_table, T_root_base, up_error)
+
+
+# --------------------------------------------------------------------------------------------- the scene
+@dataclass
+class HandState:
+    """One hand of the scene: its joints, bodies and object (ids into the compiled model)."""
+
+    side: str
+    index: np.ndarray                 # [6] indices into the robot's actuated q (actuator order)
+    qadr: np.ndarray                  # [6] qpos addresses of the actuated hand joints
+    act: np.ndarray                   # [6] actuator ids
+    base_body: int
+    finger_of_body: dict[int, int]    # body id -> actuator index
+    obj: Optional[GraspObject] = None
+    obj_body: int = -1
+    rest_z: float = 0.0               # object centre height at rest on its table [m]
+    T_root_table: np.ndarray = field(default_factory=lambda: np.eye(4))
+    camera: str = ""
+
+
+class RobotGraspScene:
+    """The robot with both hands, and a table and an object for each hand, simulated.
+
+    Args:
+        robot: The robot (two Inspire hands).
+        objects: ``{side: GraspObject}`` (a side left out has no object; its hand still moves).
+        plans: ``{side: HandPlan}`` (default: :func:`plan_grasp` for each side with an object).
+        placements: ``{side: Placement}`` randomised pose, mass and friction of each object.
+        force_noise_g, angle_noise_rad: Std of the sensor noise on each hand's readings.
+        seed: Seed of the sensor noise.
+        width, height: Size of rendered frames [px].
+    """
+
+    def __init__(self, robot, objects: dict[str, GraspObject], plans: dict[str, HandPlan] | None = None,
+                 placements: dict[str, Placement] | None = None, force_noise_g: float = 0.0,
+                 angle_noise_rad: float = 0.0, seed: int = 0, width: int = 320, height: int = 240):
+        self.mujoco = require("mujoco", "grasp")
+        from dextele.capture.scene import COLLISION_GROUP, RobotScene
+
+        self.robot = robot
+        self.objects = dict(objects)
+        self.plans = dict(plans or {})
+        for side in self.objects:
+            if side not in self.plans:
+                self.plans[side] = plan_grasp(robot, side)
+        self.placements = {side: (placements or {}).get(side, Placement()) for side in self.objects}
+        self.index = {side: hand_actuator_indices(robot, side) for side in SIDES}
+        self._collision_group = COLLISION_GROUP
+        self.view = RobotScene(robot, width=width, height=height, edit_spec=self._edit, keep_collision=True)
+        self.model, self.data = self.view.model, self.view.data
+        self._bind()
+        self.rng = np.random.default_rng(seed)
+        self.force_noise_g, self.angle_noise_rad = force_noise_g, angle_noise_rad
+        self._to_g = 1000.0 / (G * LEVER_M)
+        self._renderers: dict[tuple[int, int], object] = {}
+        self.reset()
+
+    # ---- building ---------------------------------------------------------------------------------
+    def _hand_bodies(self, spec, side: str) -> set[str]:
+        """Names of the bodies of the ``side`` hand: its base link and everything below it."""
+        base = spec.body(hand_base_link(self.robot, side))
+        out, stack = set(), [base]
+        while stack:
+            body = stack.pop()
+            out.add(body.name)
+            stack.extend(body.bodies)
+        return out
+
+    def _edit(self, spec) -> None:
+        mj = self.mujoco
+        spec.option.timestep = TIMESTEP_S
+        spec.option.cone = mj.mjtCone.mjCONE_ELLIPTIC
+        spec.option.impratio = 10.0
+        spec.option.integrator = mj.mjtIntegrator.mjINT_IMPLICITFAST
+        hand_bodies = set().union(*(self._hand_bodies(spec, side) for side in SIDES))
+        for body in spec.bodies:
+            if body.name != "world":
+                body.gravcomp = 1.0
+        for geom in spec.geoms:  # hand collision geoms touch objects and tables, nothing else of the robot
+            if geom.group == self._collision_group and geom.parent.name in hand_bodies:
+                geom.contype, geom.conaffinity = _HAND, _TABLE | _OBJECT
+                geom.friction = [1.0, 0.005, 0.0001]
+                geom.condim = 4
+        names = self.robot.descriptor.actuated_joints
+        hand_joints = {names[i] for side in SIDES for i in self.index[side]}
+        mimic = {m.joint for m in self.robot.mimic}
+        for joint in spec.joints:
+            if joint.name in mimic or joint.name in hand_joints or joint.parent.name in hand_bodies:
+                joint.damping = [JOINT_DAMPING, 0.0, 0.0]
+                joint.armature = 1e-5
+                continue
+            joint.damping = [ARM_KV * 0.05, 0.0, 0.0]
+            joint.armature = ARM_ARMATURE
+            act = spec.add_actuator(name=f"servo:{joint.name}", target=joint.name, trntype=mj.mjtTrn.mjTRN_JOINT)
+            act.set_to_position(kp=ARM_KP, kv=ARM_KV)
+        limit_nm = FORCE_LIMIT_G / 1000.0 * G * LEVER_M
+        for side in SIDES:
+            for a, i in zip(ACTUATORS, self.index[side]):
+                act = spec.add_actuator(name=f"{side}:{a}", target=names[i], trntype=mj.mjtTrn.mjTRN_JOINT)
+                act.set_to_position(kp=_SERVO_KP, kv=0.002)
+                act.forcelimited = True
+                act.forcerange = [-limit_nm, limit_nm]
+                act.ctrlrange = [-2.0, 2.0]
+        for side, obj in self.objects.items():
+            self._add_table_and_object(spec, side, obj, self.placements[side])
+
+    def _add_table_and_object(self, spec, side: str, obj: GraspObject, placement: Placement) -> None:
+        mj = self.mujoco
+        T_root_table = self.plans[side].T_root_table
+        wb = spec.worldbody
+        # The table's near edge is under the palm face (x = 0), so the hand reaches it from beside, not from below.
+        table_centre = T_root_table @ np.array([TABLE_HALF[0], OBJECT_Y * _MIRROR[side][1], -TABLE_HALF[2], 1.0])
+        quat = _quat_wxyz(T_root_table[:3, :3])
+        wb.add_geom(name=f"table:{side}", type=mj.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF),
+                    pos=table_centre[:3].tolist(), quat=quat, rgba=[0.62, 0.58, 0.5, 1.0],
+                    friction=[0.8, 0.005, 0.0001], condim=4, contype=_TABLE, conaffinity=_HAND)
+        T = T_root_table @ object_pose_in_table(obj, side, placement)
+        shape = {"cylinder": mj.mjtGeom.mjGEOM_CYLINDER, "box": mj.mjtGeom.mjGEOM_BOX,
+                 "ellipsoid": mj.mjtGeom.mjGEOM_ELLIPSOID}[obj.shape]
+        size = list(obj.size) + [0.0] * (3 - len(obj.size))
+        body = wb.add_body(name=f"object:{side}", pos=T[:3, 3].tolist(), quat=_quat_wxyz(T[:3, :3]))
+        body.add_freejoint(name=f"object:{side}")
+        mu = placement.friction if placement.friction is not None else obj.friction
+        body.add_geom(name=f"object:{side}", type=shape, size=size,
+                      mass=placement.mass if placement.mass is not None else obj.mass,
+                      friction=[mu, 0.005, 0.0001], condim=4, solref=[obj.softness, 1.0],
+                      solimp=[0.9, 0.95, 0.001 + 3 * obj.softness, 0.5, 2.0],
+                      rgba=list(SIDE_RGBA[side]),
+                      priority=1, contype=_OBJECT, conaffinity=_HAND | _OBJECT | 1)
+        # Standing on the table: without rolling friction a tall ellipsoid topples before the hand arrives
+        # (the free-hand scene's palm is there from the start; here the arm has to reach first).
+        spec.add_pair(name=f"rest:{side}", geomname1=f"table:{side}", geomname2=f"object:{side}", condim=6,
+                      friction=[mu, mu, 0.005, ROLLING_FRICTION_M, ROLLING_FRICTION_M],
+                      solref=[obj.softness, 1.0], solimp=[0.9, 0.95, 0.001 + 3 * obj.softness, 0.5, 2.0])
+        # The free-hand scene's camera, carried into this hand's table frame (mirrored for the left hand).
+        m = _MIRROR[side]
+        pos = T_root_table @ np.append(np.array([0.38, -0.30, 0.26]) * m, 1.0)
+        xaxis = T_root_table[:3, :3] @ (np.array([0.62, 0.78, 0.0]) * m)
+        yaxis = T_root_table[:3, :3] @ (np.array([-0.35, 0.28, 0.89]) * m)
+        if side == "left":
+            xaxis = -xaxis   # a mirror flips handedness: turn the image's x back
+        wb.add_camera(name=f"grasp:{side}", pos=pos[:3].tolist(), xyaxes=[*xaxis, *yaxis])
+
+    def _bind(self) -> None:
+        from dextele.robot.parts import inspire_hand as ih
+
+        m = self.model
+        names = self.robot.descriptor.actuated_joints
+        self.hands: dict[str, HandState] = {}
+        for side in SIDES:
+            idx = self.index[side]
+            fingers = {}
+            p = ih.PREFIX[side]
+            for a, name in enumerate(ACTUATORS[:4]):
+                for part in ("proximal", "intermediate", "tip"):
+                    fingers[m.body(f"{p}{name}_{part}").id] = a
+            for part in ("proximal", "intermediate", "distal", "tip"):
+                fingers[m.body(f"{p}thumb_{part}").id] = 4
+            fingers[m.body(f"{p}thumb_proximal_base").id] = 5
+            state = HandState(side=side, index=idx,
+                              qadr=np.array([m.jnt_qposadr[m.joint(names[i]).id] for i in idx]),
+                              act=np.array([m.actuator(f"{side}:{a}").id for a in ACTUATORS]),
+                              base_body=m.body(hand_base_link(self.robot, side)).id, finger_of_body=fingers)
+            if side in self.objects:
+                state.obj = self.objects[side]
+                state.obj_body = m.body(f"object:{side}").id
+                state.T_root_table = self.plans[side].T_root_table
+                state.rest_z = float(state.T_root_table[2, 3] + state.obj.half_height)
+                state.camera = f"grasp:{side}"
+            self.hands[side] = state
+        servo = [a for a in range(m.nu) if m.actuator(a).name.startswith("servo:")]
+        self._servo_act = np.array(servo, dtype=int)
+        self._servo_qadr = np.array([m.jnt_qposadr[m.actuator_trnid[a, 0]] for a in servo], dtype=int)
+        # Each servo's target from the actuated q: its row of the kinematic map when it is a model joint.
+        kin = self.robot.kinematics()
+        row = {kin.model.names[j]: j - 1 for j in range(1, kin.model.njoints)}
+        self._servo_rows = np.array([row.get(m.joint(int(m.actuator_trnid[a, 0])).name, -1) for a in servo])
+        self._A, self._b = kin.A, kin.b
+
+    # ---- running ----------------------------------------------------------------------------------
+    def reset(self, q: np.ndarray | None = None) -> None:
+        """Every joint at ``q`` [N] (default: the robot's neutral pose), at rest; objects on their tables."""
+        mj = self.mujoco
+        mj.mj_resetData(self.model, self.data)
+        q = self.robot.neutral if q is None else np.asarray(q, dtype=float)
+        self.view.set_q(q)                       # all model joints (mimic included) from q
+        self._hold = self.data.qpos[self._servo_qadr].copy()
+        self.command = q.copy()
+        self._set_ctrl(q)
+        mj.mj_forward(self.model, self.data)
+
+    def _set_ctrl(self, q: np.ndarray) -> None:
+        theta = self._A @ q + self._b
+        target = np.where(self._servo_rows >= 0, theta[np.maximum(self._servo_rows, 0)], self._hold)
+        self.data.ctrl[self._servo_act] = target
+        for state in self.hands.values():
+            self.data.ctrl[state.act] = q[state.index]
+
+    def step(self, q: np.ndarray, n_steps: int) -> dict[str, np.ndarray]:
+        """Hold command ``q`` [N] (arm servos and hand actuators) for ``n_steps`` physics steps.
+
+        Returns:
+            ``{side: [n_steps, 6]}`` each hand's true force readings after every physics step [g].
+        """
+        q = np.asarray(q, dtype=float)
+        self.command = q.copy()
+        self._set_ctrl(q)
+        out = {side: np.empty((n_steps, 6)) for side in self.hands}
+        for k in range(n_steps):
+            self.mujoco.mj_step(self.model, self.data)
+            for side, state in self.hands.items():
+                out[side][k] = self.data.actuator_force[state.act]
+        return {side: f * self._to_g for side, f in out.items()}
+
+    def q(self) -> np.ndarray:
+        """[N] the robot's measured actuated joint values (the model joints that are actuated)."""
+        names = self.robot.descriptor.actuated_joints
+        m = self.model
+        if not hasattr(self, "_q_adr"):
+            self._q_adr = np.array([m.jnt_qposadr[m.joint(n).id] for n in names])
+        return self.data.qpos[self._q_adr].copy()
+
+    def true_force(self, side: str) -> np.ndarray:
+        """[6] noise-free force readings of one hand [g] (actuator torque over the lever arm)."""
+        return self.data.actuator_force[self.hands[side].act] * self._to_g
+
+    def angles(self, side: str) -> np.ndarray:
+        """[6] noise-free actuated joint angles of one hand [rad]."""
+        return self.data.qpos[self.hands[side].qadr].copy()
+
+    def read(self, side: str) -> tuple[np.ndarray, np.ndarray]:
+        """What one hand reports: ``(theta2 [6] [rad], force [6] [g])`` with sensor noise."""
+        theta2 = self.angles(side)
+        if self.angle_noise_rad:
+            theta2 = theta2 + self.rng.normal(0.0, self.angle_noise_rad, 6)
+        force = self.true_force(side)
+        if self.force_noise_g:
+            force = force + self.rng.normal(0.0, self.force_noise_g, 6)
+        return theta2, force
+
+    def contacts(self, side: str) -> np.ndarray:
+        """[6] bool: which of one hand's actuators' finger links touch that hand's object now."""
+        d, state, out = self.data, self.hands[side], np.zeros(6, dtype=bool)
+        bodies = self.model.geom_bodyid
+        for i in range(d.ncon):
+            b1, b2 = bodies[d.contact[i].geom1], bodies[d.contact[i].geom2]
+            for a, b in ((b1, b2), (b2, b1)):
+                if b == state.obj_body and a in state.finger_of_body:
+                    out[state.finger_of_body[a]] = True
+        return out
+
+    def hand_pose(self, side: str) -> tuple[np.ndarray, np.ndarray]:
+        """Hand base position [3] and rotation [3, 3] in the robot root frame, now."""
+        b = self.hands[side].base_body
+        return self.data.xpos[b].copy(), self.data.xmat[b].reshape(3, 3).copy()
+
+    def object_in_hand(self, side: str) -> np.ndarray:
+        """[3] the hand's object centre in the hand base frame [m]."""
+        p, R = self.hand_pose(side)
+        return R.T @ (self.data.xpos[self.hands[side].obj_body] - p)
+
+    def object_height(self, side: str) -> float:
+        """Height of the hand's object centre above its resting height [m]."""
+        state = self.hands[side]
+        return float(self.data.xpos[state.obj_body][2] - state.rest_z)
+
+    def object_tilt_deg(self, side: str) -> float:
+        """Angle of the hand's object's axis from vertical [deg]."""
+        z = self.data.xmat[self.hands[side].obj_body].reshape(3, 3)[2, 2]
+        return float(np.degrees(np.arccos(np.clip(z, -1.0, 1.0))))
+
+    def object_offset_on_table(self, side: str) -> float:
+        """Horizontal distance of the hand's object from where it stood at the start [m]."""
+        state = self.hands[side]
+        start = state.T_root_table @ object_pose_in_table(state.obj, side, self.placements[side])
+        return float(np.linalg.norm(self.data.xpos[state.obj_body][:2] - start[:2, 3]))
+
+    def render_hand(self, side: str, width: int = 320, height: int = 240) -> np.ndarray:
+        """[H, W, 3] uint8 RGB image from one hand's grasp camera (what the VLM backend sees)."""
+        key = (width, height)
+        if key == (self.view.width, self.view.height):
+            renderer = self.view.renderer
+        else:
+            if key not in self._renderers:
+                self._renderers[key] = self.mujoco.Renderer(self.model, height, width)
+            renderer = self._renderers[key]
+        renderer.update_scene(self.data, self.hands[side].camera)
+        return renderer.render().copy()
+
+    def render(self) -> np.ndarray:
+        """[H, W, 3] uint8 RGB image of the whole scene from the robot scene's camera (as simulated now)."""
+        return self.view.render()
+
+    def frame_camera(self) -> None:
+        """Aim the scene camera at the robot's arms and hands and at every table with its object, from the
+        front and above."""
+        self.view.camera.elevation = -30.0
+        names = self.robot.descriptor.actuated_joints
+        ids = set()
+        for side in SIDES:
+            ids |= {self.model.jnt_bodyid[self.model.joint(names[i]).id] for i in self.index[side]}
+            ids |= {self.model.jnt_bodyid[self.model.joint(j).id] for j in self.robot.descriptor.arm_joints(side)}
+        points = [self.data.xpos[sorted(ids)]]
+        for state in self.hands.values():
+            if state.obj is not None:
+                corners = np.array([[x, OBJECT_Y * _MIRROR[state.side][1] + y, z, 1.0]
+                                    for x in (0.0, 2 * TABLE_HALF[0]) for y in (-TABLE_HALF[1], TABLE_HALF[1])
+                                    for z in (0.0, 2 * state.obj.half_height)])
+                points.append((state.T_root_table @ corners.T).T[:, :3])
+        self.view.frame(np.concatenate(points), 0.05)
+
+    def close(self) -> None:
+        """Release the renderers."""
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+        self.view.close()
+
+    def __enter__(self) -> "RobotGraspScene":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _quat_wxyz(R: np.ndarray) -> list[float]:
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return [float(w), float(x), float(y), float(z)]
+
+
+def physics_steps(fps: float) -> int:
+    """Physics steps per control frame at ``fps`` [1/s]."""
+    return max(1, int(round(1.0 / (fps * TIMESTEP_S))))
+
+
+def sides_with(objects: Sequence[str]) -> list[str]:
+    """The sides in scene order."""
+    return [s for s in SIDES if s in objects]

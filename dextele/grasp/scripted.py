@@ -1,0 +1,252 @@
+"""A scripted reach-grasp-lift-place session with the robot's own hands, and seeded trials of it.
+
+The script is what an operator does, as commands of the robot's joints at the loop's frame rate: from the
+neutral pose each arm reaches a pre-grasp pose (:attr:`ScriptTiming.approach_m` behind the palm,
+:attr:`ScriptTiming.approach_up_m` higher), approaches the object, turns the thumb into opposition, closes
+the hand over ``close_s`` to the operator's grasp posture (drawn per trial, as in ``dextele grasp sim``:
+by itself it squeezes too hard or too softly), lifts ``lift_m``, holds, puts the object down, opens the
+hand (the thumb turning back out of opposition), waits for the fingers to clear the object and backs away.
+Arm waypoints are solved by damped least squares on the robot's kinematics
+(:class:`dextele.grasp.robot_scene.ArmIK`) and joined by minimum-jerk segments in joint space; every command
+then passes through the robot's motion limiter (:class:`dextele.retarget.limiter.MotionLimiter`), as in the
+live loop.
+
+:func:`run_scene_trial` runs one session through :class:`dextele.grasp.hand_control.HandGrasp` on each hand
+with an object, in one :class:`~dextele.grasp.robot_scene.RobotGraspScene`; :func:`run_scene_bench` runs
+seeded trials per object (both hands at once, each with its own object) and tabulates success per hand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from dextele.grasp.objects import Catalog
+from dextele.grasp.robot_scene import SIDES, ArmIK, HandPlan, RobotGraspScene, physics_steps, plan_grasp
+from dextele.grasp.sim import THUMB_ROTATE_RAD, Placement
+from dextele.grasp.trial import TrialConfig, sample_setup
+
+
+@dataclass(frozen=True)
+class ScriptTiming:
+    """Durations of the script's phases [s] and its approach offsets [m]."""
+
+    settle_s: float = 0.3
+    reach_s: float = 1.6
+    approach_s: float = 0.8
+    preshape_s: float = 0.6
+    close_s: float = 0.8
+    squeeze_s: float = 0.5
+    lift_s: float = 0.5
+    lift_m: float = 0.05
+    hold_s: float = 1.5
+    lower_s: float = 0.6
+    release_s: float = 0.5
+    clear_s: float = 0.4
+    retreat_s: float = 0.8
+    approach: tuple[float, float, float] = (-0.08, 0.0, 0.02)
+    preshape_early: bool = False
+
+
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    return s ** 3 * (10 - 15 * s + 6 * s * s)
+
+
+def waypoints(robot, plan: HandPlan, timing: ScriptTiming) -> dict[str, np.ndarray]:
+    """Arm configurations [N] of one hand's script: ``pre`` (behind and above the grasp), ``grasp`` and ``lift``."""
+    ik = ArmIK(robot, plan.side)
+    from dextele.grasp.robot_scene import _MIRROR
+
+    p, R = plan.T_root_base[:3, 3], plan.T_root_base[:3, :3]
+    up = np.array([0.0, 0.0, 1.0])
+    offset = plan.T_root_table[:3, :3] @ (np.asarray(timing.approach) * _MIRROR[plan.side])
+    pre = ik.reach(plan.q_grasp, p + offset, R)
+    lift = ik.reach(plan.q_grasp, p + timing.lift_m * up, R)
+    return {"pre": pre, "grasp": plan.q_grasp, "lift": lift}
+
+
+def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], fps: float,
+           timing: ScriptTiming = ScriptTiming(), arm_waypoints: dict[str, dict] | None = None
+           ) -> tuple[np.ndarray, dict[str, tuple[int, int]]]:
+    """The session's joint commands before the motion limiter.
+
+    Args:
+        robot: The robot.
+        plans: ``{side: HandPlan}`` of the hands that grasp (the others stay neutral).
+        postures: ``{side: [6]}`` the operator's grasp posture of each hand [rad] (actuator order; the last,
+            thumb rotation, is the pre-shape).
+        fps: Frame rate [1/s].
+        timing: Phase durations and approach offsets.
+        arm_waypoints: ``{side: waypoints(...)}`` already solved (default: solved here).
+
+    Returns:
+        ``(q [T, N], phases)``: commands and ``{phase: (first frame, end frame)}``.
+    """
+    from dextele.grasp.robot_scene import hand_actuator_indices
+
+    names = robot.descriptor.actuated_joints
+    phases: dict[str, tuple[int, int]] = {}
+    order = ["settle", "reach", "approach", "preshape", "close", "squeeze", "lift", "hold", "lower", "release",
+             "clear", "retreat"]
+    k = 0
+    for phase in order:
+        n = max(1, int(round(getattr(timing, f"{phase}_s") * fps)))
+        phases[phase] = (k, k + n)
+        k += n
+    T = k
+    q = np.tile(robot.neutral, (T, 1))
+    for side, plan in plans.items():
+        arm = np.array([names.index(j) for j in robot.descriptor.arm_joints(side)])
+        hand = hand_actuator_indices(robot, side)
+        w = (arm_waypoints or {}).get(side) or waypoints(robot, plan, timing)
+        # arm: waypoint at the end of each phase
+        at = {"settle": robot.neutral, "reach": w["pre"], "approach": w["grasp"], "preshape": w["grasp"],
+              "close": w["grasp"], "squeeze": w["grasp"], "lift": w["lift"], "hold": w["lift"],
+              "lower": w["grasp"], "release": w["grasp"], "clear": w["grasp"], "retreat": w["pre"]}
+        previous = robot.neutral
+        posture = np.asarray(postures[side], dtype=float)
+        thumb = np.zeros(6)
+        thumb[5] = posture[5]
+        closed = posture
+        for phase in order:
+            a, b = phases[phase]
+            s = _min_jerk((np.arange(a, b) - a + 1) / (b - a))[:, None]
+            q[a:b, arm] = previous[arm] + s * (at[phase][arm] - previous[arm])
+            previous = at[phase]
+            if phase == "settle":
+                q[a:b, hand] = 0.0
+            elif phase == "reach":
+                q[a:b, hand] = s * thumb if timing.preshape_early else 0.0
+            elif phase == "approach":
+                q[a:b, hand] = thumb if timing.preshape_early else 0.0
+            elif phase == "preshape":
+                q[a:b, hand] = thumb if timing.preshape_early else s * thumb
+            elif phase == "close":
+                q[a:b, hand] = thumb + s * (closed - thumb)
+            elif phase in ("squeeze", "lift", "hold", "lower"):
+                q[a:b, hand] = closed
+            elif phase == "release":
+                q[a:b, hand] = closed * (1 - s)
+            else:
+                q[a:b, hand] = 0.0
+    return q, phases
+
+
+@dataclass
+class SceneTrial:
+    """One scripted session: the per-hand verdicts and what the loop commanded."""
+
+    robot: str
+    policy: str
+    seed: int
+    verdicts: dict
+    q_command: np.ndarray
+    phases: dict
+
+    def summary(self) -> dict:
+        """JSON-ready result."""
+        return {"robot": self.robot, "policy": self.policy, "seed": self.seed,
+                "hands": {side: v.summary() for side, v in self.verdicts.items()}}
+
+
+def run_scene_trial(robot, catalog: Catalog, objects: dict[str, str], policy_factory: Callable, vlm,
+                    seed: int = 0, fps: float | None = None, plans: dict[str, HandPlan] | None = None,
+                    timing: ScriptTiming = ScriptTiming(), config: TrialConfig = TrialConfig(),
+                    randomise: bool = True, on_frame: Optional[Callable] = None,
+                    arm_waypoints: dict[str, dict] | None = None) -> SceneTrial:
+    """Run the scripted session once.
+
+    Args:
+        robot: The robot.
+        catalog: The object catalog.
+        objects: ``{side: object id}`` (one or both hands).
+        policy_factory: ``HandSpec -> GraspPolicy`` (a new policy per hand).
+        vlm: A VLM backend.
+        seed: Seed of the randomisation (object pose, mass, friction, the operator's posture, sensor noise).
+        fps: Control rate [1/s] (default: ``1 / config.control_dt``, the rate of ``dextele grasp sim``).
+        plans: Grasp plans per side (default: :func:`~dextele.grasp.robot_scene.plan_grasp`).
+        randomise: Draw placements and postures from ``seed`` (False: nominal placement, mid posture).
+        on_frame: Called as ``on_frame(k, q_command, scene)`` after every frame (recording, viewing).
+        arm_waypoints: ``{side: waypoints(...)}`` already solved for ``plans`` and ``timing``.
+    """
+    from dextele.grasp.hand_control import HandGrasp
+    from dextele.grasp.sim import hand_spec
+    from dextele.retarget.limiter import MotionLimiter, MotionLimits
+
+    fps = 1.0 / config.control_dt if fps is None else float(fps)
+    plans = dict(plans or {})
+    for side in objects:
+        if side not in plans:
+            plans[side] = plan_grasp(robot, side)
+    setups = {side: sample_setup(catalog, objects[side], seed * 2 + (side == "right"), config)
+              for side in objects}
+    placements = {side: s.placement if randomise else Placement() for side, s in setups.items()}
+    postures = {}
+    for side, s in setups.items():
+        if randomise:
+            postures[side] = s.operator_posture
+        else:
+            hand = hand_spec(1.0 / fps)
+            postures[side] = hand.lower + 0.5 * (hand.upper - hand.lower)
+            postures[side][5] = THUMB_ROTATE_RAD
+    targets, phases = script(robot, {side: plans[side] for side in objects}, postures, fps, timing, arm_waypoints)
+    limiter = MotionLimiter(MotionLimits.from_robot(robot), fps, start=robot.neutral)
+    any_setup = next(iter(setups.values()))
+    scene = RobotGraspScene(robot, {side: catalog.get(objects[side]) for side in objects}, plans, placements,
+                            force_noise_g=any_setup.force_noise_g, angle_noise_rad=any_setup.angle_noise_rad,
+                            seed=any_setup.noise_seed)
+    try:
+        hands = {side: HandGrasp(scene, side, policy_factory(hand_spec(1.0 / fps)), vlm, config,
+                                 object_id=catalog.id_of(objects[side])) for side in objects}
+        n_sub = physics_steps(fps)
+        commands = np.empty_like(targets)
+        for k, target in enumerate(targets):
+            q = limiter.step(target)
+            for side, hg in hands.items():
+                q[scene.index[side]] = hg.command(q[scene.index[side]], k)
+            forces = scene.step(q, n_sub)
+            for side, hg in hands.items():
+                hg.observe(forces[side])
+            commands[k] = q
+            if on_frame is not None:
+                on_frame(k, q, scene)
+        verdicts = {side: hg.finish() for side, hg in hands.items()}
+        name = getattr(next(iter(hands.values())).policy, "name", "")
+    finally:
+        scene.close()
+    return SceneTrial(robot=robot.name, policy=name, seed=seed, verdicts=verdicts, q_command=commands,
+                      phases=phases)
+
+
+def run_scene_bench(robot, catalog: Catalog, object_ids: Sequence[str], policy_factory: Callable, vlm,
+                    trials: int = 10, fps: float | None = None, sides: Sequence[str] = SIDES,
+                    progress: Optional[Callable] = None) -> dict:
+    """Seeded trials per object with each hand in ``sides`` grasping its own copy of the object at once.
+
+    Returns:
+        ``{object id: {side: {"success": k, "trials": n, "held": k, "placed": k, "damaged": k,
+        "verdicts": [...]}}}``.
+    """
+    plans = {side: plan_grasp(robot, side) for side in sides}
+    arm_waypoints = {side: waypoints(robot, plans[side], ScriptTiming()) for side in sides}
+    table: dict = {}
+    for obj in object_ids:
+        row = {side: {"success": 0, "held": 0, "placed": 0, "damaged": 0, "trials": 0, "verdicts": []}
+               for side in sides}
+        for seed in range(trials):
+            result = run_scene_trial(robot, catalog, {side: obj for side in sides}, policy_factory, vlm, seed=seed,
+                                     fps=fps, plans=plans, arm_waypoints=arm_waypoints)
+            for side, v in result.verdicts.items():
+                cell = row[side]
+                cell["trials"] += 1
+                cell["success"] += int(v.success)
+                cell["held"] += int(v.held)
+                cell["placed"] += int(bool(v.placed))
+                cell["damaged"] += int(v.damaged)
+                cell["verdicts"].append(v.verdict)
+            if progress is not None:
+                progress()
+        table[catalog.id_of(obj)] = row
+    return table
