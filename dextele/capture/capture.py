@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dextele.capture.landmarks import LandmarkFilter, LandmarkSequence
-from dextele.capture.mediapipe_stages import AssembleStage, FrameSource, mediapipe_stages
+from dextele.capture.mediapipe_stages import AssembleStage, FrameSource, capture_settings, mediapipe_stages
 from dextele.capture.native_logs import native_log_filter
 from dextele.capture.pipeline import Pipeline
 from dextele.progress import advance, progress_bar
@@ -26,7 +26,7 @@ def landmarks_to_motion(arrays: dict, source: str):
 
 def run_capture(video=None, camera=None, output=None, landmarks_out=None, filter_params: dict | None = None,
                 max_frames: int | None = None, pipelined: bool = True, queue_size: int = 2,
-                split_mediapipe: bool = False) -> dict:
+                split_mediapipe: bool = False, capture_quality: str | None = None) -> dict:
     """Capture a clip and write it as motion v1 (and optionally the landmark arrays).
 
     Args:
@@ -39,6 +39,8 @@ def run_capture(video=None, camera=None, output=None, landmarks_out=None, filter
         pipelined: Pose and hands stages in their own threads.
         queue_size: Queue capacity between stages.
         split_mediapipe: Pose and Hands as two pipelined stages instead of one.
+        capture_quality: MediaPipe settings by name (:data:`~dextele.capture.mediapipe_stages.QUALITIES`;
+            None: ``full``). A capture reads every frame (no frame is dropped, also from a camera).
 
     Returns:
         ``{"input", "counts", "timings", "output", "landmarks_out"}``: detections per part (frames with
@@ -48,7 +50,8 @@ def run_capture(video=None, camera=None, output=None, landmarks_out=None, filter
 
     source = FrameSource(video=video, camera=camera, max_frames=max_frames)
     landmark_filter = LandmarkFilter(**filter_params) if filter_params is not None else None
-    stages = [*mediapipe_stages(split_mediapipe), AssembleStage(source.image_wh, landmark_filter)]
+    settings = capture_settings(capture_quality or "full", live=False)
+    stages = [*mediapipe_stages(split_mediapipe, settings), AssembleStage(source.image_wh, landmark_filter)]
     sequence = LandmarkSequence(source.fps, source.image_wh)
 
     def sink(packet) -> None:

@@ -30,17 +30,31 @@ def _pipeline_options(func):
                         help="Run the stages one after another in one thread (the baseline) instead of pipelined.")(func)
     func = click.option("--max-frames", type=click.IntRange(min=1), default=None, help="Stop after N frames.")(func)
     func = click.option("--split-mediapipe", is_flag=True,
-                        help="MediaPipe Pose and Hands as two pipelined stages (default: one stage).")(func)
+                        help="MediaPipe Pose and Hands as two pipelined stages (default: one stage; "
+                             "--capture-quality full only).")(func)
+    func = click.option("--capture-quality", type=click.Choice(["fast", "full"]), default=None,
+                        help="MediaPipe settings: fast (lite hand model on crops, pose and hands in two processes) "
+                             "or full (full models on the whole image). Default: fast for a live input "
+                             "(--camera, --video --realtime), full otherwise.")(func)
     return func
+
+
+def _check_quality(command: str, capture_quality, split_mediapipe) -> None:
+    if split_mediapipe and capture_quality == "fast":
+        raise CaptureOptionError(f"{command}: --split-mediapipe splits the in-process MediaPipe stages; "
+                                 "it needs --capture-quality full")
 
 
 def _print_timings(summary: dict) -> None:
     click.echo(f"{summary['frames']} frames in {summary['wall_s']:.2f} s: {summary['fps']:.1f} frames/s "
                f"({'pipelined' if summary['pipelined'] else 'sequential'}; bottleneck: {summary['bottleneck']})")
+    if summary.get("live"):
+        click.echo(f"  live input: {summary['captured']} frames captured, {summary['frames']} processed, "
+                   f"{summary['dropped_stale']} dropped as stale (the loop takes the newest frame)")
     for name, s in summary["stages_ms"].items():
         click.echo(f"  {name:<10} p50 {s['p50']:8.2f} ms  p95 {s['p95']:8.2f} ms  mean {s['mean']:8.2f} ms")
     lat = summary["latency_ms"]
-    click.echo(f"  {'latency':<10} p50 {lat['p50']:8.2f} ms  p95 {lat['p95']:8.2f} ms  (input -> output)")
+    click.echo(f"  {'latency':<10} p50 {lat['p50']:8.2f} ms  p95 {lat['p95']:8.2f} ms  (frame captured -> output)")
 
 
 @click.command("capture")
@@ -54,8 +68,8 @@ def _print_timings(summary: dict) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output (counts and per-stage timings).")
 @quiet_option
 @verbose_option
-def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, beta, split_mediapipe, max_frames,
-                sequential, queue_size, as_json) -> None:
+def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, beta, capture_quality, split_mediapipe,
+                max_frames, sequential, queue_size, as_json) -> None:
     """Capture human arm + hand motion from VIDEO or --camera N into a DexTele motion v1 file.
 
     MediaPipe Pose + Hands (the 'capture' extra), One-Euro filtering, hands assigned to the subject's
@@ -65,10 +79,11 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 
     if (video is None) == (camera is None):
         raise CaptureOptionError("capture: give exactly one input: a VIDEO file or --camera N")
+    _check_quality("capture", capture_quality, split_mediapipe)
     report = run_capture(video=video, camera=camera, output=output, landmarks_out=landmarks_out,
                          filter_params=None if no_filter else {"min_cutoff": min_cutoff, "beta": beta},
                          max_frames=max_frames, pipelined=not sequential, queue_size=queue_size,
-                         split_mediapipe=split_mediapipe)
+                         split_mediapipe=split_mediapipe, capture_quality=capture_quality)
     if as_json:
         echo_json(report)
         return
@@ -94,9 +109,11 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @click.option("--no-sim", is_flag=True, help="No MuJoCo simulation (capture -> robot command only).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Session trajectory .npz.")
 @click.option("--video-out", type=click.Path(dir_okay=False), default=None, help="Video of the simulated robot.")
-@click.option("--realtime", is_flag=True, help="Replay --motion/--video at its own frame rate (like a camera).")
+@click.option("--realtime", is_flag=True,
+              help="Play --motion/--video at its own frame rate, like a camera: the loop takes the newest frame "
+                   "and drops (counts) the ones it cannot keep up with.")
 @click.option("--loops", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Replay --motion this many times.")
+              help="Play --motion/--video this many times.")
 @_filter_options
 @_pipeline_options
 @no_limit_option
@@ -109,8 +126,8 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @quiet_option
 @verbose_option
 def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoint, grasp_policy, vlm, object_name,
-               no_sim, output, video_out, realtime, loops, no_filter, min_cutoff, beta, split_mediapipe, max_frames,
-               sequential, queue_size, no_limit, view, view_port, as_json) -> None:
+               no_sim, output, video_out, realtime, loops, no_filter, min_cutoff, beta, capture_quality,
+               split_mediapipe, max_frames, sequential, queue_size, no_limit, view, view_port, as_json) -> None:
     """Run the live loop: capture -> streaming retarget -> grasp policy -> simulated robot.
 
     Prints per-stage latency and overall frames/s; records the session (-o) and optionally a video.
@@ -124,6 +141,9 @@ def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoin
         raise CaptureOptionError("teleop: --vlm and --object need --grasp-policy NAME")
     if video_out and no_sim:
         raise CaptureOptionError("teleop: --video-out renders the simulation; drop --no-sim")
+    if motion_path is not None and capture_quality:
+        raise CaptureOptionError("teleop: --capture-quality sets MediaPipe for --video/--camera; --motion has none")
+    _check_quality("teleop", capture_quality, split_mediapipe)
     viewer = None
     if view:
         from dextele.robot import load_robot
@@ -137,7 +157,7 @@ def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoin
         output=output, video_out=video_out, realtime=realtime, loops=loops,
         filter_params=None if no_filter else {"min_cutoff": min_cutoff, "beta": beta},
         max_frames=max_frames, pipelined=not sequential, queue_size=queue_size, split_mediapipe=split_mediapipe,
-        limit=not no_limit, viewer=viewer)
+        limit=not no_limit, viewer=viewer, capture_quality=capture_quality)
     if viewer is not None:  # once the report is printed, serve the session until Ctrl-C
         click.get_current_context().call_on_close(lambda: _serve_until_interrupted(viewer))
     if as_json:

@@ -228,3 +228,105 @@ class LandmarkSequence:
         """Write the arrays (plus ``stats_json``) to ``path`` atomically."""
         stats = {**self.counts(), **(meta or {})}
         atomic_savez(path, **self.arrays(), stats_json=np.array(json.dumps(stats)))
+
+
+# --------------------------------------------------------------------------------------------------
+# hand regions of interest: where to run MediaPipe Hands on a crop instead of the whole image
+
+POSE_HAND_POINTS = {"left": (15, 17, 19, 21), "right": (16, 18, 20, 22)}  # wrist, pinky, index, thumb
+ROI_FROM_POSE = 4.0  # crop side = this x the largest wrist-to-hand-point distance of the pose
+ROI_FROM_HAND = 2.0  # crop side = this x the larger side of the hand landmarks' bounding box
+ROI_MIN_FRACTION = 0.2  # a crop is at least this x the image's shorter side
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned crop of an image, in whole pixels.
+
+    Attributes:
+        x0, y0: Top-left corner [px].
+        w, h: Width and height [px] (>= 1).
+    """
+
+    x0: int
+    y0: int
+    w: int
+    h: int
+
+    def crop(self, image: np.ndarray) -> np.ndarray:
+        """The box's pixels of ``image`` [H, W, C] -> [h, w, C] (a contiguous copy, as MediaPipe needs)."""
+        return np.ascontiguousarray(image[self.y0:self.y0 + self.h, self.x0:self.x0 + self.w])
+
+    def to_image(self, points: np.ndarray, image_wh: tuple[int, int]) -> np.ndarray:
+        """Landmarks normalised to the crop -> normalised to the whole image.
+
+        MediaPipe's image landmarks are x, y in [0, 1] of the image they were found in and a depth z on
+        the scale of x; so ``x_image = (x0 + x * w) / W``, ``y_image = (y0 + y * h) / H``,
+        ``z_image = z * w / W``.
+
+        Args:
+            points: [N, 3] normalised to the crop.
+            image_wh: Width and height of the whole image [px].
+
+        Returns:
+            [N, 3] normalised to the whole image.
+        """
+        W, H = image_wh
+        points = np.asarray(points, dtype=float)
+        return np.stack([(self.x0 + points[:, 0] * self.w) / W, (self.y0 + points[:, 1] * self.h) / H,
+                         points[:, 2] * self.w / W], axis=1)
+
+
+def square_box(center_px: np.ndarray, side_px: float, image_wh: tuple[int, int]) -> Box | None:
+    """A square of side ``side_px`` around ``center_px``, moved (not shrunk) to lie inside the image.
+
+    The side is at least :data:`ROI_MIN_FRACTION` of the image's shorter side and at most that side.
+
+    Returns:
+        The :class:`Box`, or None when the centre or side is not finite.
+    """
+    W, H = image_wh
+    if not (np.isfinite(center_px).all() and np.isfinite(side_px)):
+        return None
+    side = int(round(np.clip(side_px, ROI_MIN_FRACTION * min(W, H), min(W, H))))
+    x0 = int(np.clip(round(center_px[0] - side / 2), 0, W - side))
+    y0 = int(np.clip(round(center_px[1] - side / 2), 0, H - side))
+    return Box(x0, y0, side, side)
+
+
+def hand_box_from_pose(pose_image: np.ndarray, pose_visibility: np.ndarray, side: str,
+                       image_wh: tuple[int, int]) -> Box | None:
+    """Where a hand should be, from the pose: a square around the pose's wrist, pinky, index and thumb points.
+
+    Args:
+        pose_image: Pose image landmarks [33, 3] (normalised; NaN when no pose).
+        pose_visibility: [33].
+        side: ``"left"`` or ``"right"`` (the subject's).
+        image_wh: Image width and height [px].
+
+    Returns:
+        The crop, or None when the pose's wrist is not visible (<= 0.5) or outside the image.
+    """
+    wrist = POSE_HAND_POINTS[side][0]
+    if not np.nan_to_num(pose_visibility[wrist]) > VISIBLE:
+        return None
+    scale = np.array(image_wh, dtype=float)
+    pts = np.asarray(pose_image, dtype=float)[list(POSE_HAND_POINTS[side]), :2] * scale
+    if not np.isfinite(pts).all() or not (0 <= pts[0, 0] < scale[0] and 0 <= pts[0, 1] < scale[1]):
+        return None
+    reach = float(np.max(np.linalg.norm(pts[1:] - pts[0], axis=1)))
+    return square_box(pts.mean(axis=0), ROI_FROM_POSE * reach, image_wh)
+
+
+def hand_box_from_landmarks(hand_image: np.ndarray, image_wh: tuple[int, int]) -> Box | None:
+    """A square around a hand found in the previous frame: :data:`ROI_FROM_HAND` x its bounding box.
+
+    Args:
+        hand_image: Hand image landmarks [21, 3] normalised to the whole image.
+        image_wh: Image width and height [px].
+    """
+    pts = np.asarray(hand_image, dtype=float)[:, :2] * np.array(image_wh, dtype=float)
+    if not np.isfinite(pts).all():
+        return None
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    return square_box((lo + hi) / 2, ROI_FROM_HAND * float(np.max(hi - lo)), image_wh)

@@ -6,6 +6,12 @@ through bounded queues, so capture of frame k+1 overlaps retargeting of frame k.
 back-pressure (a slow stage slows the source instead of letting frames pile up) and keep the latency
 bounded.
 
+A *live* source (a camera, or a file played at its own rate) does not wait for the loop: the frames come
+when they come. ``Pipeline(..., live=True)`` reads such a source in its own thread into a
+:class:`NewestSlot` in front of the first stage: the loop always takes the newest frame, a frame not taken
+before the next one arrives is dropped (and counted), so the latency stays bounded by the loop's own
+time per frame instead of growing with a backlog.
+
 Threads rather than processes: the heavy work of every stage (MediaPipe graphs, torch, Pinocchio, MuJoCo)
 runs in C++ code that releases the GIL, so threads overlap on the machine's cores without pickling frames
 between processes.
@@ -37,9 +43,11 @@ class Packet:
 
     Attributes:
         index: Frame number at the source (0, 1, ...).
-        t_source: ``time.perf_counter()`` when the source produced it [s].
+        t_source: ``time.perf_counter()`` when the source produced it [s]: the frame's ``data["t_capture"]``
+            when the source stamps one (a camera frame's arrival), else when the source returned it.
         data: What the stages read and add, by key (e.g. ``"image"``, ``"motion"``, ``"q"``).
         timings_ms: Processing time of each stage for this frame, by stage name [ms].
+        t_done: ``time.perf_counter()`` when it reached the sink [s].
     """
 
     index: int
@@ -96,6 +104,9 @@ class RunResult:
         stage_ms: Per stage, the processing time of every frame [ms].
         latency_ms: Per frame, source to sink [ms] (includes queue waits).
         pipelined: Whether stages ran in their own threads.
+        captured: Frames the source produced.
+        dropped_stale: Frames of a live source replaced by a newer one before the loop took them.
+        live: Whether the source was read as a live source (:class:`NewestSlot`).
     """
 
     frames: int
@@ -104,6 +115,9 @@ class RunResult:
     stage_ms: dict[str, list[float]]
     latency_ms: list[float]
     pipelined: bool
+    captured: int = 0
+    dropped_stale: int = 0
+    live: bool = False
 
     @property
     def fps(self) -> float:
@@ -113,20 +127,16 @@ class RunResult:
         return (self.frames - 1) / self.wall_s
 
     def summary(self) -> dict[str, Any]:
-        """JSON-ready figures: fps, and per stage / end to end p50, p95 and mean [ms]."""
-
-        def stats(values: list[float]) -> dict[str, float]:
-            if not values:
-                return {"p50": float("nan"), "p95": float("nan"), "mean": float("nan")}
-            arr = np.asarray(values, dtype=float)
-            return {"p50": round(float(np.percentile(arr, 50)), 3), "p95": round(float(np.percentile(arr, 95)), 3),
-                    "mean": round(float(arr.mean()), 3)}
-
+        """JSON-ready figures: frames captured / at the sink / dropped, fps, and per stage and end to end
+        (capture time stamp -> sink) p50, p95 and mean [ms]."""
         stage_stats = {name: stats(values) for name, values in self.stage_ms.items()}
         busiest = max(stage_stats, key=lambda n: stage_stats[n]["mean"]) if stage_stats else None
         return {
             "frames": self.frames,
+            "captured": self.captured,
             "dropped": self.dropped,
+            "dropped_stale": self.dropped_stale,
+            "live": self.live,
             "wall_s": round(self.wall_s, 4),
             "fps": round(self.fps, 2),
             "pipelined": self.pipelined,
@@ -135,6 +145,55 @@ class RunResult:
             "bottleneck": busiest,
             "latency_ms": stats(self.latency_ms),
         }
+
+
+def stats(values) -> dict[str, float]:
+    """p50, p95 (linear interpolation between order statistics, numpy's default) and mean of ``values``,
+    rounded to 3 decimals; NaN for no values."""
+    if len(values) == 0:
+        return {"p50": float("nan"), "p95": float("nan"), "mean": float("nan")}
+    arr = np.asarray(values, dtype=float)
+    return {"p50": round(float(np.percentile(arr, 50)), 3), "p95": round(float(np.percentile(arr, 95)), 3),
+            "mean": round(float(arr.mean()), 3)}
+
+
+class NewestSlot:
+    """A mailbox for one item where the newest wins: :meth:`put` never waits and replaces an item nobody
+    took yet (counted in :attr:`dropped`); :meth:`get` waits for an item.
+
+    Attributes:
+        dropped: Items replaced before anyone took them.
+        put_count: Items put.
+    """
+
+    def __init__(self):
+        self._ready = threading.Condition()
+        self._item: Any = None
+        self._full = False
+        self.dropped = 0
+        self.put_count = 0
+
+    def put(self, item: Any, timeout: float | None = None) -> None:
+        """Leave ``item`` for the next :meth:`get`, replacing an untaken one (``timeout`` is ignored: a
+        put never waits; the argument keeps the signature of :meth:`queue.Queue.put`)."""
+        with self._ready:
+            if self._full:
+                self.dropped += 1
+            self._item, self._full = item, True
+            self.put_count += 1
+            self._ready.notify()
+
+    def get(self, timeout: float | None = None) -> Any:
+        """Take the item, waiting up to ``timeout`` [s] (None: forever).
+
+        Raises:
+            queue.Empty: nothing arrived in time.
+        """
+        with self._ready:
+            if not self._ready.wait_for(lambda: self._full, timeout=timeout):
+                raise queue.Empty
+            item, self._item, self._full = self._item, None, False
+            return item
 
 
 class PipelineError(DexTeleError):
@@ -150,10 +209,13 @@ class Pipeline:
     Args:
         stages: The stages, in order.
         queue_size: Capacity of each queue between two threads (>= 1). Small keeps latency low.
-        pipelined: False runs every stage in the caller's thread, one frame at a time (the baseline).
+        pipelined: False runs every stage in one thread, one frame at a time (the baseline).
+        live: Read the source in a thread of its own into a :class:`NewestSlot` in front of the first
+            stage (module docstring); the source starts once every stage is open. Sequential and live, the
+            stages run one after another in a single thread behind the slot.
     """
 
-    def __init__(self, stages: list[Stage], queue_size: int = 2, pipelined: bool = True):
+    def __init__(self, stages: list[Stage], queue_size: int = 2, pipelined: bool = True, live: bool = False):
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
         names = [s.name for s in stages]
@@ -162,6 +224,7 @@ class Pipeline:
         self.stages = stages
         self.queue_size = queue_size
         self.pipelined = pipelined
+        self.live = live
 
     def run(self, source: Iterable[dict[str, Any]], sink: Callable[[Packet], None] | None = None,
             source_name: str = "source") -> RunResult:
@@ -185,7 +248,7 @@ class Pipeline:
         stage_ms: dict[str, list[float]] = {source_name: [], **{s.name: [] for s in self.stages}}
         if any(s.name == source_name for s in self.stages):
             raise ValueError(f"a stage is called {source_name!r} like the source")
-        counters = {"frames": 0, "dropped": 0, "t_first": None, "t_last": None}
+        counters = {"frames": 0, "dropped": 0, "captured": 0, "stale": 0, "t_first": None, "t_last": None}
         latency: list[float] = []
 
         def finish(packet: Packet) -> None:
@@ -209,16 +272,21 @@ class Pipeline:
                 except Exception as exc:
                     raise _StageFailure(source_name, index, exc) from exc
                 t1 = time.perf_counter()
+                t_source = float(data.get("t_capture", t0))
                 if counters["t_first"] is None:
-                    counters["t_first"] = t0
-                packet = Packet(index=index, t_source=t0, data=data)
+                    counters["t_first"] = t_source
+                counters["captured"] += 1
+                packet = Packet(index=index, t_source=t_source, data=data)
                 packet.timings_ms[source_name] = (t1 - t0) * 1e3
                 index += 1
                 yield packet
 
         try:
-            if self.pipelined:
-                self._run_threads(produce(), finish, counters)
+            if self.live:
+                groups = [[s] for s in self.stages] if self.pipelined or not self.stages else [self.stages]
+                self._run_threads(produce(), finish, counters, groups, live=True)
+            elif self.pipelined:
+                self._run_threads(produce(), finish, counters, [[s] for s in self.stages])
             else:
                 self._run_sequential(produce(), finish, counters)
         except _StageFailure as failure:
@@ -232,7 +300,8 @@ class Pipeline:
         if counters["t_first"] is not None and counters["t_last"] is not None:
             wall = counters["t_last"] - counters["t_first"]
         return RunResult(frames=counters["frames"], dropped=counters["dropped"], wall_s=wall,
-                         stage_ms=stage_ms, latency_ms=latency, pipelined=self.pipelined)
+                         stage_ms=stage_ms, latency_ms=latency, pipelined=self.pipelined,
+                         captured=counters["captured"], dropped_stale=counters["stale"], live=self.live)
 
     # ------------------------------------------------------------------------------------------------
     def _run_sequential(self, packets: Iterable[Packet], finish, counters) -> None:
@@ -254,13 +323,18 @@ class Pipeline:
             for stage in opened:
                 stage.close()
 
-    def _run_threads(self, packets: Iterable[Packet], finish, counters) -> None:
+    def _run_threads(self, packets: Iterable[Packet], finish, counters, groups: list[list[Stage]],
+                     live: bool = False) -> None:
+        """One thread for the source and one per group of stages (a group runs its stages in order)."""
         stop = threading.Event()
+        all_open = threading.Event()
+        opened_groups = [0]
         failures: list[_StageFailure] = []
         lock = threading.Lock()
-        queues = [queue.Queue(maxsize=self.queue_size) for _ in range(len(self.stages) + 1)]
+        first: queue.Queue | NewestSlot = NewestSlot() if live else queue.Queue(maxsize=self.queue_size)
+        queues = [first] + [queue.Queue(maxsize=self.queue_size) for _ in groups]
 
-        def put(q: queue.Queue, item) -> bool:
+        def put(q, item) -> bool:
             """Blocking put that gives up when the run is being stopped."""
             while not stop.is_set():
                 try:
@@ -277,6 +351,10 @@ class Pipeline:
 
         def source_worker() -> None:
             try:
+                if live:  # a live source starts when the loop can take frames
+                    while not all_open.wait(0.05):
+                        if stop.is_set():
+                            return
                 for packet in packets:
                     if not put(queues[0], packet):
                         return
@@ -284,13 +362,23 @@ class Pipeline:
                 fail(failure)
             finally:
                 put(queues[0], _END)
+                if live:
+                    counters["stale"] = first.dropped
 
-        def stage_worker(i: int, stage: Stage) -> None:
+        def stage_worker(i: int, group: list[Stage]) -> None:
             inbox, outbox = queues[i], queues[i + 1]
-            opened = False
+            opened: list[Stage] = []
             try:
-                stage.open()
-                opened = True
+                for stage in group:
+                    try:
+                        stage.open()
+                    except Exception as exc:
+                        raise _StageFailure(stage.name, -1, exc) from exc
+                    opened.append(stage)
+                with lock:
+                    opened_groups[0] += 1
+                    if opened_groups[0] == len(groups):
+                        all_open.set()
                 while True:
                     try:
                         item = inbox.get(timeout=0.05)
@@ -300,28 +388,30 @@ class Pipeline:
                         continue
                     if item is _END:
                         return
-                    out = _timed(stage, item)
-                    if out is None:
-                        with lock:
-                            counters["dropped"] += 1
-                        continue
-                    if not put(outbox, out):
+                    out = item
+                    for stage in group:
+                        out = _timed(stage, out)
+                        if out is None:
+                            with lock:
+                                counters["dropped"] += 1
+                            break
+                    if out is not None and not put(outbox, out):
                         return
             except _StageFailure as failure:
                 fail(failure)
-            except Exception as exc:  # open() failed
-                fail(_StageFailure(stage.name, -1, exc))
             finally:
-                if opened:
+                for stage in opened:
                     try:
                         stage.close()
                     except Exception as exc:
                         fail(_StageFailure(stage.name, -1, exc))
                 put(outbox, _END)
 
+        if not groups:
+            all_open.set()
         threads = [threading.Thread(target=source_worker, name="dextele-source", daemon=True)]
-        threads += [threading.Thread(target=stage_worker, args=(i, s), name=f"dextele-{s.name}", daemon=True)
-                    for i, s in enumerate(self.stages)]
+        threads += [threading.Thread(target=stage_worker, args=(i, g), name=f"dextele-{g[0].name}", daemon=True)
+                    for i, g in enumerate(groups)]
         for thread in threads:
             thread.start()
         try:

@@ -31,8 +31,9 @@ class MotionReplaySource:
     Args:
         motion: The clip (:class:`dextele.motion.Motion`).
         max_frames: Stop after this many frames (None: the whole clip).
-        realtime: Release frame k no earlier than ``k / fps`` seconds after the first (like a camera);
-            False releases frames as fast as the loop takes them (throughput measurement).
+        realtime: Release frame k at ``k / fps`` seconds after the first, time-stamped then, like a camera
+            (a live source: the loop drops what it cannot keep up with); False releases frames as fast as
+            the loop takes them (throughput measurement).
         loops: Play the clip this many times in a row (a longer session from a short clip).
     """
 
@@ -42,7 +43,7 @@ class MotionReplaySource:
         self.max_frames = max_frames
         self.realtime = realtime
         self.loops = max(1, int(loops))
-        self.live = False
+        self.live = bool(realtime)
 
     def __len__(self) -> int:
         n = self.motion.T * self.loops
@@ -51,11 +52,11 @@ class MotionReplaySource:
     def __iter__(self) -> Iterator[dict[str, Any]]:
         t0 = time.perf_counter()
         for k in range(len(self)):
-            if self.realtime:
-                delay = t0 + k / self.fps - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
-            yield {"motion": self.motion.frame(k % self.motion.T), "t": k / self.fps}
+            frame = {"motion": self.motion.frame(k % self.motion.T), "t": k / self.fps}
+            if self.realtime:  # frame k is due k / fps after the first, as from a camera
+                frame["t_capture"] = t0 + k / self.fps
+                time.sleep(max(0.0, frame["t_capture"] - time.perf_counter()))
+            yield frame
 
 
 class RetargetStage(Stage):
@@ -245,12 +246,16 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                checkpoint=None, grasp_policy=None, vlm=None, object_name=None, sim=True, output=None,
                video_out=None, realtime=False, loops=1, filter_params: dict | None = None,
                max_frames: int | None = None, pipelined: bool = True, queue_size: int = 2,
-               retargeter=None, split_mediapipe: bool = False, limit: bool = True, viewer=None) -> dict:
+               retargeter=None, split_mediapipe: bool = False, limit: bool = True, viewer=None,
+               capture_quality: str | None = None) -> dict:
     """Assemble and run one teleoperation session (see ``dextele teleop --help`` for the options).
 
     ``retargeter`` (an object with ``step(frame)`` and ``reset()``) replaces the registry lookup of
     ``method`` (API use: a retargeter already built, or one that is not a registered plugin).
     ``split_mediapipe`` runs MediaPipe Pose and Hands as two pipelined stages instead of one.
+    ``capture_quality`` names the MediaPipe settings (:data:`~dextele.capture.mediapipe_stages.QUALITIES`;
+    None: ``fast`` for a live source, ``full`` otherwise). A live source (a camera, ``realtime``) feeds the
+    loop through a newest-frame slot: frames the loop cannot keep up with are dropped and counted.
     Every command passes the motion limiter (:mod:`dextele.retarget.limiter`), starting from the robot's
     neutral pose, so the first frames ramp there; ``limit=False`` is for research only.
     ``viewer`` (a :class:`dextele.viewer.Viewer` of the same robot) shows every frame live (:class:`ViewerStage`)
@@ -270,12 +275,16 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
         source = MotionReplaySource(load_motion(motion_path), max_frames=max_frames, realtime=realtime, loops=loops)
         input_name, source_name, fps = str(motion_path), "replay", source.fps
     else:
-        from dextele.capture.mediapipe_stages import AssembleStage, FrameSource, mediapipe_stages
+        from dextele.capture.mediapipe_stages import AssembleStage, FrameSource, capture_settings, mediapipe_stages
 
-        source = FrameSource(video=video, camera=camera, max_frames=max_frames)
+        source = FrameSource(video=video, camera=camera, max_frames=max_frames, realtime=realtime, loops=loops)
         input_name, source_name, fps = source.name, "read", source.fps
         one_euro = OneEuroParams(**filter_params) if filter_params is not None else None
-        stages += [*mediapipe_stages(split_mediapipe), AssembleStage(source.image_wh, None),
+        settings = capture_settings(capture_quality or ("full" if split_mediapipe else None), source.live)
+        if split_mediapipe and settings.parallel:
+            raise TeleopInputError("teleop: --split-mediapipe splits the in-process MediaPipe stages; "
+                                   "it needs --capture-quality full")
+        stages += [*mediapipe_stages(split_mediapipe, settings), AssembleStage(source.image_wh, None),
                    LandmarksToMotionStage(fps, source.image_wh, source.name, one_euro=one_euro)]
     robot_obj = load_robot(robot, robot_paths)
     options = {"checkpoint": checkpoint} if checkpoint else {}
@@ -311,7 +320,7 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
 
     total = len(source) if motion_path is not None else source.frame_count
     with progress_bar(total, "teleop"), native_log_filter(None if motion_path is None else False):
-        result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined).run(
+        result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined, live=source.live).run(
             source, sink=sink, source_name=source_name)
     for stage in stages:
         finish = getattr(stage, "finish", None)
