@@ -24,6 +24,13 @@ def dextele(*args):
      "Error: teleop: --vlm and --object need --grasp-policy NAME"),
     (["teleop", "--robot", "twoarm", "--motion", "a.npz", "--no-sim", "--video-out", "x.mp4"],
      "Error: teleop: --video-out renders the simulation; drop --no-sim"),
+    (["teleop", "--robot", "twoarm", "--motion", "a.npz", "--capture-quality", "fast"],
+     "Error: teleop: --capture-quality sets MediaPipe for --video/--camera; --motion has none"),
+    (["teleop", "--robot", "twoarm", "--video", "a.mp4", "--realtime", "--capture-quality", "fast",
+      "--split-mediapipe"],
+     "Error: teleop: --split-mediapipe splits the in-process MediaPipe stages; it needs --capture-quality full"),
+    (["capture", "a.mp4", "-o", "m.npz", "--capture-quality", "fast", "--split-mediapipe"],
+     "Error: capture: --split-mediapipe splits the in-process MediaPipe stages; it needs --capture-quality full"),
 ])
 def test_bad_options_exit_2_with_one_line(tmp_path, args, message):
     result = subprocess.run([sys.executable, "-m", "dextele.cli", *args], capture_output=True, text=True,

@@ -31,15 +31,22 @@ class WorkerError(DexTeleError):
     """A MediaPipe worker process failed, died, or did not answer in time."""
 
 
-def _worker_main(kind: str, settings: CaptureSettings, conn) -> None:
+def mediapipe_estimator(kind: str, settings: CaptureSettings):
+    """The estimator a worker runs: a :class:`PoseEstimator` (``kind == "pose"``, called as
+    ``estimator(image)``) or a :class:`HandEstimator` (``"hands"``, called as ``estimator(image, pose)``)."""
+    return PoseEstimator(settings) if kind == "pose" else HandEstimator(settings)
+
+
+def _worker_main(kind: str, settings: CaptureSettings, make_estimator, conn) -> None:
     """A worker's loop: build the estimator, then answer ``(shm_name, shape, pose)`` messages until None.
 
-    Answers ``("ready",)`` once, then per frame ``("ok", result, compute_ms)``; on an error
+    Answers ``("ready",)`` once, then per frame ``("ok", result, compute_ms, cpu_ms)`` (wall time, and CPU
+    time of the whole worker process, all MediaPipe's threads, [ms]); on an error
     ``("error", "Type: message")`` and stops.
     """
     blocks: dict[str, shared_memory.SharedMemory] = {}
     try:
-        estimator = PoseEstimator(settings) if kind == "pose" else HandEstimator(settings)
+        estimator = make_estimator(kind, settings)
         conn.send(("ready",))
         while True:
             message = conn.recv()
@@ -49,11 +56,13 @@ def _worker_main(kind: str, settings: CaptureSettings, conn) -> None:
             if name not in blocks:
                 blocks[name] = shared_memory.SharedMemory(name=name)
             image = np.ndarray(shape, dtype=np.uint8, buffer=blocks[name].buf)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             result = estimator(image) if kind == "pose" else estimator(image, pose)
             del image
-            conn.send(("ok", result, (time.perf_counter() - t0) * 1e3))
-        estimator.close()
+            conn.send(("ok", result, (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3))
+        close = getattr(estimator, "close", None)
+        if close is not None:
+            close()
     except Exception as exc:  # reported to the stage, which raises it in the loop's thread
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
     finally:
@@ -66,16 +75,22 @@ class ParallelPoseHandsStage(Stage):
 
     Args:
         settings: The MediaPipe settings both workers use.
+        estimator: ``(kind, settings) -> estimator`` that each worker calls once (kind ``"pose"`` or
+            ``"hands"``; a module-level function, as it is sent to the worker process): default
+            :func:`mediapipe_estimator`.
 
     Attributes:
         worker_ms: Per worker (``"pose"``, ``"hands"``), its compute time of every frame [ms].
+        worker_cpu_ms: Per worker, its process's CPU time of every frame (all threads) [ms].
     """
 
     name = "mediapipe"
 
-    def __init__(self, settings: CaptureSettings = CaptureSettings(parallel=True)):
+    def __init__(self, settings: CaptureSettings = CaptureSettings(parallel=True), estimator=mediapipe_estimator):
         self.settings = settings
+        self.make_estimator = estimator
         self.worker_ms: dict[str, list[float]] = {"pose": [], "hands": []}
+        self.worker_cpu_ms: dict[str, list[float]] = {"pose": [], "hands": []}
         self._procs: dict = {}
         self._conns: dict = {}
         self._block: shared_memory.SharedMemory | None = None
@@ -84,7 +99,7 @@ class ParallelPoseHandsStage(Stage):
         context = multiprocessing.get_context("spawn")
         for kind in ("pose", "hands"):
             parent, child = context.Pipe()
-            proc = context.Process(target=_worker_main, args=(kind, self.settings, child),
+            proc = context.Process(target=_worker_main, args=(kind, self.settings, self.make_estimator, child),
                                    name=f"dextele-{kind}", daemon=True)
             proc.start()
             child.close()
@@ -119,6 +134,7 @@ class ParallelPoseHandsStage(Stage):
             raise WorkerError(f"mediapipe {kind} worker: {message[1]}")
         if message[0] == "ok":
             self.worker_ms[kind].append(message[2])
+            self.worker_cpu_ms[kind].append(message[3])
             return message[1]
         return None
 
