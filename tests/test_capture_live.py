@@ -95,12 +95,16 @@ class Lockstep:
         return Slow()
 
 
-@pytest.mark.parametrize("pipelined", [True, False])
-def test_a_live_source_drops_and_counts_what_the_loop_cannot_keep_up_with(pipelined):
+@pytest.mark.parametrize("pipelined, slow_last", [(True, False), (False, False), (True, True)])
+def test_a_live_source_drops_and_counts_what_the_loop_cannot_keep_up_with(pipelined, slow_last):
+    """Slow last: with one frame in flight (queue_size=1) the fast first stage takes no new frame while the
+    slow stage holds one, so the same frames are dropped at the slot (none piles up between the stages)."""
     loop = Lockstep(20, stall={3: 5, 10: 2})
     seen = []
-    stages = [loop.stage(), FunctionStage("after", lambda d: None)]
-    result = Pipeline(stages, pipelined=pipelined, live=True).run(loop.source(), sink=lambda p: seen.append(p))
+    stages = [loop.stage(), FunctionStage("other", lambda d: None)]
+    stages = stages[::-1] if slow_last else stages
+    result = Pipeline(stages, pipelined=pipelined, live=True, queue_size=1 if slow_last else 2).run(
+        loop.source(), sink=lambda p: seen.append(p))
     expected = [0, 1, 2, 3, 8, 9, 10, 12, 13, 14, 15, 16, 17, 18, 19]
     assert [p.data["k"] for p in seen] == expected
     assert [p.index for p in seen] == expected  # the index is the source's frame number

@@ -25,7 +25,8 @@ def _filter_options(func):
 
 def _pipeline_options(func):
     func = click.option("--queue-size", type=click.IntRange(min=1), default=2, show_default=True,
-                        help="Capacity of each queue between pipelined stages.")(func)
+                        help="Capacity of each queue between pipelined stages; for a live input also the most "
+                             "frames in flight.")(func)
     func = click.option("--sequential", is_flag=True,
                         help="Run the stages one after another in one thread (the baseline) instead of pipelined.")(func)
     func = click.option("--max-frames", type=click.IntRange(min=1), default=None, help="Stop after N frames.")(func)

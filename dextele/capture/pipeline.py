@@ -10,7 +10,9 @@ A *live* source (a camera, or a file played at its own rate) does not wait for t
 when they come. ``Pipeline(..., live=True)`` reads such a source in its own thread into a
 :class:`NewestSlot` in front of the first stage: the loop always takes the newest frame, a frame not taken
 before the next one arrives is dropped (and counted), so the latency stays bounded by the loop's own
-time per frame instead of growing with a backlog.
+time per frame instead of growing with a backlog. The first stage takes a frame from the slot only while
+fewer than ``queue_size`` frames are between it and the sink, so a backlog cannot build up behind a slow
+later stage either.
 
 Threads rather than processes: the heavy work of every stage (MediaPipe graphs, torch, Pinocchio, MuJoCo)
 runs in C++ code that releases the GIL, so threads overlap on the machine's cores without pickling frames
@@ -208,7 +210,9 @@ class Pipeline:
 
     Args:
         stages: The stages, in order.
-        queue_size: Capacity of each queue between two threads (>= 1). Small keeps latency low.
+        queue_size: Capacity of each queue between two threads (>= 1). Small keeps latency low. Live,
+            also the most frames between the slot and the sink: the first stage takes a new frame only
+            when fewer are in flight, so a slow stage further down cannot build a backlog either.
         pipelined: False runs every stage in one thread, one frame at a time (the baseline).
         live: Read the source in a thread of its own into a :class:`NewestSlot` in front of the first
             stage (module docstring); the source starts once every stage is open. Sequential and live, the
@@ -333,6 +337,7 @@ class Pipeline:
         lock = threading.Lock()
         first: queue.Queue | NewestSlot = NewestSlot() if live else queue.Queue(maxsize=self.queue_size)
         queues = [first] + [queue.Queue(maxsize=self.queue_size) for _ in groups]
+        in_flight = threading.Semaphore(self.queue_size)  # live: frames between the slot and the sink
 
         def put(q, item) -> bool:
             """Blocking put that gives up when the run is being stopped."""
@@ -368,6 +373,8 @@ class Pipeline:
         def stage_worker(i: int, group: list[Stage]) -> None:
             inbox, outbox = queues[i], queues[i + 1]
             opened: list[Stage] = []
+            gated = live and i == 0
+            holding = False
             try:
                 for stage in group:
                     try:
@@ -380,12 +387,19 @@ class Pipeline:
                     if opened_groups[0] == len(groups):
                         all_open.set()
                 while True:
+                    if gated and not holding:  # a permit per frame in flight, returned at the sink
+                        if not in_flight.acquire(timeout=0.05):
+                            if stop.is_set():
+                                return
+                            continue
+                        holding = True
                     try:
                         item = inbox.get(timeout=0.05)
                     except queue.Empty:
                         if stop.is_set():
                             return
                         continue
+                    holding = False
                     if item is _END:
                         return
                     out = item
@@ -394,6 +408,8 @@ class Pipeline:
                         if out is None:
                             with lock:
                                 counters["dropped"] += 1
+                            if live:
+                                in_flight.release()
                             break
                     if out is not None and not put(outbox, out):
                         return
@@ -430,6 +446,8 @@ class Pipeline:
                 except Exception as exc:
                     fail(_StageFailure("sink", item.index, exc))
                     break
+                if live:
+                    in_flight.release()
         finally:
             stop.set()
             for thread in threads:
