@@ -46,7 +46,8 @@ SETTINGS = {
     "lite-hands": CaptureSettings(hand_complexity=0, parallel=True),
     "lite-640": CaptureSettings(hand_complexity=0, max_side=640, parallel=True),
     "roi": CaptureSettings(hand_roi=True, parallel=True),
-    "fast-pose2": CaptureSettings(hand_complexity=0, max_side=640, hand_roi=True, parallel=True, pose_every=2),
+    "lite-roi-640": CaptureSettings(hand_complexity=0, max_side=640, hand_roi=True, parallel=True),
+    "roi-pose2": CaptureSettings(hand_roi=True, parallel=True, pose_every=2),
 }
 WRISTS = (15, 16)
 

@@ -34,7 +34,7 @@ def _pipeline_options(func):
                         help="MediaPipe Pose and Hands as two pipelined stages (default: one stage; "
                              "--capture-quality full only).")(func)
     func = click.option("--capture-quality", type=click.Choice(["fast", "full"]), default=None,
-                        help="MediaPipe settings: fast (lite hand model on crops, pose and hands in two processes) "
+                        help="MediaPipe settings: fast (hands on crops around each hand, pose and hands in two processes) "
                              "or full (full models on the whole image). Default: fast for a live input "
                              "(--camera, --video --realtime), full otherwise.")(func)
     return func

@@ -146,7 +146,7 @@ class CaptureSettings:
 
 QUALITIES = {
     "full": CaptureSettings(),
-    "fast": CaptureSettings(hand_complexity=0, max_side=640, hand_roi=True, parallel=True),
+    "fast": CaptureSettings(hand_roi=True, parallel=True),
 }
 """The named settings of ``--capture-quality``: ``full`` (the reference: full models on the whole image,
 one process) and ``fast`` (the live default; measured against ``full`` in docs/capture-and-teleop.md)."""
