@@ -33,6 +33,7 @@ LAZY_COMMANDS = {
     "teleop": "dextele.capture.cli:teleop_cmd",
     "demo": "dextele.demo:demo_cmd",
     "view": "dextele.viewer:view_cmd",
+    "replay": "dextele.record.commands:replay_cmd",
 }
 
 

@@ -94,6 +94,9 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @click.option("--no-sim", is_flag=True, help="No MuJoCo simulation (capture -> robot command only).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Session trajectory .npz.")
 @click.option("--video-out", type=click.Path(dir_okay=False), default=None, help="Video of the simulated robot.")
+@click.option("--record", "record_dir", type=click.Path(file_okay=False), default=None,
+              help="Append the session as an episode of the LeRobot dataset in this folder (record extra).")
+@click.option("--task", default=None, help="Task text of the recorded episode (default: 'teleoperation').")
 @click.option("--realtime", is_flag=True, help="Replay --motion/--video at its own frame rate (like a camera).")
 @click.option("--loops", type=click.IntRange(min=1), default=1, show_default=True,
               help="Replay --motion this many times.")
@@ -109,8 +112,8 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @quiet_option
 @verbose_option
 def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoint, grasp_policy, vlm, object_name,
-               no_sim, output, video_out, realtime, loops, no_filter, min_cutoff, beta, split_mediapipe, max_frames,
-               sequential, queue_size, no_limit, view, view_port, as_json) -> None:
+               no_sim, output, video_out, record_dir, task, realtime, loops, no_filter, min_cutoff, beta,
+               split_mediapipe, max_frames, sequential, queue_size, no_limit, view, view_port, as_json) -> None:
     """Run the live loop: capture -> streaming retarget -> grasp policy -> simulated robot.
 
     Prints per-stage latency and overall frames/s; records the session (-o) and optionally a video.
@@ -137,7 +140,7 @@ def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoin
         output=output, video_out=video_out, realtime=realtime, loops=loops,
         filter_params=None if no_filter else {"min_cutoff": min_cutoff, "beta": beta},
         max_frames=max_frames, pipelined=not sequential, queue_size=queue_size, split_mediapipe=split_mediapipe,
-        limit=not no_limit, viewer=viewer)
+        limit=not no_limit, viewer=viewer, record=record_dir, task=task)
     if viewer is not None:  # once the report is printed, serve the session until Ctrl-C
         click.get_current_context().call_on_close(lambda: _serve_until_interrupted(viewer))
     if as_json:
@@ -155,6 +158,10 @@ def teleop_cmd(video, camera, motion_path, robot, robot_paths, method, checkpoin
     for path in (output, video_out):
         if path:
             click.echo(f"wrote {path}")
+    if report.get("record"):
+        rec = report["record"]
+        click.echo(f"recorded episode {rec['episode_index']} ({rec['frames']} frames) into {rec['root']}: "
+                   f"{rec['total_episodes']} episodes, {rec['total_frames']} frames")
 
 
 def _serve_until_interrupted(viewer) -> None:

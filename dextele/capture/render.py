@@ -53,11 +53,14 @@ def _columns(traj: Trajectory, robot, source: Path) -> np.ndarray:
     return np.clip(q, robot.limits[:, 0], robot.limits[:, 1])
 
 
-def video_writer(path: os.PathLike | str, fps: float):
-    """An imageio writer for ``path`` by its suffix: ``.gif`` (Pillow) or ``.mp4`` (H.264, imageio-ffmpeg).
+def video_writer(path: os.PathLike | str, fps: float, keyframe_interval: int | None = None):
+    """An imageio writer for ``path`` by its suffix: ``.gif`` (Pillow) or ``.mp4`` (H.264, yuv420p,
+    imageio-ffmpeg).
 
     Use as a context manager and ``append_data(image)`` each [H, W, 3] uint8 frame; pair it with
-    :func:`dextele.io.atomic_path` (which keeps the suffix) for an atomic video file.
+    :func:`dextele.io.atomic_path` (which keeps the suffix) for an atomic video file. ``keyframe_interval``
+    (``.mp4``): a key frame every that many frames (small values make seeking to any frame fast, as a
+    dataset reader does; default: the encoder's).
 
     Raises:
         InputError: an unknown suffix.
@@ -70,8 +73,9 @@ def video_writer(path: os.PathLike | str, fps: float):
     if suffix == ".gif":
         return iio.get_writer(path, format="GIF-PIL", mode="I", duration=1000.0 / fps, loop=0)
     require("imageio_ffmpeg", "sim")
+    extra = ["-g", str(int(keyframe_interval))] if keyframe_interval else []
     return iio.get_writer(path, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=7,
-                          macro_block_size=2, ffmpeg_log_level="error")
+                          macro_block_size=2, ffmpeg_log_level="error", output_params=extra)
 
 
 def skeleton_segments(targets, t: int):

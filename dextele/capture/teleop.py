@@ -245,7 +245,8 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                checkpoint=None, grasp_policy=None, vlm=None, object_name=None, sim=True, output=None,
                video_out=None, realtime=False, loops=1, filter_params: dict | None = None,
                max_frames: int | None = None, pipelined: bool = True, queue_size: int = 2,
-               retargeter=None, split_mediapipe: bool = False, limit: bool = True, viewer=None) -> dict:
+               retargeter=None, split_mediapipe: bool = False, limit: bool = True, viewer=None,
+               record=None, task: str | None = None) -> dict:
     """Assemble and run one teleoperation session (see ``dextele teleop --help`` for the options).
 
     ``retargeter`` (an object with ``step(frame)`` and ``reset()``) replaces the registry lookup of
@@ -255,9 +256,11 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
     neutral pose, so the first frames ramp there; ``limit=False`` is for research only.
     ``viewer`` (a :class:`dextele.viewer.Viewer` of the same robot) shows every frame live (:class:`ViewerStage`)
     and, once the loop ends, holds the recorded session on a timeline (:func:`replay_session`).
+    ``record`` (a folder) appends the session, with the scene camera when the robot is simulated, as the next
+    episode of a LeRobot dataset there (:class:`dextele.record.writer.EpisodeRecorder`, task text ``task``).
 
     Returns:
-        ``{"input", "robot", "method", "grasp_policy", "timings", "metrics", "output", "video_out"}``;
+        ``{"input", "robot", "method", "grasp_policy", "timings", "metrics", "output", "video_out", "record"}``;
         ``timings`` is :meth:`RunResult.summary` (fps, per-stage p50/p95/mean [ms], bottleneck, latency).
     """
     from dextele.capture.pipeline import Pipeline
@@ -295,6 +298,10 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
 
         stages += make_robot_stages(robot_obj, fps=fps, grasp_policy=grasp_policy, vlm=vlm,
                                     object_name=object_name, video_out=video_out)
+        if record is not None:
+            from dextele.record.camera import SceneCameraStage
+
+            stages.append(SceneCameraStage(robot_obj))
 
     if viewer is not None:
         if viewer.robot.name != robot_obj.name:
@@ -302,17 +309,29 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                                    f"{robot_obj.name}, the robot of this session")
         stages.append(ViewerStage(viewer))
     recorder = SessionRecorder(robot_obj, method_name, fps)
+    episode = None
+    if record is not None:
+        from dextele.record.writer import EpisodeRecorder
+
+        episode = EpisodeRecorder(record, robot_obj, fps, task=task)
     from dextele.capture.native_logs import native_log_filter
     from dextele.progress import advance, progress_bar
 
     def sink(packet: Packet) -> None:
         recorder(packet)
+        if episode is not None:
+            episode(packet)
         advance()
 
     total = len(source) if motion_path is not None else source.frame_count
-    with progress_bar(total, "teleop"), native_log_filter(None if motion_path is None else False):
-        result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined).run(
-            source, sink=sink, source_name=source_name)
+    try:
+        with progress_bar(total, "teleop"), native_log_filter(None if motion_path is None else False):
+            result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined).run(
+                source, sink=sink, source_name=source_name)
+    except BaseException:
+        if episode is not None:
+            episode.discard()
+        raise
     for stage in stages:
         finish = getattr(stage, "finish", None)
         if finish is not None:
@@ -328,9 +347,13 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
     if output:
         recorder.save(output, result, metrics=metrics, extra_meta={
             "input": input_name, "grasp": grasp, "vlm": vlm})
+    recorded = None
+    if episode is not None:
+        recorded = episode.save({"input": input_name, "method": method_name, "grasp_policy": grasp_policy,
+                                 "grasp": grasp, "vlm": vlm, "metrics": metrics, "timings": result.summary()})
     return {"input": input_name, "robot": robot_obj.name, "method": method_name, "grasp_policy": grasp_policy,
             "grasp": grasp, "timings": result.summary(), "metrics": metrics, "output": output,
-            "video_out": video_out}
+            "video_out": video_out, "record": recorded}
 
 
 class ViewerStage(Stage):
