@@ -62,3 +62,12 @@ def test_checkpoint_keys():
 
     state = torch.load(bundled_checkpoint("yumi.pt"), map_location="cpu", weights_only=True)
     assert table_keys("Retargeting checkpoint") == set(state)
+
+
+def test_recorded_dataset_features():
+    pytest.importorskip("pyarrow")
+    from dextele.record import layout
+    from dextele.robot.parts.inspire_hand import ACTUATORS
+
+    expected = set(layout.frame_features(["j"], list(ACTUATORS))) | set(layout.INDEX_FEATURES) | {layout.SCENE_KEY}
+    assert table_keys("Recorded demonstrations") == expected

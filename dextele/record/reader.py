@@ -39,7 +39,7 @@ class RecordedDataset:
         self.info = load_info(self.root)
         self.features: dict[str, dict] = self.info["features"]
         self.fps = int(self.info["fps"])
-        self.tasks = read_tasks(self.root) if self.info["total_tasks"] else []
+        self.tasks = read_tasks(self.root)[:self.info["total_tasks"]] if self.info["total_tasks"] else []
         if len(self.tasks) != self.info["total_tasks"]:
             raise DatasetError(f"{self.root / L.TASKS_PATH}: {len(self.tasks)} tasks; info.json total_tasks is "
                                f"{self.info['total_tasks']}")

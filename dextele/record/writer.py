@@ -209,7 +209,7 @@ class EpisodeRecorder:
         episode = info["total_episodes"]
         start, T = info["total_frames"], len(self)
         _remove_uncounted(self.root, episode, video)
-        tasks = read_tasks(self.root) if info["total_tasks"] else []
+        tasks = read_tasks(self.root)[:info["total_tasks"]] if info["total_tasks"] else []  # a killed append's left out
         if self.task not in tasks:
             tasks.append(self.task)
         frame_index = np.arange(T)
