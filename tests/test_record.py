@@ -242,16 +242,17 @@ def _packets(robot, T, seed=0):
     return out
 
 
-def _record(root, robot, packets, **kw):
+def _record(root, robot, packets, session=None, **kw):
     recorder = EpisodeRecorder(root, robot, 30.0, **kw)
     for p in packets:
         recorder(p)
-    return recorder.save({"method": "test"})
+    return recorder.save(session or {"method": "test"})
 
 
 def test_two_hand_packets_round_trip(tmp_path, yumi):
     packets = _packets(yumi, 5)
-    report = _record(tmp_path / "d", yumi, packets)
+    session = {"method": "test", "grasp": {"verdict": "held", "first_contact_frame": 2}}
+    report = _record(tmp_path / "d", yumi, packets, session)
     assert report == {"root": str(tmp_path / "d"), "episode_index": 0, "frames": 5, "total_episodes": 1,
                       "total_frames": 5}
     dataset = open_dataset(tmp_path / "d")
@@ -268,7 +269,10 @@ def test_two_hand_packets_round_trip(tmp_path, yumi):
                                       np.array([h["target_force_g"] for h in hands], dtype=np.float32))
     assert dataset.events(0) == [{"side": "right", "event": "first_contact", "target_force_g": 270.0,
                                   "frame_index": 2}]
-    assert dataset.session(0) == {"method": "test"}
+    assert dataset.session(0) == session
+    text = CliRunner().invoke(cli, ["replay", str(tmp_path / "d")]).output.splitlines()
+    assert text[-2:] == ["  episode 0: 5 frames (0.17 s), task 'teleoperation', 1 events, grasp held (first contact "
+                         "at frame 2)", "    frame 2: right first_contact (target_force_g=270.0)"]
     stats = json.loads((tmp_path / "d/meta/stats.json").read_text())
     # target force measured on frames 2-4 of the right hand only: NaN frames are left out of its statistics
     assert stats["grasp.target_force_g.right"]["mean"] == [270.0]

@@ -30,6 +30,8 @@ def summary_lines(summary: dict) -> list[str]:
              else "  camera: none"]
     for e in summary["episodes"]:
         verdict = f", grasp {e['verdict']}" if e["verdict"] else ""
+        if e["first_contact_frame"] is not None:
+            verdict += f" (first contact at frame {e['first_contact_frame']})"
         lines.append(f"  episode {e['episode_index']}: {e['frames']} frames ({e['seconds']:.2f} s), "
                      f"task {e['task']!r}, {len(e['events'])} events{verdict}")
         for event in e["events"]:

@@ -143,13 +143,14 @@ class RecordedDataset:
 
     def summary(self) -> dict:
         """``{"root", "codebase_version", "robot_type", "fps", "joints", "total_episodes", "total_frames", "video",
-        "features", "episodes": [{"episode_index", "frames", "seconds", "task", "events", "verdict"}]}``."""
+        "features", "episodes": [{"episode_index", "frames", "seconds", "task", "events", "verdict",
+        "first_contact_frame"}]}`` (the grasp's verdict and first contact from the session's row, None without one)."""
         episodes = []
         for k, row in enumerate(self.episodes):
             grasp = self.session(k).get("grasp") or {}
             episodes.append({"episode_index": k, "frames": row["length"], "seconds": row["length"] / self.fps,
                              "task": (row.get("tasks") or [""])[0], "events": self.events(k),
-                             "verdict": grasp.get("verdict")})
+                             "verdict": grasp.get("verdict"), "first_contact_frame": grasp.get("first_contact_frame")})
         video = self.features.get(L.SCENE_KEY)
         return {"root": str(self.root), "codebase_version": self.info["codebase_version"],
                 "robot_type": self.info.get("robot_type"), "fps": self.fps, "joints": self.joint_names,
