@@ -384,3 +384,39 @@ def test_replay_of_a_missing_folder(tmp_path):
 
 def test_rounded_fps_is_within_one_percent(tmp_path, yumi):
     assert EpisodeRecorder(tmp_path / "f", yumi, 30.2).fps == 30
+
+
+def test_replay_view_puts_the_episode_on_the_timeline(tmp_path, yumi, monkeypatch):
+    import dextele.viewer as viewer_module
+
+    packets = _packets(yumi, 4)
+    _record(tmp_path / "d", yumi, packets)
+    shown = {}
+
+    class FakeViewer:
+        url = "http://127.0.0.1:0"
+
+        def __init__(self, robot, port, title):
+            shown.update(robot=robot.name, port=port, title=title)
+
+        def close(self):
+            shown["closed"] = True
+
+    class FakePlayer:
+        def __init__(self, viewer, q, fps, figures):
+            self.T, self.fps = len(q), fps
+            shown.update(q=q, fps=fps, figures=figures)
+
+        def stop(self):
+            pass
+
+    monkeypatch.setattr(viewer_module, "Viewer", FakeViewer)
+    monkeypatch.setattr(viewer_module, "TrajectoryPlayer", FakePlayer)
+    monkeypatch.setattr(viewer_module, "serve_until_interrupted", lambda close: close())
+    result = CliRunner().invoke(cli, ["replay", str(tmp_path / "d"), "--view", "--port", "8123"])
+    assert result.exit_code == 0, result.output
+    assert "viewer: http://127.0.0.1:0  (episode 0: 4 frames at 30 fps; Ctrl-C to stop)" in result.output
+    assert (shown["robot"], shown["port"], shown["fps"], shown["closed"]) == ("yumi", 8123, 30.0, True)
+    np.testing.assert_array_equal(shown["q"], np.stack([p.data["q_command"] for p in packets]).astype(np.float32))
+    np.testing.assert_array_equal(shown["figures"]["hand_force"],
+                                  np.stack([p.data["hands"]["right"]["force"] for p in packets]).astype(np.float32))

@@ -3,7 +3,8 @@
 Every step is a :class:`~dextele.capture.pipeline.Stage`; :func:`build_stages` chains them for the chosen
 input, and :class:`SessionRecorder` is the sink that keeps what the session produced and writes it as a
 trajectory file (docs/retargeting.md: ``robot``, ``method``, ``fps``, ``joint_names``, ``q``, ``metrics``, plus
-the session's own keys, see :meth:`SessionRecorder.save`).
+the session's own keys, see :meth:`SessionRecorder.save`); with ``record``, a second sink
+(:class:`dextele.record.writer.EpisodeRecorder`) appends the session to a LeRobot dataset.
 
 Inputs: a video file or a camera (through MediaPipe, the ``capture`` extra), or a motion file replayed
 frame by frame as if it were live (``--motion``; no MediaPipe needed).
