@@ -65,7 +65,6 @@ def test_checkpoint_keys():
 
 
 def test_recorded_dataset_features():
-    pytest.importorskip("pyarrow")
     from dextele.record import layout
     from dextele.robot.parts.inspire_hand import ACTUATORS
 
