@@ -3,7 +3,8 @@
 Every step is a :class:`~dextele.capture.pipeline.Stage`; :func:`build_stages` chains them for the chosen
 input, and :class:`SessionRecorder` is the sink that keeps what the session produced and writes it as a
 trajectory file (docs/retargeting.md: ``robot``, ``method``, ``fps``, ``joint_names``, ``q``, ``metrics``, plus
-the session's own keys, see :meth:`SessionRecorder.save`).
+the session's own keys, see :meth:`SessionRecorder.save`); with ``record``, a second sink
+(:class:`dextele.record.writer.EpisodeRecorder`) appends the session to a LeRobot dataset.
 
 Inputs: a video file or a camera (through MediaPipe, the ``capture`` extra), or a motion file replayed
 frame by frame as if it were live (``--motion``; no MediaPipe needed).
@@ -314,7 +315,7 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                max_frames: int | None = None, pipelined: bool = True, queue_size: int = 2,
                retargeter=None, split_mediapipe: bool = False, limit: bool = True, viewer=None,
                capture_quality: str | None = None, scripted: bool = False, hands=("left", "right"),
-               seed: int = 0) -> dict:
+               seed: int = 0, record=None, task: str | None = None) -> dict:
     """Assemble and run one teleoperation session (see ``dextele teleop --help`` for the options).
 
     ``retargeter`` (an object with ``step(frame)`` and ``reset()``) replaces the registry lookup of
@@ -330,9 +331,11 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
     ``scripted`` replaces the human input by the scripted reach-grasp-lift-place session of ``hands``
     (:class:`ScriptedSource`, ``seed`` draws the operator's grasp postures); with a grasp policy each hand in
     ``hands`` grasps its own object in the robot's scene.
+    ``record`` (a folder) appends the session, with the scene camera when the robot is simulated, as the next
+    episode of a LeRobot dataset there (:class:`dextele.record.writer.EpisodeRecorder`, task text ``task``).
 
     Returns:
-        ``{"input", "robot", "method", "grasp_policy", "timings", "metrics", "output", "video_out"}``;
+        ``{"input", "robot", "method", "grasp_policy", "timings", "metrics", "output", "video_out", "record"}``;
         ``timings`` is :meth:`RunResult.summary` (fps, per-stage p50/p95/mean [ms], bottleneck, latency).
     """
     from dextele.capture.pipeline import Pipeline
@@ -378,7 +381,8 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
         from dextele.capture.robot_stage import make_robot_stages
 
         stages += make_robot_stages(robot_obj, fps=fps, grasp_policy=grasp_policy, vlm=vlm,
-                                    object_name=object_name, video_out=video_out, sides=hands)
+                                    object_name=object_name, video_out=video_out, sides=hands,
+                                    render=record is not None)
 
     if viewer is not None:
         if viewer.robot.name != robot_obj.name:
@@ -386,17 +390,29 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                                    f"{robot_obj.name}, the robot of this session")
         stages.append(ViewerStage(viewer))
     recorder = SessionRecorder(robot_obj, method_name, fps)
+    episode = None
+    if record is not None:
+        from dextele.record.writer import EpisodeRecorder
+
+        episode = EpisodeRecorder(record, robot_obj, fps, task=task)
     from dextele.capture.native_logs import native_log_filter
     from dextele.progress import advance, progress_bar
 
     def sink(packet: Packet) -> None:
         recorder(packet)
+        if episode is not None:
+            episode(packet)
         advance()
 
     total = len(source) if motion_path is not None or scripted else source.frame_count
-    with progress_bar(total, "teleop"), native_log_filter(None if motion_path is None else False):
-        result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined, live=source.live).run(
-            source, sink=sink, source_name=source_name)
+    try:
+        with progress_bar(total, "teleop"), native_log_filter(None if motion_path is None else False):
+            result = Pipeline(stages, queue_size=queue_size, pipelined=pipelined, live=source.live).run(
+                source, sink=sink, source_name=source_name)
+    except BaseException:
+        if episode is not None:
+            episode.discard()
+        raise
     for stage in stages:
         finish = getattr(stage, "finish", None)
         if finish is not None:
@@ -409,9 +425,13 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
     if output:
         recorder.save(output, result, metrics=metrics, extra_meta={
             "input": input_name, "grasp": grasp, "vlm": vlm})
+    recorded = None
+    if episode is not None:
+        recorded = episode.save({"input": input_name, "method": method_name, "grasp_policy": grasp_policy,
+                                 "grasp": grasp, "vlm": vlm, "metrics": metrics, "timings": result.summary()})
     return {"input": input_name, "robot": robot_obj.name, "method": method_name, "grasp_policy": grasp_policy,
             "grasp": grasp, "timings": result.summary(), "metrics": metrics, "output": output,
-            "video_out": video_out}
+            "video_out": video_out, "record": recorded}
 
 
 class ViewerStage(Stage):
