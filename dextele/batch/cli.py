@@ -8,6 +8,7 @@ import click
 
 from dextele.cli import echo_json, no_limit_option, robot_path_option
 from dextele.errors import InputError
+from dextele.motion.cli import axes_option
 
 #: defaults of the chunking options [frames]
 CHUNK_FRAMES = 1800
@@ -25,6 +26,7 @@ def jobs_option(func):
 
 @click.command("batch")
 @click.argument("inputs", nargs=-1, required=True)
+@axes_option
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder: OUT/<robot>/<method>/<input path>.npz, and the manifest.")
 @click.option("--robot", "robot_names", multiple=True, required=True,
@@ -48,7 +50,7 @@ def jobs_option(func):
 @no_limit_option
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable summary.")
-def batch_cmd(inputs, out_dir, robot_names, robot_paths, methods, checkpoint, jobs, ray_address, chunk_frames,
+def batch_cmd(inputs, axes, out_dir, robot_names, robot_paths, methods, checkpoint, jobs, ray_address, chunk_frames,
               overlap, threads, manifest_path, force, no_limit, quiet, as_json) -> None:
     """Retarget every motion file under INPUTS (files, folders, globs) onto every --robot with every --method.
 
@@ -84,7 +86,7 @@ def batch_cmd(inputs, out_dir, robot_names, robot_paths, methods, checkpoint, jo
     try:
         if chunk_frames == "auto":  # split only when whole files cannot keep every worker busy
             chunk_frames = CHUNK_FRAMES if len(files) * len(setups) < executor.workers else 0
-        items = plan(files, setups, out, int(chunk_frames), overlap)
+        items = plan(files, setups, out, int(chunk_frames), overlap, axes=axes)
         result = run_items(items, executor, overlap, resume=not force, progress=not quiet and not as_json)
     finally:
         executor.shutdown()

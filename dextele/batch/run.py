@@ -54,6 +54,7 @@ class Item:
         output: Trajectory file, or output folder for a multi-clip input.
         key: Hash of everything the output depends on.
         frames: Frames of a DexTele motion file (from its header), None for other formats.
+        axes: The ``--axes`` source axes of a non-DexTele input, or None.
     """
 
     source: Path
@@ -63,6 +64,7 @@ class Item:
     key: str
     frames: int | None = None
     chunks: list[tuple[int, int]] = field(default_factory=list)
+    axes: str | None = None
 
     @property
     def multi(self) -> bool:
@@ -71,7 +73,8 @@ class Item:
     def row(self) -> dict:
         """The manifest fields known before the item runs."""
         return {"input": str(self.source), "rel": self.rel.as_posix(), "robot": self.setup.robot_name,
-                "method": self.setup.method, "key": self.key, "version": __version__}
+                "method": self.setup.method, "key": self.key, "version": __version__} | (
+                    {"axes": self.axes} if self.axes else {})
 
 
 # --------------------------------------------------------------------------------------------------
@@ -158,8 +161,9 @@ def chunk_spans(frames: int, chunk_frames: int) -> list[tuple[int, int]]:
 
 
 def plan(files: list[tuple[Path, Path]], setups: list[MethodSetup], out: Path, chunk_frames: int = 0,
-         overlap: int = 0) -> list[Item]:
-    """Every (file, setup) item with its output path, key and chunks (``chunk_frames`` 0: none).
+         overlap: int = 0, axes: str | None = None) -> list[Item]:
+    """Every (file, setup) item with its output path, key and chunks (``chunk_frames`` 0: none; ``axes``: the
+    inputs' ``--axes``, part of the key).
 
     Raises:
         InputError: two inputs would write the same output.
@@ -177,8 +181,9 @@ def plan(files: list[tuple[Path, Path]], setups: list[MethodSetup], out: Path, c
             owners[output] = source
             chunks = chunk_spans(frames, chunk_frames) if frames else [(0, 0)]
             split = len(chunks) > 1  # an unsplit output does not depend on the chunking options
-            options = {"chunks": chunks if split else None, "overlap": overlap if split else None}
-            items.append(Item(source, rel, setup, output, item_key(digest, setup, options), frames, chunks))
+            options = {"chunks": chunks if split else None, "overlap": overlap if split else None} | (
+                {"axes": axes} if axes else {})  # keys of runs without --axes stay as they were
+            items.append(Item(source, rel, setup, output, item_key(digest, setup, options), frames, chunks, axes))
     return items
 
 
@@ -204,14 +209,14 @@ def finished_rows(item: Item) -> list[dict] | None:
 _last_clips: tuple[tuple, list] | None = None
 
 
-def _clips(source: Path) -> list:
+def _clips(source: Path, axes: str | None) -> list:
     global _last_clips
     from dextele.retarget.runner import load_clips
 
     stat = source.stat()
-    tag = (str(source), stat.st_size, stat.st_mtime_ns)
+    tag = (str(source), stat.st_size, stat.st_mtime_ns, axes)
     if _last_clips is None or _last_clips[0] != tag:
-        _last_clips = (tag, load_clips([source]))
+        _last_clips = (tag, load_clips([source], axes=axes))
     return _last_clips[1]
 
 
@@ -239,7 +244,7 @@ def run_file(setup_key: str, source: str, output: str, multi: bool, item_row: di
     start = time.perf_counter()
     try:
         robot, rt = loaded(setup_key)
-        clips = _clips(Path(source))
+        clips = _clips(Path(source), item_row.get("axes"))
         if not multi and len(clips) != 1:
             raise InputError(f"{source}: holds {len(clips)} clips; expected one")
         rows = []
@@ -259,14 +264,15 @@ def run_file(setup_key: str, source: str, output: str, multi: bool, item_row: di
         return [_error_row(item_row | {"clip": None}, exc)]
 
 
-def run_chunk(setup_key: str, source: str, a: int, b: int, overlap: int) -> tuple[np.ndarray, float]:
-    """The method's output (before the motion limiter) for frames ``[a, b)`` of a one-clip file, from a run
-    over ``[a - overlap, b + overlap)``; and the seconds it took."""
+def run_chunk(setup_key: str, source: str, a: int, b: int, overlap: int,
+              axes: str | None = None) -> tuple[np.ndarray, float]:
+    """The method's output (before the motion limiter) for frames ``[a, b)`` of a one-clip file (read with
+    ``axes``), from a run over ``[a - overlap, b + overlap)``; and the seconds it took."""
     from dextele.retarget.limiter import LimitedRetargeter
 
     start = time.perf_counter()
     _, rt = loaded(setup_key)
-    (_, motion), = _clips(Path(source))
+    (_, motion), = _clips(Path(source), axes)
     lo, hi = max(0, a - overlap), min(motion.T, b + overlap)
     method = rt.method if isinstance(rt, LimitedRetargeter) else rt
     raw = np.asarray(method.retarget(motion.slice(lo, hi)), dtype=float)
@@ -282,7 +288,7 @@ def finish_chunks(setup_key: str, source: str, output: str, item_row: dict, raws
     start = time.perf_counter()
     try:
         robot, rt = loaded(setup_key)
-        (name, motion), = _clips(Path(source))
+        (name, motion), = _clips(Path(source), item_row.get("axes"))
         raw = np.vstack(raws)
         if raw.shape[0] != motion.T:
             raise DexTeleError(f"{source}: chunks hold {raw.shape[0]} frames; expected {motion.T}")
@@ -347,7 +353,8 @@ def run_items(items: list[Item], executor, overlap: int, resume: bool = True, pr
             bars[i] = tqdm(total=item.frames, desc=f"{item.rel} {item.setup.method}", unit="frame", leave=False,
                            disable=show, dynamic_ncols=True)
             for c, (a, b) in enumerate(item.chunks):
-                futures[executor.submit(run_chunk, item.setup.key, str(item.source), a, b, overlap)] = ("chunk", i, c)
+                futures[executor.submit(run_chunk, item.setup.key, str(item.source), a, b, overlap,
+                                        item.axes)] = ("chunk", i, c)
         else:
             futures[executor.submit(run_file, item.setup.key, str(item.source), str(item.output), item.multi,
                                     item.row())] = ("file", i, None)

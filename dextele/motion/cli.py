@@ -9,6 +9,24 @@ import click
 from dextele.cli import echo_json
 
 
+def _check_axes(ctx, param, value):
+    """``--axes``: validated on parsing (one line naming the option, the value and what is expected)."""
+    if value is not None:
+        from dextele.motion.axes import axes_text, parse_axes
+
+        value = axes_text(parse_axes(value))
+    return value
+
+
+def axes_option(func):
+    """``--axes A,B,C``: the source's axes for DexTele's x (forward), y (left), z (up) (docs/formats.md,
+    "Source axes"), for readers of other layouts."""
+    return click.option("--axes", default=None, metavar="A,B,C", callback=_check_axes,
+                        help="Source axes of a non-DexTele input, for DexTele's x (forward), y (left), z (up) in "
+                             "turn, e.g. -z,x,-y (camera facing the person), z,x,y (y up) or x,y,z (z up); "
+                             "default: the reader's own (docs/formats.md, 'Source axes').")(func)
+
+
 @click.group("motion")
 def motion_group() -> None:
     """Human motion clips (DexTele motion v1): synth, info, plot, convert."""
@@ -45,14 +63,15 @@ def synth_cmd(seconds, fps, seed, noise, dropout, height, output, as_json) -> No
 
 @motion_group.command("info")
 @click.argument("file", type=click.Path(dir_okay=False))
+@axes_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-def info_cmd(file, as_json) -> None:
+def info_cmd(file, axes, as_json) -> None:
     """Frames, fps, duration, missing frames per part and ranges of a motion file (motion v1 or any layout a
     registered reader takes; a file of several clips: each)."""
     from dextele.motion.summary import summarise
     from dextele.retarget.runner import load_clips
 
-    clips = dict(load_clips([file], condition=False))  # as read, so it can say what conditioning would repair
+    clips = dict(load_clips([file], condition=False, axes=axes))  # as read, so it can say what conditioning would repair
     if len(clips) > 1:
         summaries = {name: summarise(m) for name, m in clips.items()}
         if as_json:
@@ -107,21 +126,22 @@ def plot_cmd(file, output, n_frames, axes) -> None:
 @click.argument("source", type=click.Path(exists=True, dir_okay=False))
 @click.option("--from", "kind", default="auto", show_default=True, metavar="auto|READER",
               help="Input layout, a registered reader (built in: sign = Sign-dataset HDF5, mediapipe = MediaPipe "
-                   "landmarks .npz, bvh, hand-joints = a 21-joint hand pickle or .npy [T, 21, 3], dexycb = the "
-                   "DexYCB pickle; `dextele plugins` lists all); auto picks by extension and content.")
+                   "landmarks .npz, bvh, grab = a GRAB-style MANO pickle, hand-joints = a 21-joint hand pickle or "
+                   ".npy [T, 21, 3], dexycb = the DexYCB pickle; `dextele plugins` lists all); auto picks by extension and content.")
 @click.option("-o", "--output", type=click.Path(), required=True,
               help="Output .npz (for Sign HDF5: a folder, one <word>.npz per sign word).")
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Frame rate [Hz] for inputs that do not record one.")
 @click.option("--side", type=click.Choice(["left", "right"]), default="right", show_default=True,
               help="Which hand a hand-only input is.")
+@axes_option
 @click.option("--json", "as_json", is_flag=True, help="Print what was written as JSON.")
-def convert_cmd(source, kind, output, fps, side, as_json) -> None:
+def convert_cmd(source, kind, output, fps, side, axes, as_json) -> None:
     """Convert another layout into DexTele motion v1 files."""
     from dextele.motion import save_motion
     from dextele.motion.readers import read_any
 
-    clips = read_any(source, kind=kind, fps=fps, side=side)
+    clips = read_any(source, kind=kind, fps=fps, side=side, axes=axes)
     written = []
     if len(clips) == 1 and not Path(output).is_dir() and str(output).endswith(".npz"):
         (name, motion), = clips.items()

@@ -19,6 +19,7 @@ import numpy as np
 from dextele.errors import MotionError, require
 from dextele.io import (NUMPY_BUFFER_GLOBALS, DisallowedGlobal, max_input_bytes, over_cap, read_npy, read_npz,
                         unpickle_allowed)
+from dextele.motion.axes import axes_text, is_left_handed, parse_axes, points_to_torso_axes, rotations_to_torso_axes
 from dextele.motion.conditioning import condition_motion, fill_gaps as _fill_gaps
 from dextele.motion.format import FPS_RANGE, SIDES, Motion, check_coordinates
 from dextele.motion.rotations import quat_to_matrix, rot_x, rot_y, rot_z
@@ -72,7 +73,8 @@ SIGN_PARTS = {"up": 0, "fr": 1, "hd": 2}
 SIGN_UNIT_M = 0.01
 
 
-def read_sign_h5(path: os.PathLike | str, fps: float = 30.0, glove_frame: str = "hd") -> dict[str, Motion]:
+def read_sign_h5(path: os.PathLike | str, fps: float = 30.0, glove_frame: str = "hd",
+                 axes: np.ndarray | None = None) -> dict[str, Motion]:
     """Read a Sign-dataset HDF5 file: one clip per sign word (HDF5 group).
 
     Layout per group: ``{l,r}_{up,fr,hd}_pos`` [T, 3] shoulder, elbow, wrist [cm]; ``{l,r}_{up,fr,hd}_quat``
@@ -90,11 +92,14 @@ def read_sign_h5(path: os.PathLike | str, fps: float = 30.0, glove_frame: str = 
       geometry: the finger whose knuckle is nearest the thumb base is the index, the farthest the pinky;
     * the sensors' orientations ``*_quat`` are not copied: segment frames are recomputed from the points
       (``docs/frames.md``), so they follow DexTele's convention.
+    * ``axes`` (``--axes``) replaces the assumed source axes: the arm points and the placed glove points are
+      re-expressed in DexTele's axes first (:mod:`dextele.motion.axes`), then turned as above.
 
     Args:
         path: The HDF5 file.
         fps: Frame rate [Hz] (the files do not record one; recorded in ``meta.fps_assumed``).
         glove_frame: ``hd`` or ``torso`` (see above).
+        axes: [3, 3] ``R_torso_src`` of the source's axes, or None for x forward, y left, z up.
 
     Returns:
         ``{word: Motion}`` in file order.
@@ -133,15 +138,18 @@ def read_sign_h5(path: os.PathLike | str, fps: float = 30.0, glove_frame: str = 
                     raise MotionError(f"{path}: {word}/{k}: {len(data[k])} frames, {need[0]} {T}; expected the "
                                       f"same T >= 1 in every dataset")
                 check_coordinates(data[k] * SIGN_UNIT_M, f"{path}: {word}", k)
-            out[word] = _sign_clip(path, word, data, _fps(fps, path), glove_frame)
+            out[word] = _sign_clip(path, word, data, _fps(fps, path), glove_frame, axes)
     if not out:
         raise MotionError(f"{path}: no sign-word groups; expected one HDF5 group per word")
     return out
 
 
-def _sign_clip(path: Path, word: str, data: dict, fps: float, glove_frame: str) -> Motion:
+def _sign_clip(path: Path, word: str, data: dict, fps: float, glove_frame: str,
+               axes: np.ndarray | None) -> Motion:
     cm = SIGN_UNIT_M
-    arm = {s: np.stack([data[f"{s[0]}_{p}_pos"] for p in SIGN_PARTS], axis=1) * cm for s in SIDES}
+    M = np.eye(3) if axes is None else axes
+    arm_src = {s: np.stack([data[f"{s[0]}_{p}_pos"] for p in SIGN_PARTS], axis=1) * cm for s in SIDES}
+    arm = {s: points_to_torso_axes(arm_src[s], M) for s in SIDES}
     mid = (arm["left"][:, 0] + arm["right"][:, 0]) / 2
     line = arm["left"][:, 0] - arm["right"][:, 0]
     yaw = np.arctan2(-line[:, 0], line[:, 1])  # turns the shoulder line onto +y
@@ -158,9 +166,9 @@ def _sign_clip(path: Path, word: str, data: dict, fps: float, glove_frame: str) 
             glove = np.einsum("tij,tpj->tpi", R_src_hd, glove)
         elif glove_frame != "torso":
             raise MotionError(f"{path}: glove_frame: {glove_frame!r}; expected 'hd' or 'torso'")
-        hand_src = arm[side][:, 2:3] + _glove_to_21(glove)
-        hand_t[side] = _to_torso(hand_src, mid, R_src_torso)
-    meta = {"source": "sign-h5", "file": str(path), "word": word, "fps_assumed": fps,
+        hand_src = arm_src[side][:, 2:3] + _glove_to_21(glove)
+        hand_t[side] = _to_torso(points_to_torso_axes(hand_src, M), mid, R_src_torso)
+    meta = {"source": "sign-h5", "file": str(path), "word": word, "fps_assumed": fps, "axes": axes_text(M),
             "inferred": "DIP joints at 0.6 of PIP->tip; glove finger order from geometry"}
     return _assemble(fps, meta, arm_t, hand_t)
 
@@ -290,7 +298,8 @@ _BVH_ALIASES = {"LeftShoulder": ("LeftShoulder", "LeftArm", "LeftUpperArm", "l_s
                 "RightWrist": ("RightWrist", "RightHand", "r_wrist")}
 
 
-def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y") -> Motion:
+def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y",
+             axes: np.ndarray | None = None) -> Motion:
     """Read arm joints from a BVH file (hands missing).
 
     The skeleton's rest pose is assumed to be a T-pose with the palms down and the source axes with
@@ -299,10 +308,15 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y") ->
     rotation (rest: fingers along the arm, palm down). Joint names: Xsens/Mixamo style (``LeftShoulder`` or
     ``LeftArm``, ``LeftElbow``/``LeftForeArm``, ``LeftWrist``/``LeftHand``).
 
+    ``axes`` (``--axes``) replaces ``up_axis``: the joint positions and rotations are re-expressed in DexTele's
+    axes (:mod:`dextele.motion.axes`) and z is up. As the torso faces where the shoulders say, only the up axis
+    of the map changes the result (and its handedness, for a left-handed source).
+
     Args:
         path: The ``.bvh``.
         unit: Metres per BVH unit (default centimetres).
         up_axis: ``x``, ``y`` or ``z``.
+        axes: [3, 3] ``R_torso_src`` of the source's axes, or None for ``up_axis``.
     """
     path = Path(path)
     names, parents, offsets, channels, frame_time, motion = _parse_bvh(path)
@@ -311,6 +325,8 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y") ->
         pos, rot = _bvh_fk(parents, offsets, channels, motion)
         pos = pos * unit
     check_coordinates(pos, str(path), "joint positions")
+    if axes is not None:
+        pos, rot, up_axis = points_to_torso_axes(pos, axes), rotations_to_torso_axes(rot, axes), "z"
     idx = {}
     for key, aliases in _BVH_ALIASES.items():
         found = [names.index(a) for a in aliases if a in names]
@@ -336,7 +352,8 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y") ->
         R_world_hand = rot[:, idx[BVH_ARM_NAMES[side][2]]] @ R_rest
         R_hand[side] = np.einsum("tji,tjk->tik", R, R_world_hand)
         hand[side] = np.full((T, 21, 3), np.nan)
-    meta = {"source": "bvh", "file": str(path), "unit_m": unit, "joints": {s: list(BVH_ARM_NAMES[s]) for s in SIDES}}
+    meta = {"source": "bvh", "file": str(path), "unit_m": unit, "joints": {s: list(BVH_ARM_NAMES[s]) for s in SIDES},
+            "up": up_axis if axes is None else f"axes {axes_text(axes)}"}
     return _assemble(fps, meta, arm, hand, R_hand)
 
 
@@ -449,7 +466,7 @@ def motion_from_hand_joints(joints: np.ndarray, fps: float, side: str = "right",
         joints: [T, 21, 3] points [m].
         fps: Frame rate [Hz].
         side: Which hand.
-        R_torso_src: [3, 3] rotation from source to torso axes.
+        R_torso_src: [3, 3] signed permutation or rotation from source to torso axes (``--axes``).
         source: ``meta.source``.
     """
     j = np.asarray(joints, dtype=float)
@@ -457,46 +474,73 @@ def motion_from_hand_joints(joints: np.ndarray, fps: float, side: str = "right",
         raise MotionError(f"{source}: joints: shape {list(j.shape)}; expected [T, 21, 3]")
     check_coordinates(j, source, "joints")
     R = CAMERA_TO_TORSO if R_torso_src is None else np.asarray(R_torso_src, dtype=float)
-    j = j.copy()
-    j[~np.isfinite(j).all(axis=(1, 2))] = np.nan
-    ok = np.flatnonzero(np.isfinite(j).all(axis=(1, 2)))
-    if len(ok) == 0:
-        raise MotionError(f"{source}: joints: no finite frame; expected at least one")
-    start = j[ok[0], 0]
-    hand = (j - start) @ R.T + NOMINAL_WRIST[side]
-    T = len(j)
-    nan_arm = np.full((T, 3, 3), np.nan)
-    fields = {}
+    meta = {"source": source, "side": side, "R_torso_src": R.tolist(), "axes": axes_text(R)}
+    # palm-flip repair looks along the camera's depth axis; torso x (the default) for other sources
+    return hands_only_motion({side: j}, fps, R, meta, source, view_axis=R[:, 2] if R_torso_src is None else None)
+
+
+def hands_only_motion(hands: dict[str, np.ndarray], fps: float, R_torso_src: np.ndarray, meta: dict,
+                      source: str, view_axis: np.ndarray | None = None) -> Motion:
+    """A clip of one or two hands without arms, from 21-point sequences in source coordinates.
+
+    The hands keep their motion relative to an anchor: the mean of each given hand's first valid wrist,
+    which is placed at the mean of those hands' :data:`NOMINAL_WRIST` (one hand: its first wrist at its
+    nominal wrist; two hands: their distance and relative pose are kept). Points are rotated into torso axes
+    by ``R_torso_src``. A hand not in ``hands`` is missing, and so is any frame with a non-finite point.
+
+    Args:
+        hands: ``{side: [T, 21, 3]}`` points [m] in MediaPipe order, same T.
+        fps: Frame rate [Hz].
+        R_torso_src: [3, 3] source → torso axes.
+        meta: The clip's ``meta``.
+        source: The file, for error messages.
+        view_axis: [3] viewing axis for palm-flip repair (:func:`~dextele.motion.conditioning.condition_motion`).
+    """
+    T = len(next(iter(hands.values())))
+    clean, starts, nominal, fields = {}, [], [], {}
+    for side, j in hands.items():
+        j = np.asarray(j, dtype=float).copy()
+        j[~np.isfinite(j).all(axis=(1, 2))] = np.nan
+        ok = np.flatnonzero(np.isfinite(j).all(axis=(1, 2)))
+        if len(ok) == 0:
+            raise MotionError(f"{source}: {side} hand joints: no finite frame; expected at least one")
+        clean[side] = j
+        starts.append(j[ok[0], 0])
+        nominal.append(NOMINAL_WRIST[side])
+    anchor, target = np.mean(starts, axis=0), np.mean(nominal, axis=0)
     for s in SIDES:
-        fields[f"{s}_arm_pos"] = nan_arm
+        fields[f"{s}_arm_pos"] = np.full((T, 3, 3), np.nan)
         fields[f"{s}_arm_quat"] = np.full((T, 3, 4), np.nan)
-        fields[f"{s}_hand_pos"] = hand if s == side else np.full((T, 21, 3), np.nan)
-    return condition_motion(Motion(fps=fps, meta={"source": source, "side": side, "R_torso_src": R.tolist()},
-                                   **fields), view_axis=R[:, 2])  # the camera's depth axis
+        fields[f"{s}_hand_pos"] = ((clean[s] - anchor) @ np.asarray(R_torso_src, dtype=float).T + target
+                                   if s in clean else np.full((T, 21, 3), np.nan))
+    return condition_motion(Motion(fps=fps, meta=meta, **fields), view_axis=view_axis)
 
 
-def read_hand_pickle(path: os.PathLike | str, fps: float = 30.0, side: str = "right") -> Motion:
+def read_hand_pickle(path: os.PathLike | str, fps: float = 30.0, side: str = "right",
+                     axes: np.ndarray | None = None) -> Motion:
     """A pickle or ``.npy`` holding 21-joint hand points: an array [T, 21, 3] or a list of [21, 3] arrays
-    (e.g. dex-retargeting's MediaPipe ``human_joint_right.pkl``; camera axes, see
-    :func:`motion_from_hand_joints`). Pickles are read by :func:`load_data_pickle`."""
+    (e.g. dex-retargeting's MediaPipe ``human_joint_right.pkl``; camera axes unless ``axes`` [3, 3]
+    ``R_torso_src`` says otherwise, see :func:`motion_from_hand_joints`). Pickles are read by
+    :func:`load_data_pickle`."""
     path = Path(path)
     data = read_npy(path, MotionError, "hand joints [T, 21, 3]") if path.suffix.lower() == ".npy" \
         else load_data_pickle(path)
-    return _hand_joints_motion(path, data, fps, side)
+    return _hand_joints_motion(path, data, fps, side, axes)
 
 
-def read_dexycb_pickle(path: os.PathLike | str, fps: float = 30.0, side: str = "right") -> Motion:
+def read_dexycb_pickle(path: os.PathLike | str, fps: float = 30.0, side: str = "right",
+                       axes: np.ndarray | None = None) -> Motion:
     """The DexYCB sample pickle (``world_hand_joints`` [T, 21, 3] metres, MANO order).
 
     DexYCB's world frame is its calibrated camera rig's, not a body frame; its axes are taken as camera axes
-    (:data:`CAMERA_TO_TORSO`). The file records no frame rate (DexYCB records at 30 fps). The pickle is read
-    by :func:`load_data_pickle`.
+    (:data:`CAMERA_TO_TORSO`) unless ``axes`` [3, 3] ``R_torso_src`` says otherwise. The file records no frame
+    rate (DexYCB records at 30 fps). The pickle is read by :func:`load_data_pickle`.
     """
     path = Path(path)
-    return _dexycb_motion(path, load_data_pickle(path), fps, side)
+    return _dexycb_motion(path, load_data_pickle(path), fps, side, axes)
 
 
-def _hand_joints_motion(path: Path, data, fps: float, side: str) -> Motion:
+def _hand_joints_motion(path: Path, data, fps: float, side: str, axes: np.ndarray | None = None) -> Motion:
     """:func:`read_hand_pickle` on already loaded ``data`` (an array or a list of [21, 3] arrays)."""
     expected = "expected [T, 21, 3] numbers or a list of [21, 3] arrays"
     if isinstance(data, (list, tuple)):
@@ -516,10 +560,10 @@ def _hand_joints_motion(path: Path, data, fps: float, side: str) -> Motion:
     if not isinstance(data, np.ndarray):
         raise MotionError(f"{path}: hand joints: a {type(data).__name__}; {expected}")
     return motion_from_hand_joints(_numbers(data, str(path), "hand joints"), _fps(fps, path), side,
-                                   source=str(path))
+                                   R_torso_src=axes, source=str(path))
 
 
-def _dexycb_motion(path: Path, data, fps: float, side: str) -> Motion:
+def _dexycb_motion(path: Path, data, fps: float, side: str, axes: np.ndarray | None = None) -> Motion:
     """:func:`read_dexycb_pickle` on already loaded ``data``."""
     if not isinstance(data, dict) or "world_hand_joints" not in data:
         keys = ", ".join(map(str, data.keys())) if isinstance(data, dict) else type(data).__name__
@@ -528,7 +572,7 @@ def _dexycb_motion(path: Path, data, fps: float, side: str) -> Motion:
     if not isinstance(joints, np.ndarray):
         raise MotionError(f"{path}: world_hand_joints: a {type(joints).__name__}; expected an array [T, 21, 3]")
     m = motion_from_hand_joints(_numbers(joints, str(path), "world_hand_joints"), _fps(fps, path), side,
-                                source=str(path))
+                                R_torso_src=axes, source=str(path))
     return m.replace(meta=m.meta | {"source": "dexycb", "file": str(path), "fps_assumed": fps})
 
 
@@ -549,6 +593,130 @@ def _fps(value, path: Path | str, key: str = "fps") -> float:
     if not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
         raise MotionError(f"{path}: {key}: got {fps:g}; expected {FPS_RANGE[0]:g} <= fps <= {FPS_RANGE[1]:g} [Hz]")
     return fps
+
+
+# --------------------------------------------------------------------------------------------------
+# GRAB-style MANO pickles
+# --------------------------------------------------------------------------------------------------
+#: MANO's 16 joints in its own order (wrist; index, middle, pinky, ring, thumb × 3, base first: the order of
+#: its joint regressor, which smplx's MANO layer returns) followed by the 5 fingertips in the order smplx and
+#: manopth add them (thumb, index, middle, ring, pinky): the source index of each MediaPipe/MANO-21 slot
+MANO16_TIPS_TO_21 = (0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12, 19, 7, 8, 9, 20)
+#: SMPL-X body joints of the arms: shoulder, elbow, wrist (SMPL-X's joint order: 16/17 shoulders,
+#: 18/19 elbows, 20/21 wrists, left first)
+SMPLX_ARM = {"left": (16, 18, 20), "right": (17, 19, 21)}
+#: frame rate assumed when a GRAB-style file records no ``framerate`` [Hz] (GRAB's motion capture rate)
+GRAB_FPS = 120.0
+GRAB_HANDS = {"left": "lhand", "right": "rhand"}
+
+
+def read_grab_pickle(path: os.PathLike | str, fps: float | None = None, axes: np.ndarray | None = None) -> Motion:
+    """A GRAB-style pickle: MANO hand joints of ``lhand`` / ``rhand``, optionally SMPL-X body joints.
+
+    GRAB (Taheri et al., ECCV 2020) stores per sequence the MANO parameters of each hand under
+    ``lhand`` / ``rhand`` → ``params`` (``global_orient`` [T, 3] axis-angle, ``hand_pose``, ``transl`` [T, 3],
+    ``fullpose`` [T, 45]), the SMPL-X body under ``body``, and the capture rate as ``framerate``; its world
+    frame has z up. The joints come from running the MANO (and SMPL-X) model on those parameters, which
+    DexTele does not ship, so this reader takes the exported joints:
+
+    * ``lhand`` / ``rhand`` (at least one): a dict with ``joints`` [T, 21, 3] in MANO-21 order (what manopth
+      and manotorch return, the same as DexTele's: 0 wrist, 1–4 thumb CMC…tip, 5–8 index MCP…tip, 9–12
+      middle, 13–16 ring, 17–20 pinky), or ``joints`` [T, 16, 3] in MANO's own order (what smplx's MANO layer
+      returns: wrist, then index, middle, pinky, ring, thumb, three joints each, base first) with ``tips``
+      [T, 5, 3] (thumb, index, middle, ring, pinky tips), reordered by :data:`MANO16_TIPS_TO_21`. Metres,
+      world frame. ``params`` may be there too; it is not needed, as the hand frame comes from the points
+      (``docs/frames.md``) and MANO's ``transl`` is not the wrist's position.
+    * ``body`` (optional): a dict with ``joints`` [T, J >= 22, 3], SMPL-X joint order (:data:`SMPLX_ARM`).
+      With it the torso frame is the usual one (y = left − right shoulder, z = up made orthogonal, origin at
+      the shoulder midpoint) and the hands keep their place; an arm is present only in frames where its hand
+      is (the hand slot of ``*_arm_quat`` needs the hand frame). Without it the arms are missing and the hands
+      keep their motion and their relative pose, placed as :func:`hands_only_motion` says.
+    * ``framerate`` [Hz] (optional): the frame rate; missing, ``fps`` or :data:`GRAB_FPS` (in
+      ``meta.fps_assumed``).
+    * Axes: GRAB's world is z up; its forward depends on where the subject stood, so without a body the
+      hands keep the world's x as forward. ``axes`` [3, 3] ``R_torso_src`` (``--axes``) says otherwise.
+
+    Args:
+        path: The pickle (read by :func:`load_data_pickle`).
+        fps: Frame rate [Hz]; overrides ``framerate``.
+        axes: [3, 3] ``R_torso_src`` of the source's axes, or None for x, y, z (z up).
+    """
+    path = Path(path)
+    return _grab_motion(path, load_data_pickle(path), fps, axes)
+
+
+def _grab_motion(path: Path, data, fps: float | None, axes: np.ndarray | None) -> Motion:
+    """:func:`read_grab_pickle` on already loaded ``data``."""
+    if not isinstance(data, dict) or not any(k in data for k in GRAB_HANDS.values()):
+        got = ", ".join(map(str, data)) if isinstance(data, dict) else type(data).__name__
+        raise MotionError(f"{path}: lhand/rhand: missing; expected the GRAB layout, a dict with lhand and/or "
+                          f"rhand (got {got})")
+    M = np.eye(3) if axes is None else axes
+    hands, layouts = {}, {}
+    for side, key in GRAB_HANDS.items():
+        if key in data:
+            hands[side], layouts[side] = _grab_hand(path, data[key], key)
+    body = None
+    if "body" in data:
+        body = _grab_array(path, data["body"], "body", "joints")
+        if body.ndim != 3 or body.shape[1] < 22 or body.shape[2] != 3:
+            raise MotionError(f"{path}: body/joints: shape {list(body.shape)}; expected [T, J >= 22, 3] "
+                              f"(SMPL-X joint order)")
+    lengths = {f"{GRAB_HANDS[s]}/joints": len(h) for s, h in hands.items()} | (
+        {"body/joints": len(body)} if body is not None else {})
+    if len(set(lengths.values())) != 1 or 0 in lengths.values():
+        listed = ", ".join(f"{k} {n}" for k, n in lengths.items())
+        raise MotionError(f"{path}: frames: {listed}; expected the same T >= 1 in every array")
+    recorded = "framerate" in data
+    rate = _fps(data["framerate"], path, "framerate") if recorded and fps is None else _fps(fps or GRAB_FPS, path)
+    meta = {"source": "grab", "file": str(path), "axes": axes_text(M),
+            "hands": {s: layouts.get(s) for s in SIDES}, "body": body is not None}
+    if fps is None and not recorded:
+        meta["fps_assumed"] = rate
+    if body is None:
+        return hands_only_motion({s: h for s, h in hands.items()}, rate, M, meta, str(path))
+    pts = points_to_torso_axes(body, M)
+    ls, rs = pts[:, SMPLX_ARM["left"][0]], pts[:, SMPLX_ARM["right"][0]]
+    R = _torso_rotation(ls, rs, np.broadcast_to(np.array([0.0, 0.0, 1.0]), ls.shape))
+    mid = (ls + rs) / 2
+    T = len(pts)
+    arm = {s: _to_torso(pts[:, list(SMPLX_ARM[s])], mid, R) for s in SIDES}
+    hand = {s: _to_torso(points_to_torso_axes(hands[s], M), mid, R) if s in hands
+            else np.full((T, 21, 3), np.nan) for s in SIDES}
+    return _assemble(rate, meta, arm, hand)
+
+
+def _grab_hand(path: Path, hand, key: str) -> tuple[np.ndarray, str]:
+    """``([T, 21, 3] points in MediaPipe order, layout name)`` of one GRAB-style hand dict."""
+    joints = _grab_array(path, hand, key, "joints")
+    if joints.ndim == 3 and joints.shape[1:] == (21, 3):
+        return joints, "mano21"
+    if joints.ndim == 3 and joints.shape[1:] == (16, 3):
+        if "tips" not in hand:
+            raise MotionError(f"{path}: {key}/tips: missing; expected the 5 fingertips [T, 5, 3] (thumb, index, "
+                              f"middle, ring, pinky) with 16 MANO joints")
+        tips = _grab_array(path, hand, key, "tips")
+        if tips.shape != (len(joints), 5, 3):
+            raise MotionError(f"{path}: {key}/tips: shape {list(tips.shape)}; expected [{len(joints)}, 5, 3] "
+                              f"(thumb, index, middle, ring, pinky)")
+        return np.concatenate([joints, tips], axis=1)[:, list(MANO16_TIPS_TO_21)], "mano16+tips"
+    raise MotionError(f"{path}: {key}/joints: shape {list(joints.shape)}; expected [T, 21, 3] (MANO-21 order) "
+                      f"or [T, 16, 3] (MANO's order) with {key}/tips [T, 5, 3]")
+
+
+def _grab_array(path: Path, parent, key: str, name: str) -> np.ndarray:
+    """``parent[name]`` as a float array of checked coordinates, or a MotionError naming ``key/name``."""
+    if not isinstance(parent, dict):
+        raise MotionError(f"{path}: {key}: a {type(parent).__name__}; expected a dict with {name}")
+    if name not in parent:
+        hint = (" (GRAB's own sequences hold MANO parameters only: export the joints with the MANO model first)"
+                if name == "joints" else "")
+        raise MotionError(f"{path}: {key}/{name}: missing; expected an array of points [m]{hint}")
+    if not isinstance(parent[name], np.ndarray):
+        raise MotionError(f"{path}: {key}/{name}: a {type(parent[name]).__name__}; expected a numpy array")
+    arr = _numbers(parent[name], str(path), f"{key}/{name}")
+    check_coordinates(arr, str(path), f"{key}/{name}")
+    return arr
 
 
 # --------------------------------------------------------------------------------------------------
@@ -684,19 +852,27 @@ class MotionReader:
     """A human-motion file format (registered through the ``dextele_motion_readers`` hook).
 
     Subclasses set :attr:`suffixes` and implement :meth:`read`; :meth:`claims` decides between readers that
-    share an extension (by default a reader takes every file with one of its suffixes).
+    share an extension (by default a reader takes every file with one of its suffixes). A reader whose source
+    axes are a convention rather than a fact of the file sets :attr:`source_axes` and takes ``axes``.
     """
 
     suffixes: tuple[str, ...] = ()
     """File extensions it reads, lower case with the dot (``(".bvh",)``)."""
 
+    source_axes: str | None = None
+    """The source axes the reader assumes, as ``--axes`` text (:mod:`dextele.motion.axes`), when ``--axes``
+    can replace them; None when the reader takes no ``--axes`` (its frame comes from the data itself)."""
+
     def claims(self, path: Path) -> bool:
         """Whether this reader is the one for ``path``: a cheap look at the file that raises nothing."""
         return True
 
-    def read(self, path: Path, fps: float | None = None, side: str = "right") -> dict[str, Motion]:
+    def read(self, path: Path, fps: float | None = None, side: str = "right",
+             axes: np.ndarray | None = None) -> dict[str, Motion]:
         """``{clip name: Motion}`` of the file (``fps`` for formats that record none; ``side``: the hand of a
-        hand-only format). Bad input raises :class:`~dextele.errors.MotionError` (one line: file, field)."""
+        hand-only format; ``axes``: [3, 3] ``R_torso_src`` replacing :attr:`source_axes`, passed only when
+        ``--axes`` is given and :attr:`source_axes` is set). Bad input raises
+        :class:`~dextele.errors.MotionError` (one line: file, field)."""
         raise NotImplementedError
 
 
@@ -704,35 +880,39 @@ class SignReader(MotionReader):
     """Sign-dataset HDF5: one clip per sign word (:func:`read_sign_h5`)."""
 
     suffixes = (".h5", ".hdf5")
+    source_axes = "x,y,z"
 
-    def read(self, path, fps=None, side="right"):
-        return read_sign_h5(path, fps=fps or 30.0)
+    def read(self, path, fps=None, side="right", axes=None):
+        return read_sign_h5(path, fps=fps or 30.0, axes=axes)
 
 
 class MediaPipeReader(MotionReader):
-    """MediaPipe world landmarks ``.npz`` (:func:`read_mediapipe`; ``capture --landmarks-out``)."""
+    """MediaPipe world landmarks ``.npz`` (:func:`read_mediapipe`; ``capture --landmarks-out``). Takes no
+    ``--axes``: the torso frame comes from the landmarks."""
 
     suffixes = (".npz",)
 
-    def read(self, path, fps=None, side="right"):
+    def read(self, path, fps=None, side="right", axes=None):
         m = read_mediapipe(path)
         return {Path(path).stem: m if fps is None else m.replace(fps=fps)}
 
 
 class BvhReader(MotionReader):
-    """BVH arm joints (:func:`read_bvh`)."""
+    """BVH arm joints (:func:`read_bvh`); y up (Mixamo: z out of the chest, x to the left)."""
 
     suffixes = (".bvh",)
+    source_axes = "z,x,y"
 
-    def read(self, path, fps=None, side="right"):
-        m = read_bvh(path)
+    def read(self, path, fps=None, side="right", axes=None):
+        m = read_bvh(path, axes=axes)
         return {Path(path).stem: m if fps is None else m.replace(fps=fps)}
 
 
 class HandJointsReader(MotionReader):
-    """21-joint hand points [T, 21, 3] in a pickle or ``.npy`` (:func:`read_hand_pickle`)."""
+    """21-joint hand points [T, 21, 3] in a pickle or ``.npy`` (:func:`read_hand_pickle`); camera axes."""
 
     suffixes = (".pkl", ".pickle", ".npy")
+    source_axes = "-z,x,-y"
 
     def claims(self, path: Path) -> bool:
         if Path(path).suffix.lower() == ".npy":
@@ -742,17 +922,18 @@ class HandJointsReader(MotionReader):
         except MotionError:
             return True  # a broken pickle: this reader (the last for .pkl) says why
 
-    def read(self, path, fps=None, side="right"):
+    def read(self, path, fps=None, side="right", axes=None):
         path = Path(path)
         if path.suffix.lower() == ".npy":
-            return {path.stem: read_hand_pickle(path, fps=fps or 30.0, side=side)}
-        return {path.stem: _hand_joints_motion(path, _pickle_once(path, keep=False), fps or 30.0, side)}
+            return {path.stem: read_hand_pickle(path, fps=fps or 30.0, side=side, axes=axes)}
+        return {path.stem: _hand_joints_motion(path, _pickle_once(path, keep=False), fps or 30.0, side, axes)}
 
 
 class DexYCBReader(MotionReader):
-    """The DexYCB sample pickle, a dict with ``world_hand_joints`` (:func:`read_dexycb_pickle`)."""
+    """The DexYCB sample pickle, a dict with ``world_hand_joints`` (:func:`read_dexycb_pickle`); camera axes."""
 
     suffixes = (".pkl", ".pickle")
+    source_axes = "-z,x,-y"
 
     def claims(self, path: Path) -> bool:
         try:
@@ -760,9 +941,27 @@ class DexYCBReader(MotionReader):
         except MotionError:
             return False
 
-    def read(self, path, fps=None, side="right"):
+    def read(self, path, fps=None, side="right", axes=None):
         path = Path(path)
-        return {path.stem: _dexycb_motion(path, _pickle_once(path, keep=False), fps or 30.0, side)}
+        return {path.stem: _dexycb_motion(path, _pickle_once(path, keep=False), fps or 30.0, side, axes)}
+
+
+class GrabReader(MotionReader):
+    """A GRAB-style pickle, a dict with ``lhand`` / ``rhand`` MANO joints (:func:`read_grab_pickle`); z up."""
+
+    suffixes = (".pkl", ".pickle")
+    source_axes = "x,y,z"
+
+    def claims(self, path: Path) -> bool:
+        try:
+            data = _pickle_once(path)
+        except MotionError:
+            return False
+        return isinstance(data, dict) and any(k in data for k in GRAB_HANDS.values())
+
+    def read(self, path, fps=None, side="right", axes=None):
+        path = Path(path)
+        return {path.stem: _grab_motion(path, _pickle_once(path, keep=False), fps, axes)}
 
 
 _PICKLE_CACHE: dict = {}
@@ -820,8 +1019,30 @@ def reader_for(path: os.PathLike | str, kind: str = "auto") -> MotionReader:
     return candidates[-1]  # the last candidate reads the file, or says in its own words why it cannot
 
 
-def read_any(path: os.PathLike | str, kind: str = "auto", fps: float | None = None,
-             side: str = "right") -> dict[str, Motion]:
-    """Read any registered layout into ``{name: Motion}`` (``kind``: a reader's name, or ``auto`` to pick by
-    extension and content; ``dextele plugins`` lists the readers)."""
-    return reader_for(path, kind).read(Path(path), fps=fps, side=side)
+def read_any(path: os.PathLike | str, kind: str = "auto", fps: float | None = None, side: str = "right",
+             axes: str | None = None) -> dict[str, Motion]:
+    """Read any registered layout into ``{name: Motion}``.
+
+    Args:
+        path: The file.
+        kind: A reader's name, or ``auto`` to pick by extension and content (``dextele plugins`` lists them).
+        fps: Frame rate [Hz] for formats that record none (or to override theirs).
+        side: The hand of a hand-only format.
+        axes: ``--axes`` text (:mod:`dextele.motion.axes`) replacing the reader's assumed source axes.
+
+    Raises:
+        MotionError: bad input, or ``axes`` given for a reader that takes none.
+    """
+    path = Path(path)
+    reader = reader_for(path, kind)
+    if axes is None:
+        return reader.read(path, fps=fps, side=side)
+    R_torso_src = parse_axes(axes)
+    if reader.source_axes is None:
+        name = next((n for n, r in motion_readers().items() if type(r) is type(reader)), type(reader).__name__)
+        raise MotionError(f"{path}: --axes {axes}: the {name} reader builds its frame from the data and takes "
+                          f"no source axes; expected no --axes for this file")
+    clips = reader.read(path, fps=fps, side=side, axes=R_torso_src)
+    if is_left_handed(R_torso_src):
+        clips = {n: m.replace(meta=m.meta | {"source_handedness": "left"}) for n, m in clips.items()}
+    return clips

@@ -9,6 +9,7 @@ import click
 
 from dextele.cli import echo_json, no_limit_option, robot_path_option
 from dextele.errors import InputError, MotionError
+from dextele.motion.cli import axes_option
 from dextele.progress import progress_bar, quiet_option
 from dextele.retarget.api import make_retargeter, trainable_methods
 from dextele.retarget.runner import (  # noqa: F401 (evaluate_methods, load_clips, run_method: re-exported)
@@ -37,6 +38,7 @@ def resolve_robot(robot_name, robot_paths):
 @robot_path_option
 @click.option("--data", "data", multiple=True, type=click.Path(dir_okay=False),
               help="Human motion files (repeatable); default: a synthetic corpus.")
+@axes_option
 @click.option("--synth-seconds", type=float, default=None,
               help="Seconds of synthetic motion to train on (default 600 when --data is omitted).")
 @click.option("--method", default="sag-gcn", show_default=True,
@@ -56,7 +58,7 @@ def resolve_robot(robot_name, robot_paths):
               help="Start the encoder from another robot's checkpoint (the encoder is robot-agnostic).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable summary.")
-def train_cmd(robot_name, robot_paths, data, synth_seconds, method, output, epochs, seed, lr, batch, window,
+def train_cmd(robot_name, robot_paths, data, axes, synth_seconds, method, output, epochs, seed, lr, batch, window,
               hidden, latent, steps_per_epoch, threads, resume, encoder_from, quiet, as_json) -> None:
     """Train a retargeting model for one robot on human motion alone (no paired robot data)."""
     import torch
@@ -66,9 +68,11 @@ def train_cmd(robot_name, robot_paths, data, synth_seconds, method, output, epoc
 
     torch.set_num_threads(threads)
     method_cls = trainable_method(method)
+    if axes and not data:
+        raise InputError(f"--axes {axes}: given without --data; expected it with the motion files it describes")
     motions, labels = [], []
     if data:
-        clips = load_clips(data)  # before the robot: bad data is refused without loading it
+        clips = load_clips(data, axes=axes)  # before the robot: bad data is refused without loading it
         motions += [m for _, m in clips]
         labels.append(",".join(str(p) for p in data))
     robot = resolve_robot(robot_name, robot_paths)
@@ -115,6 +119,7 @@ def format_metrics(m: dict) -> str:
 
 @click.command("retarget")
 @click.argument("motion_path", metavar="MOTION", type=click.Path(dir_okay=False))
+@axes_option
 @click.option("--robot", "robot_name", help="Registered robot name or robot folder.")
 @robot_path_option
 @click.option("--method", default=None, help="Retargeting method (default from registry.yaml: sag-gcn; also ik, nlo).")
@@ -126,7 +131,7 @@ def format_metrics(m: dict) -> str:
 @no_limit_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable summary.")
 @quiet_option
-def retarget_cmd(motion_path, robot_name, robot_paths, method, checkpoint, stream, output, threads, no_limit,
+def retarget_cmd(motion_path, axes, robot_name, robot_paths, method, checkpoint, stream, output, threads, no_limit,
                  as_json) -> None:
     """Retarget a human motion file onto a robot; writes q [T, N] with the metrics embedded."""
     import torch
@@ -135,7 +140,7 @@ def retarget_cmd(motion_path, robot_name, robot_paths, method, checkpoint, strea
     from dextele.trajectory import Trajectory
 
     torch.set_num_threads(threads)
-    clips = load_clips([motion_path])
+    clips = load_clips([motion_path], axes=axes)
     if len(clips) != 1:
         raise MotionError(f"{motion_path}: holds {len(clips)} clips; expected one (convert a single clip first "
                           f"with 'dextele motion convert')")
@@ -205,6 +210,7 @@ def print_table(table: dict) -> None:
 @robot_path_option
 @click.option("--data", "data", multiple=True, type=click.Path(dir_okay=False),
               help="Human motion files (repeatable); default: held-out synthetic clips.")
+@axes_option
 @click.option("--method", "methods", multiple=True, help="Methods to compare (repeatable; default all registered).")
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
               help="Checkpoint for a learned method (default: the bundled ones).")
@@ -222,7 +228,7 @@ def print_table(table: dict) -> None:
 @no_limit_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @quiet_option
-def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds, threads, streaming, jobs,
+def eval_cmd(robot_name, robot_paths, data, axes, methods, checkpoint, clips, seconds, threads, streaming, jobs,
              ray_address, manifest_path, no_limit, as_json) -> None:
     """Compare retargeting methods on the paper's metrics (MPJPE, Quat, VE, AE, finger angles)."""
     if manifest_path:
@@ -235,10 +241,12 @@ def eval_cmd(robot_name, robot_paths, data, methods, checkpoint, clips, seconds,
 
     if jobs < 1:
         raise InputError(f"--jobs: {jobs}; expected a whole number >= 1")
+    if axes and not data:
+        raise InputError(f"--axes {axes}: given without --data; expected it with the motion files it describes")
     torch.set_num_threads(threads)
     clean = None
     if data:
-        motions = load_clips(data)  # before the robot: bad data is refused without loading it
+        motions = load_clips(data, axes=axes)  # before the robot: bad data is refused without loading it
         source = [str(p) for p in data]
     else:
         motions = [(f"heldout{i}", m) for i, m in enumerate(held_out_clips(clips, seconds))]

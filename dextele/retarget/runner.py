@@ -11,11 +11,12 @@ from dextele.errors import MotionError
 from dextele.progress import advance
 
 
-def load_clips(paths, condition: bool = True) -> list[tuple[str, object]]:
+def load_clips(paths, condition: bool = True, axes: str | None = None) -> list[tuple[str, object]]:
     """``(name, Motion)`` for every clip in the files: DexTele motion v1 ``.npz``, or any layout that
     :func:`dextele.motion.readers.read_any` reads (Sign HDF5, MediaPipe landmarks, BVH, hand pickles, a
     plugin's format); a motion v1 clip input-conditioned (:func:`dextele.motion.conditioning.condition_motion`)
-    unless ``condition`` is False (the other readers condition what they convert)."""
+    unless ``condition`` is False (the other readers condition what they convert). ``axes``: the ``--axes``
+    source axes for the other layouts (a motion v1 file is already in DexTele's frame and refuses them)."""
     from dextele.io import npz_keys
     from dextele.motion import load_motion
     from dextele.motion.conditioning import condition_motion
@@ -27,10 +28,13 @@ def load_clips(paths, condition: bool = True) -> list[tuple[str, object]]:
         if not p.is_file():
             raise MotionError(f"{p}: no such file; expected a motion file (.npz, .h5, .bvh, .pkl)")
         if p.suffix.lower() == ".npz" and "left_arm_pos" in npz_keys(p, MotionError, "a motion .npz"):
+            if axes is not None:
+                raise MotionError(f"{p}: --axes {axes}: a DexTele motion v1 file is already in DexTele's frame; "
+                                  f"expected no --axes for it")
             motion = load_motion(p)
             clips.append((p.stem, condition_motion(motion) if condition else motion))  # no-op if conditioned
         else:
-            clips.extend(read_any(p).items())
+            clips.extend(read_any(p, axes=axes).items())
     return clips
 
 
