@@ -251,3 +251,39 @@ def test_batch_records_the_axes(tmp_path, ref):
     code, out = run("batch", tmp_path / "h.npy", "--robot", "yumi", "--method", "ik", "--jobs", "1", "--quiet",
                     "-o", tmp_path / "out", "--json")
     assert code == 0 and json.loads(out)["reused"] == 0, out  # other axes, other key: redone
+
+
+def _doc_table(heading: str) -> dict[str, list[str]]:
+    """First-column backticked name -> the row's cells, of the first table under ``heading`` in formats.md."""
+    from pathlib import Path
+
+    lines = (Path(__file__).resolve().parents[1] / "docs" / "formats.md").read_text(encoding="utf-8").splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("#") and heading in line)
+    rows, table = {}, []
+    for line in lines[start + 1:]:
+        if line.startswith("|"):
+            table.append([c.strip() for c in line.strip("|").split("|")])
+        elif table:
+            break
+    for cells in table[2:]:  # after the header and the |---| line
+        for name in re.findall(r"`([^`]+)`", cells[0]):
+            rows[name] = cells
+    return rows
+
+
+def test_formats_doc_lists_every_reader_and_its_axes():
+    from dextele.motion.readers import motion_readers
+
+    readers = {n: r for n, r in motion_readers().items() if type(r).__module__ == "dextele.motion.readers"}
+    assert set(_doc_table("Other human-motion sources")) == set(readers)
+    axes = _doc_table("Source axes")
+    assert set(axes) == set(readers)
+    for name, reader in readers.items():
+        documented = re.findall(r"`([^`]+)`", axes[name][1])
+        assert documented == ([reader.source_axes] if reader.source_axes else []), (name, axes[name])
+
+
+def test_formats_doc_lists_the_grab_keys():
+    keys = set(_doc_table("GRAB-style MANO pickles"))
+    assert keys == {"lhand", "rhand", "lhand.joints", "rhand.joints", "lhand.tips", "rhand.tips", "body.joints",
+                    "framerate"}
