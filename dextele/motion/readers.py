@@ -674,7 +674,7 @@ def _grab_motion(path: Path, data, fps: float | None, axes: np.ndarray | None) -
     if fps is None and not recorded:
         meta["fps_assumed"] = rate
     if body is None:
-        return hands_only_motion({s: h for s, h in hands.items()}, rate, M, meta, str(path))
+        return hands_only_motion(hands, rate, M, meta, str(path))
     pts = points_to_torso_axes(body, M)
     ls, rs = pts[:, SMPLX_ARM["left"][0]], pts[:, SMPLX_ARM["right"][0]]
     R = _torso_rotation(ls, rs, np.broadcast_to(np.array([0.0, 0.0, 1.0]), ls.shape))
