@@ -190,7 +190,8 @@ def validate_arrays(data: dict, source: str) -> None:
             raise MotionError(f"{source}: {key}: frame {t} is partly NaN; expected finite values or a whole "
                               f"frame of NaN (an explicit missing frame)")
         if key.endswith("_quat"):
-            norms = np.linalg.norm(arr[~whole], axis=-1)
+            with np.errstate(over="ignore"):  # a huge component is a bad norm (inf), not a warning
+                norms = np.linalg.norm(arr[~whole], axis=-1)
             bad = np.abs(norms - 1) > QUAT_NORM_TOLERANCE
             if bad.any():
                 t = int(np.flatnonzero(~whole)[np.argwhere(bad)[0][0]])
