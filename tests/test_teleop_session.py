@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from dextele.capture.robot_stage import GraspSetupError, inspire_actuator_indices
+from dextele.grasp.robot_scene import RobotGraspError, hand_actuator_indices
 from dextele.capture.teleop import run_teleop
 from dextele.motion import save_motion
 
@@ -53,9 +53,9 @@ def test_replayed_session_is_recorded_with_metrics(tmp_path, clip_file, twoarm, 
 
 
 def test_grasp_needs_an_inspire_hand(twoarm):
-    with pytest.raises(GraspSetupError, match=r"robot twoarm: hands.right.joints: no joint matching the Inspire "
+    with pytest.raises(RobotGraspError, match=r"robot twoarm: hands.right.joints: no joint matching the Inspire "
                                               r"actuator 'R_pinky_proximal_joint'"):
-        inspire_actuator_indices(twoarm, "right")
+        hand_actuator_indices(twoarm, "right")
 
 
 def test_session_cli_json_breakdown(tmp_path, clip_file, twoarm_dir):

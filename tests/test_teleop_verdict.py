@@ -1,5 +1,6 @@
-"""``teleop`` with a grasp policy tells the grasp's outcome (held, slipped, damaged) as ``grasp sim`` judges it,
-in its text output, its --json and the session file; metrics print as a table."""
+"""``teleop --scripted`` with a grasp policy: both of the robot's own hands reach, grasp, lift and put down their
+objects in one MuJoCo scene, and the session tells each hand's outcome (held, slipped, damaged, placed) in its
+text output, its --json and the session file."""
 
 import json
 
@@ -8,63 +9,83 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-from dextele.demo import SAMPLE_MOTION as SAMPLE  # noqa: E402  (after the mujoco skip)
-
 
 @pytest.fixture(scope="module")
-def sessions(tmp_path_factory):
-    """One replayed session per policy on unitree-h1 (Inspire hands), recorded to a file."""
+def session(tmp_path_factory):
+    """One scripted session on yumi with the paper's policy, recorded to a file."""
     from dextele.capture.teleop import run_teleop
 
-    folder = tmp_path_factory.mktemp("verdict")
-    out = {}
-    for policy in ("mpc-rf", "position"):
-        out[policy] = run_teleop(motion_path=str(SAMPLE), robot="unitree-h1", method="ik", grasp_policy=policy,
-                                 output=str(folder / f"{policy}.npz"))
-    return out
+    out = tmp_path_factory.mktemp("verdict") / "scripted.npz"
+    return run_teleop(scripted=True, robot="yumi", grasp_policy="mpc-rf", output=str(out))
 
 
-@pytest.mark.parametrize("policy, verdict", [("mpc-rf", "held"), ("position", "damaged")])
-def test_verdict_follows_the_grasp_sim_criteria(sessions, policy, verdict):
+def test_both_hands_hold_their_objects(session):
+    from dextele.grasp.hand_control import LIFT_MIN_M
     from dextele.grasp.trial import TrialConfig
 
-    grasp = sessions[policy]["grasp"]
-    assert grasp["verdict"] == verdict
-    assert grasp["slip_limit_mm"] == TrialConfig().slip_mm
-    assert grasp["held"] == (grasp["lifted"] and grasp["slip_mm"] < grasp["slip_limit_mm"])
-    assert grasp["damaged"] == (grasp["peak_true_force_g"] > grasp["damage_force_g"])
-    assert grasp["success"] == (grasp["held"] and not grasp["damaged"])
-    # the force-controlled policy stays near its target; the position policy squeezes past the damage force
-    if policy == "mpc-rf":
-        assert grasp["peak_true_force_g"] < 1.5 * grasp["target_force_g"] and grasp["success"]
-    saved = json.loads(str(np.load(sessions[policy]["output"])["session"]))
-    assert saved["grasp"]["verdict"] == verdict  # and the session file keeps it
+    hands = session["grasp"]["hands"]
+    assert set(hands) == {"left", "right"}
+    for side, v in hands.items():
+        assert v["engaged"] and v["first_contact_frame"] > 0
+        assert v["slip_limit_mm"] == TrialConfig().slip_mm
+        assert v["lift_m"] >= LIFT_MIN_M                      # the arm lifted the hand ...
+        assert v["held"] == (v["lifted"] and v["slip_mm"] < v["slip_limit_mm"])
+        assert v["damaged"] == (v["peak_true_force_g"] > v["damage_force_g"])
+        assert v["success"] == (v["held"] and not v["damaged"])
+        assert v["verdict"] == "held" and v["success"], (side, v)
+        # the force-controlled policy stays near the VLM's target
+        assert v["peak_true_force_g"] < 1.5 * v["target_force_g"]
+        assert v["released"] and v["placed"] is not None
 
 
-def test_text_output_has_verdict_and_metric_table(sessions):
-    from dextele.capture.commands import grasp_lines, metric_lines
+def test_session_file_keeps_both_hands(session):
+    with np.load(session["output"]) as f:
+        saved = json.loads(str(f["session"]))
+        assert saved["grasp"]["hands"]["left"]["verdict"] == session["grasp"]["hands"]["left"]["verdict"]
+        q, measured, force = f["q"], f["q_measured"], f["hand_force"]
+    assert force.shape == (len(q), 2, 6)
+    # the arms are position servos: the measured joints follow the command closely once it has settled
+    from dextele.robot import load_robot
 
-    lines = grasp_lines(sessions["position"]["grasp"])
-    assert lines[0].startswith("grasp: water bottle with position: first contact at frame")
-    assert lines[1].startswith("  verdict: DAMAGED (lift test:") and "> damage 900 g" in lines[1]
-    assert "verdict: HELD" in grasp_lines(sessions["mpc-rf"]["grasp"])[1]
-    table = metric_lines(sessions["mpc-rf"]["metrics"])
-    assert table[1].split() == ["metric", "value", "unit"]
-    rows = {line[:16].strip(): line[16:].split() for line in table[2:]}
-    assert set(rows) >= {"MPJPE", "Quat", "VE", "AE", "thumb finger", "pinky finger"}
-    assert float(rows["MPJPE"][0]) == pytest.approx(sessions["mpc-rf"]["metrics"]["mpjpe"], abs=1e-4)
-    assert not any("{" in line for line in table)  # not a raw dict
-    assert grasp_lines({"object": "egg", "policy": "mpc-rf", "verdict": "no contact"}) == [
-        "grasp: egg with mpc-rf: no contact (the hand never touched the object; nothing to lift)"]
+    robot = load_robot("yumi")
+    names = robot.descriptor.actuated_joints
+    arms = [names.index(j) for side in ("left", "right") for j in robot.descriptor.arm_joints(side)]
+    assert np.abs(measured[-1] - q[-1])[arms].max() < 0.02
+    # the grasp force shows on both hands while they hold
+    assert force[:, :, :5].max(axis=(0, 2)).min() > 100.0
 
 
-def test_cli_prints_the_verdict(tmp_path):
+def test_text_output_has_a_verdict_per_hand(session):
+    from dextele.capture.commands import grasp_lines
+
+    lines = grasp_lines(session["grasp"])
+    assert lines[0] == "grasp: water bottle with mpc-rf"
+    assert lines[1].startswith("  left hand: first contact at frame ")
+    assert lines[2].startswith("    verdict: HELD (lifted ") and "<= damage 900 g" in lines[2]
+    assert lines[3].startswith("  right hand: first contact at frame ")
+    assert grasp_lines({"object": "egg", "policy": "mpc-rf", "hands": {"right": {"engaged": False}}}) == [
+        "grasp: egg with mpc-rf",
+        "  right hand: no contact (the hand never touched its object; nothing to lift)"]
+
+
+def test_cli_scripted_one_hand(tmp_path):
     from click.testing import CliRunner
 
     from dextele.cli import cli
 
-    result = CliRunner().invoke(cli, ["teleop", "--motion", str(SAMPLE), "--robot", "unitree-h1", "--method", "ik",
-                                      "--grasp-policy", "position", "--max-frames", "30"])
+    result = CliRunner().invoke(cli, ["teleop", "--scripted", "--robot", "yumi", "--grasp-policy", "position",
+                                      "--hands", "right", "--max-frames", "40", "--json"])
     assert result.exit_code == 0, result.output
-    assert "  verdict: " in result.output and "metrics (commands vs the human motion, 30 frames)" in result.output
-    assert "metrics: {" not in result.output
+    report = json.loads(result.output[result.output.index("{"):])
+    assert set(report["grasp"]["hands"]) == {"right"}
+    assert report["input"] == "scripted reach-grasp-lift-place" and report["method"] == "scripted"
+
+
+def test_cli_scripted_is_an_input(tmp_path):
+    from click.testing import CliRunner
+
+    from dextele.cli import cli
+
+    result = CliRunner().invoke(cli, ["teleop", "--scripted", "--motion", "x.npz", "--robot", "yumi"])
+    assert result.exit_code == 2
+    assert "give exactly one input: --video FILE, --camera N, --motion FILE or --scripted" in result.output

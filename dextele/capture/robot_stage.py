@@ -25,13 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from dextele.capture.pipeline import Packet, Stage
-from dextele.grasp.robot_scene import SIDES, RobotGraspError, hand_actuator_indices
-
-GraspSetupError = RobotGraspError
-"""The robot, object or policy cannot form a grasp session (another name of
-:class:`~dextele.grasp.robot_scene.RobotGraspError`)."""
-
-inspire_actuator_indices = hand_actuator_indices
+from dextele.grasp.robot_scene import SIDES, hand_actuator_indices
 
 
 class GraspStage(Stage):

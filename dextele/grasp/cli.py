@@ -10,7 +10,7 @@ import time
 import click
 import numpy as np
 
-from dextele.cli import echo_json
+from dextele.cli import echo_json, robot_path_option
 from dextele.errors import InputError
 from dextele.progress import advance, progress_bar, quiet_option
 
@@ -282,3 +282,92 @@ def fit_cmd(data_path, output, trees, max_depth, seed, as_json) -> None:
     click.echo("  held-out R^2 " + " ".join(f"{a:>12}" for a in ACTUATORS))
     for kind in ("rf", "smooth"):
         click.echo(f"  {kind:<12} " + " ".join(f"{v:>12.3f}" for v in models.meta["r2"][kind]))
+
+
+def _scene_task(args):
+    robot_name, robot_paths, policy_name, object_id, sides, trials, catalog_path, model_path, vlm_name = args
+    from dextele.grasp.objects import load_catalog
+    from dextele.grasp.scripted import run_scene_trial
+    from dextele.robot import load_robot
+    from dextele.vlm.config import make_backend
+
+    logger = logging.getLogger("dextele")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        robot = load_robot(robot_name, robot_paths)
+        catalog = load_catalog(catalog_path)
+        backend = make_backend(vlm_name)
+        out = []
+        for seed in range(trials):
+            trial = run_scene_trial(robot, catalog, {side: object_id for side in sides},
+                                    lambda hand: make_policy(policy_name, hand, model_path), backend, seed=seed)
+            out.append({side: v.summary() for side, v in trial.verdicts.items()})
+    finally:
+        logger.setLevel(level)
+    return object_id, out
+
+
+@grasp_group.command("scene")
+@click.option("--robot", required=True, help="Robot name (dextele robots list) or robot folder; Inspire hands.")
+@robot_path_option
+@click.option("--policy", "policy_name", default=None, help="Grasp policy (default: registry.yaml defaults).")
+@click.option("--objects", "object_names", default=None, help="Comma-separated object ids (default: all).")
+@click.option("--hands", type=click.Choice(["both", "left", "right"]), default="both", show_default=True,
+              help="Hands that grasp in each trial (each its own copy of the object, at once).")
+@click.option("--trials", default=10, show_default=True, type=click.IntRange(min=1),
+              help="Seeded trials per object.")
+@click.option("--vlm", "vlm_name", default=None, help="VLM backend.")
+@click.option("--jobs", default=2, show_default=True,
+              help="Worker processes (objects in parallel; 1 = in this process).")
+@_objects_option
+@_model_option
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@quiet_option
+def scene_cmd(robot, robot_paths, policy_name, object_names, hands, trials, vlm_name, jobs, catalog_path, model_path,
+              as_json) -> None:
+    """The scripted reach-grasp-lift-place session with the robot's own hands, seeded trials per object.
+
+    Success per hand = held (the object rose with the hand and slipped less than 10 mm relative to it)
+    and not damaged, as `grasp sim` judges; `placed` counts objects standing upright on their table after
+    the release.
+    """
+    from dextele.batch.executor import make_executor, map_ordered
+    from dextele.grasp.objects import load_catalog
+    from dextele.plugins import default, get_registry
+    from dextele.robot import load_robot
+
+    load_robot(robot, robot_paths)  # a bad robot fails here, in one line
+    policy_name = policy_name or default("grasp_policy")
+    get_registry().get("grasp_policy", policy_name)
+    catalog = load_catalog(catalog_path)
+    objects = [catalog.id_of(n) for n in object_names.split(",")] if object_names else catalog.names()
+    sides = ("left", "right") if hands == "both" else (hands,)
+    tasks = [(robot, tuple(robot_paths), policy_name, o, sides, trials, catalog_path, model_path, vlm_name)
+             for o in objects]
+    start = time.perf_counter()
+    executor = make_executor(jobs, None)
+    try:
+        with progress_bar(len(tasks) * trials, "grasp scene", unit="trial"):
+            results = map_ordered(executor, _scene_task, [(t,) for t in tasks], on_done=lambda i, r: advance(trials))
+    finally:
+        executor.shutdown()
+    report = {"robot": robot, "policy": policy_name, "trials": trials, "hands": list(sides),
+              "wall_s": time.perf_counter() - start, "objects": {}}
+    for oid, out in results:
+        row = {}
+        for side in sides:
+            cells = [trial[side] for trial in out]
+            row[side] = {"success": sum(c["success"] for c in cells), "held": sum(c["held"] for c in cells),
+                         "damaged": sum(c["damaged"] for c in cells), "placed": sum(bool(c["placed"]) for c in cells),
+                         "trials": len(cells), "verdicts": [c["verdict"] for c in cells]}
+        report["objects"][oid] = row
+    if as_json:
+        echo_json(report)
+        return
+    click.echo(f"{robot} with {policy_name}: scripted reach-grasp-lift-place, {trials} trials per object")
+    click.echo(f"  {'object':<15}" + "".join(f"{side + ' success':>15}{'placed':>8}" for side in sides))
+    for oid, row in report["objects"].items():
+        click.echo(f"  {oid:<15}" + "".join(f"{row[s]['success']:>12}/{trials:<2}{row[s]['placed']:>6}/{trials:<2}"
+                                           for s in sides))
+    click.echo(f"\nwall time {report['wall_s']:.1f} s with {jobs} worker(s)")

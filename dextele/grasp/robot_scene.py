@@ -204,6 +204,9 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+_PLANS: dict = {}
+
+
 def plan_grasp(robot, side: str, seeds: int = 12, rng_seed: int = 0) -> HandPlan:
     """Choose where the ``side`` hand grasps, in front of the robot within the arm's reach.
 
@@ -215,8 +218,15 @@ def plan_grasp(robot, side: str, seeds: int = 12, rng_seed: int = 0) -> HandPlan
 
     Returns:
         The plan; :attr:`HandPlan.T_root_table` is levelled (z up) even when the arm cannot hold the hand
-        exactly level.
+        exactly level. Plans are kept per robot file, side and seeds (the same in every call).
     """
+    key = (str(robot.yaml_path), str(robot.urdf_path), side, seeds, rng_seed)
+    if key not in _PLANS:
+        _PLANS[key] = _plan_grasp(robot, side, seeds, rng_seed)
+    return _PLANS[key]
+
+
+def _plan_grasp(robot, side: str, seeds: int, rng_seed: int) -> HandPlan:
     ik = ArmIK(robot, side)
     q_neutral = robot.neutral.copy()
     d = robot.descriptor

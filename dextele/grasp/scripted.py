@@ -46,8 +46,8 @@ class ScriptTiming:
     release_s: float = 0.5
     clear_s: float = 0.4
     retreat_s: float = 0.8
-    approach: tuple[float, float, float] = (-0.08, 0.0, 0.02)
-    preshape_early: bool = False
+    approach: tuple[float, float, float] = (-0.05, 0.05, 0.01)
+    thumb_early: float = 0.5
 
 
 def _min_jerk(s: np.ndarray) -> np.ndarray:
@@ -118,11 +118,11 @@ def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], f
             if phase == "settle":
                 q[a:b, hand] = 0.0
             elif phase == "reach":
-                q[a:b, hand] = s * thumb if timing.preshape_early else 0.0
+                q[a:b, hand] = s * timing.thumb_early * thumb
             elif phase == "approach":
-                q[a:b, hand] = thumb if timing.preshape_early else 0.0
+                q[a:b, hand] = timing.thumb_early * thumb
             elif phase == "preshape":
-                q[a:b, hand] = thumb if timing.preshape_early else s * thumb
+                q[a:b, hand] = (timing.thumb_early + s * (1 - timing.thumb_early)) * thumb
             elif phase == "close":
                 q[a:b, hand] = thumb + s * (closed - thumb)
             elif phase in ("squeeze", "lift", "hold", "lower"):
