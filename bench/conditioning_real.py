@@ -11,8 +11,8 @@ from unittest import mock
 import numpy as np
 
 import dextele.motion.readers as readers
+from dextele.geometry import quat_to_matrix
 from dextele.motion.conditioning import hand_angular_rate
-from dextele.motion.rotations import quat_to_matrix
 from dextele.motion.skeleton import hand_frames
 
 

@@ -14,10 +14,11 @@ import time
 import numpy as np
 
 from dextele.capture.teleop import run_teleop
+from dextele.demo import SAMPLE_MOTION
 from dextele.motion import load_motion
 from dextele.motion.mapping import map_to_robot
 from dextele.robot import load_robot
-from dextele.demo import SAMPLE_MOTION
+from dextele.robot.kinematics import kinematics_of
 from dextele.viewer import Skeleton, Viewer
 
 
@@ -48,7 +49,7 @@ def main() -> None:
     print(f"median frames/s: none {np.median(fps['none']):.1f}, viewer {np.median(fps['viewer']):.1f} "
           f"(ratio {np.median(fps['viewer']) / np.median(fps['none']):.3f})")
     motion = load_motion(SAMPLE_MOTION)
-    targets = map_to_robot(motion, robot.kinematics())
+    targets = map_to_robot(motion, kinematics_of(robot))
     skeletons = [Skeleton.from_targets(targets, t) for t in range(motion.T)]
     start = time.perf_counter()
     for t in range(motion.T):

@@ -38,10 +38,11 @@ def bench_fk(robot_name, robot_paths, seconds, threads, as_json) -> None:
     import torch
 
     from dextele.robot import load_robot
+    from dextele.robot.kinematics import kinematics_of
 
     torch.set_num_threads(threads)
     robot = load_robot(robot_name, robot_paths)
-    kin = robot.kinematics()
+    kin = kinematics_of(robot)
     rng = np.random.default_rng(0)
     lo, hi = robot.limits[:, 0], robot.limits[:, 1]
     q_np = rng.uniform(lo, hi, size=(1024, kin.n))

@@ -182,11 +182,12 @@ def robots_validate(path, as_json) -> None:
     """Validate a robot folder or robot.yaml against its URDF, and that the URDF's meshes resolve
     (exit 0 'ok: NAME', exit 2 with the error)."""
     from dextele.robot import load_descriptor
+    from dextele.robot.kinematics import kinematics_of
     from dextele.robot.urdf_file import check_meshes
 
     robot = load_descriptor(path)
     check_meshes(robot.urdf_path, robot.folder)
-    robot.kinematics()
+    kinematics_of(robot)
     if as_json:
         summary = robot.summary()
         echo_json({"name": robot.name, "valid": True, "folder": summary["folder"], "urdf": summary["urdf"],
@@ -207,13 +208,12 @@ def robots_hand_frame(name, robot_paths, as_json) -> None:
     index knuckle; the robot's knuckles are its fingers' base links. Paste the printed values into
     robot.yaml when the current ones disagree.
     """
-    from dextele.motion.rotations import rotation_angle
+    from dextele.geometry import matrix_to_rpy, rotation_angle
     from dextele.robot import load_robot
-    from dextele.robot.descriptor import matrix_to_rpy
-    from dextele.robot.kinematics import estimate_hand_rotation
+    from dextele.robot.kinematics import estimate_hand_rotation, kinematics_of
 
     robot = load_robot(name, robot_paths)
-    kin = robot.kinematics()
+    kin = kinematics_of(robot)
     rows = {}
     for side in ("left", "right"):
         R = estimate_hand_rotation(kin, side)

@@ -24,9 +24,9 @@ import warnings
 import numpy as np
 
 from dextele.errors import RetargetError
+from dextele.geometry import matrix_to_quat, quat_angle
 from dextele.motion.format import SIDES, Motion
 from dextele.motion.mapping import RobotTargets, map_to_robot
-from dextele.motion.rotations import matrix_to_quat, quat_angle
 from dextele.motion.skeleton import FINGER_ANGLE_POINTS, FINGERS, three_point_angle
 
 

@@ -288,7 +288,7 @@ def _check_hook_names(pm: pluggy.PluginManager, origins: dict[int, str], switch_
 
 def _robot_name(folder: Path, off: frozenset[str]) -> str | None:
     """The name of the robot in ``folder`` (None when its folder name is switched off)."""
-    from dextele.robot.descriptor import peek_robot_name
+    from dextele.robot.robot_yaml import peek_robot_name
 
     if folder.name in off:
         return None

@@ -267,7 +267,7 @@ class LinkPoses:
 
 def _wxyz(R: np.ndarray) -> np.ndarray:
     """Quaternions ``w, x, y, z`` (viser's order) [..., 4] of rotation matrices [..., 3, 3]."""
-    from dextele.motion.rotations import matrix_to_quat
+    from dextele.geometry import matrix_to_quat
 
     return np.roll(matrix_to_quat(R), 1, axis=-1)
 
@@ -312,11 +312,13 @@ class Viewer:
 
     def __init__(self, robot, *, host: str = "127.0.0.1", port: int = 8080, layout: str = "beside",
                  title: str | None = None):
+        from dextele.robot.kinematics import kinematics_of
+
         viser = require("viser", "view")
         if layout not in LAYOUTS:
             raise InputError(f"Viewer: layout {layout!r}; expected one of {', '.join(LAYOUTS)}")
         self.robot = robot
-        self.kin = robot.kinematics()
+        self.kin = kinematics_of(robot)
         self.geometry = robot_geometry(robot)
         for line in self.geometry.missing:
             warnings.warn(f"{robot.urdf_path}: {line}; drawn without it", stacklevel=2)
@@ -614,8 +616,9 @@ def frame_figures(robot, q: np.ndarray, fps: float, motion=None, targets=None,
     out: dict[str, np.ndarray] = {}
     if motion is not None:
         from dextele.metrics import per_frame
+        from dextele.robot.kinematics import kinematics_of
 
-        m = per_frame(motion, robot.kinematics(), q, targets)
+        m = per_frame(motion, kinematics_of(robot), q, targets)
         out["MPJPE [m]"] = m["mpjpe"]
         for side in SIDES:
             out[f"{side} wrist error [m]"] = m["wrist"][side]
@@ -674,12 +677,13 @@ def open_trajectory(trajectory: Path | str, motion_path: Path | str | None = Non
     if motion_path is not None:
         from dextele.motion import load_motion
         from dextele.motion.mapping import map_to_robot
+        from dextele.robot.kinematics import kinematics_of
 
         motion = load_motion(motion_path)
         if motion.T != traj.T:
             raise InputError(f"{motion_path}: --motion: {motion.T} frames; expected {traj.T}, the frames of "
                              f"{trajectory}")
-        targets = map_to_robot(motion, robot.kinematics())
+        targets = map_to_robot(motion, kinematics_of(robot))
         skeletons = [Skeleton.from_targets(targets, t) for t in range(traj.T)]
     figures = frame_figures(robot, q, traj.fps, motion, targets, session_extras(trajectory))
     viewer = Viewer(robot, host=host, port=port, layout=layout,

@@ -297,7 +297,7 @@ def test_ray_gives_the_local_outputs_and_retries_a_killed_worker(ray_local, twoa
 
 def test_multi_clip_file_becomes_a_folder_and_resumes(twoarm_dir, tmp_path, capsys):
     h5py = pytest.importorskip("h5py")
-    from dextele.motion.rotations import matrix_to_quat, quat_to_matrix
+    from dextele.geometry import matrix_to_quat, quat_to_matrix
 
     slots = {"index": (5, 6, 8), "middle": (9, 10, 12), "ring": (13, 14, 16), "pinky": (17, 18, 20)}  # glove
 

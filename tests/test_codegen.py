@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from dextele.retarget import codegen
+from dextele.robot.kinematics import kinematics_of
 
 
 @pytest.fixture
@@ -25,7 +26,7 @@ def _refiner(twoarm):
     from dextele.retarget.losses import SAG_WEIGHTS, RetargetLoss
     from dextele.retarget.refine import GaussNewtonRefiner
 
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     return GaussNewtonRefiner(RetargetLoss(kin), kin, SAG_WEIGHTS)
 
 
@@ -36,7 +37,7 @@ def _inputs(twoarm, ref, B=3):
     rng = np.random.default_rng(0)
     lim = twoarm.limits
     q = rng.uniform(lim[:, 0], lim[:, 1], size=(B, len(lim)))
-    return q, ref.pack(make_targets(synthesize(1.0, seed=2).slice(0, B), twoarm.kinematics()))
+    return q, ref.pack(make_targets(synthesize(1.0, seed=2).slice(0, B), kinematics_of(twoarm)))
 
 
 def test_compiled_graph_equals_the_virtual_machine(twoarm, compiling):
@@ -90,10 +91,11 @@ def test_a_compile_outlives_the_process_that_started_it(twoarm, compiling):
     script = textwrap.dedent(f"""
         import os
         os.environ["DEXTELE_CODEGEN"] = "1"
-        from dextele.robot import load_descriptor
         from dextele.retarget.losses import SAG_WEIGHTS, RetargetLoss
         from dextele.retarget.refine import GaussNewtonRefiner
-        kin = load_descriptor({str(twoarm.folder)!r}).kinematics()
+        from dextele.robot import load_descriptor
+        from dextele.robot.kinematics import kinematics_of
+        kin = kinematics_of(load_descriptor({str(twoarm.folder)!r}))
         GaussNewtonRefiner(RetargetLoss(kin), kin, SAG_WEIGHTS)
         import time; time.sleep(0.5)  # the compiler has started; exit long before it is done
         os._exit(0)

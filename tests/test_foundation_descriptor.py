@@ -10,6 +10,7 @@ import yaml
 
 from dextele.errors import DescriptorError
 from dextele.robot import load_descriptor
+from dextele.robot.kinematics import kinematics_of
 
 
 def _variant(tmp_path: Path, twoarm_dir: Path, edit) -> Path:
@@ -139,7 +140,7 @@ def test_arm_only_robot_is_valid(tmp_path, twoarm_dir):
     robot = load_descriptor(_variant(tmp_path, twoarm_dir, lambda data: data.pop("hands")))
     assert not robot.descriptor.has_hands
     assert len(robot.descriptor.actuated_joints) == 8
-    kin = robot.kinematics()
+    kin = kinematics_of(robot)
     assert kin.n == 8 and len(kin.frame_names) == 6
 
 

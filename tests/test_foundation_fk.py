@@ -8,6 +8,7 @@ import torch
 
 from dextele.plugins import get_registry
 from dextele.robot import load_descriptor
+from dextele.robot.kinematics import kinematics_of
 
 
 def _robots(twoarm_dir):
@@ -23,7 +24,7 @@ def robots(twoarm_dir):
 def test_torch_fk_matches_pinocchio_on_random_configurations(robots):
     rng = np.random.default_rng(7)
     for robot in robots:
-        kin = robot.kinematics(torch.float64)
+        kin = kinematics_of(robot, torch.float64)
         # sample a little outside the limits too: FK itself must not depend on them
         lo, hi = robot.limits[:, 0] - 0.2, robot.limits[:, 1] + 0.2
         q = rng.uniform(lo, hi, size=(120, kin.n))
@@ -38,7 +39,7 @@ def test_torch_fk_matches_pinocchio_on_random_configurations(robots):
 
 
 def test_mimic_joints_follow_their_sources(twoarm):
-    kin = twoarm.kinematics(torch.float64)
+    kin = kinematics_of(twoarm, torch.float64)
     q = np.zeros(kin.n)
     i = twoarm.descriptor.actuated_joints.index("l_index_j1")
     q[i] = 0.7
@@ -48,7 +49,7 @@ def test_mimic_joints_follow_their_sources(twoarm):
 
 
 def test_locked_joints_are_not_in_the_model(twoarm):
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     names = list(kin.model.names)
     assert "head_yaw" not in names and "torso_lift" not in names
     assert kin.model.nv == 12 + 4  # actuated + mimic
@@ -57,7 +58,7 @@ def test_locked_joints_are_not_in_the_model(twoarm):
 def test_fk_gradient_matches_finite_differences(robots):
     rng = np.random.default_rng(3)
     for robot in robots:
-        kin = robot.kinematics(torch.float64)
+        kin = kinematics_of(robot, torch.float64)
         q0 = torch.as_tensor(rng.uniform(robot.limits[:, 0], robot.limits[:, 1], size=(2, kin.n)))
         w_p = torch.as_tensor(rng.normal(size=(2, len(kin.frame_names), 3)))
         w_r = torch.as_tensor(rng.normal(size=(2, len(kin.frame_names), 3, 3)))
@@ -82,7 +83,7 @@ def test_fk_rejects_wrong_shape(twoarm):
     from dextele.errors import KinematicsError
 
     with pytest.raises(KinematicsError, match=r"expected \[B, 12\]"):
-        twoarm.kinematics().fk(torch.zeros(3, 5))
+        kinematics_of(twoarm).fk(torch.zeros(3, 5))
 
 
 def test_bench_fk_json(twoarm_dir):
@@ -101,7 +102,7 @@ def test_bench_fk_json(twoarm_dir):
 def test_pinocchio_backed_fk_matches_torch_fk_values_and_gradients(robots):
     rng = np.random.default_rng(11)
     for robot in robots:
-        kin = robot.kinematics(torch.float64)
+        kin = kinematics_of(robot, torch.float64)
         q0 = torch.as_tensor(rng.uniform(robot.limits[:, 0], robot.limits[:, 1], size=(3, kin.n)))
         w_p = torch.as_tensor(rng.normal(size=(3, len(kin.frame_names), 3)))
         w_r = torch.as_tensor(rng.normal(size=(3, len(kin.frame_names), 3, 3)))
@@ -122,7 +123,7 @@ def test_hand_frame_estimate_agrees_with_the_built_in_descriptors():
     registry = get_registry()
     for name in registry.names("robot"):
         robot = load_descriptor(registry.get("robot", name).value)
-        kin = robot.kinematics()
+        kin = kinematics_of(robot)
         for side in ("left", "right"):
             R = estimate_hand_rotation(kin, side)
             assert np.allclose(R.T @ R, np.eye(3), atol=1e-9)
@@ -138,7 +139,7 @@ def test_hand_frame_command_rpy_round_trip_and_bad_hand(twoarm_dir):
     import subprocess
     import sys
 
-    from dextele.robot.descriptor import matrix_to_rpy, rpy_to_matrix
+    from dextele.geometry import matrix_to_rpy, rpy_to_matrix
 
     rng = np.random.default_rng(0)
     for rpy in rng.uniform(-1.5, 1.5, size=(20, 3)):
@@ -161,7 +162,7 @@ def test_hand_frame_of_a_thumb_and_two_finger_hand(tmp_path, keep):
     from dextele.robot.kinematics import estimate_hand_rotation
 
     src = Path(get_registry().get("robot", "yumi").value)
-    full = load_descriptor(src).kinematics()
+    full = kinematics_of(load_descriptor(src))
     folder = tmp_path / "yumi3"
     shutil.copytree(src, folder)
     drop = [f for f in ("index", "middle", "ring", "pinky") if f not in keep]
@@ -171,7 +172,7 @@ def test_hand_frame_of_a_thumb_and_two_finger_hand(tmp_path, keep):
     robot = load_descriptor(folder)
     assert set(robot.descriptor.hands["right"].fingers) == {"thumb", *keep}
     for side in ("left", "right"):
-        R3, R5 = estimate_hand_rotation(robot.kinematics(), side), estimate_hand_rotation(full, side)
+        R3, R5 = estimate_hand_rotation(kinematics_of(robot), side), estimate_hand_rotation(full, side)
         assert np.allclose(R3.T @ R3, np.eye(3), atol=1e-9)
         angle = np.arccos(np.clip((np.trace(R5.T @ R3) - 1) / 2, -1, 1))
         assert angle < 0.08, (keep, side, angle)
@@ -180,7 +181,7 @@ def test_hand_frame_of_a_thumb_and_two_finger_hand(tmp_path, keep):
 def test_pinocchio_fk_of_chosen_frames_without_gradient(twoarm):
     from dextele.robot.kinematics import PinocchioFK
 
-    kin = twoarm.kinematics(torch.float64)
+    kin = kinematics_of(twoarm, torch.float64)
     fk = PinocchioFK(kin, ["r_index_tip", "head"])
     q = torch.as_tensor(np.random.default_rng(2).uniform(twoarm.limits[:, 0], twoarm.limits[:, 1], size=(2, kin.n)))
     with torch.no_grad():

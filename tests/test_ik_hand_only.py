@@ -7,7 +7,8 @@ import pytest
 from dextele.metrics import evaluate
 from dextele.motion.synth import synthesize
 from dextele.retarget.ik import IKRetargeter, frame_targets
-from dextele.robot.descriptor import SIDES
+from dextele.robot.kinematics import kinematics_of
+from dextele.robot.schema import SIDES
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +46,7 @@ def _mean_finger_error(motion, kin, q):
 @pytest.mark.parametrize("streaming", [False, True], ids=["retarget", "step"])
 def test_hand_only_clip_moves_the_fingers(yumi, clips, streaming):
     full, hand_only = clips
-    d, kin = yumi.descriptor, yumi.kinematics()
+    d, kin = yumi.descriptor, kinematics_of(yumi)
     hand_idx = [d.actuated_joints.index(j) for side in SIDES for j in d.hand_joints(side)]
     arm_idx = [d.actuated_joints.index(j) for side in SIDES for j in d.arm_joints(side)]
     ik = IKRetargeter(yumi)
@@ -83,7 +84,7 @@ def test_arm_lost_mid_clip_holds_while_fingers_go_on(yumi, clips):
     motion = full.replace(**lost)
     ik = IKRetargeter(yumi)
     ik.reset()
-    raw = np.stack([ik.solve_frame(t, motion.fps) for t in frame_targets(motion, yumi.kinematics())])
+    raw = np.stack([ik.solve_frame(t, motion.fps) for t in frame_targets(motion, kinematics_of(yumi))])
     for side in SIDES:
         arm = [d.actuated_joints.index(j) for j in d.arm_joints(side)]
         hand = [d.actuated_joints.index(j) for j in d.hand_joints(side)]

@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 
 from dextele import metrics
+from dextele.geometry import matrix_to_quat, rot_x, rot_z
 from dextele.motion import Motion
 from dextele.motion.mapping import map_to_robot, robot_lengths
-from dextele.motion.rotations import matrix_to_quat, rot_x, rot_z
 from dextele.motion.skeleton import arm_quats
+from dextele.robot.kinematics import kinematics_of
 
 
 def test_mpjpe_hand_computed():
@@ -78,7 +79,7 @@ def _motion_from_robot(kin, q):
 
 @pytest.fixture(scope="module")
 def kin(twoarm):
-    return twoarm.kinematics()
+    return kinematics_of(twoarm)
 
 
 def _trajectory(kin, T=20, seed=0):

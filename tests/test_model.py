@@ -16,6 +16,7 @@ from dextele.retarget.checkpoint import load_checkpoint
 from dextele.retarget.graphs import ROBOT_NODE_DIM, RobotGraph, human_edges, human_graphs, robot_graph
 from dextele.retarget.model import NeighbourTable, SAGDecoder, SAGEncoder
 from dextele.robot import load_robot
+from dextele.robot.kinematics import kinematics_of
 
 TINY = {"hidden": 16, "latent": 8}
 
@@ -101,7 +102,7 @@ def frames():
 @pytest.fixture(scope="module")
 def tiny(twoarm):
     torch.manual_seed(0)
-    graph = robot_graph(twoarm.kinematics())
+    graph = robot_graph(kinematics_of(twoarm))
     enc, dec = _build(graph, torch.as_tensor(twoarm.neutral, dtype=torch.float32), **TINY)
     return enc, dec, graph
 
@@ -142,7 +143,7 @@ def test_bundled_checkpoints_give_the_reference_outputs(robot, frames):
     """The state dicts of the bundled checkpoints load unchanged (names, shapes, order) and the modules give
     what the per-edge reference gives with them, on real frames."""
     r = load_robot(robot)
-    kin = r.kinematics()
+    kin = kinematics_of(r)
     state = load_checkpoint(_bundled(robot), kin, "sag-gcn")
     graph = robot_graph(kin)
     enc, dec = _build(graph, torch.as_tensor(r.neutral, dtype=torch.float32), **state["config"])
@@ -210,7 +211,7 @@ def test_weight_gradients_match_reference(tiny, frames):
 def test_frozen_modules_follow_weight_changes(twoarm, frames):
     """Weight-derived tensors are kept between calls only while the weights stay the same."""
     torch.manual_seed(2)
-    graph = robot_graph(twoarm.kinematics())
+    graph = robot_graph(kinematics_of(twoarm))
     neutral = torch.as_tensor(twoarm.neutral, dtype=torch.float32)
     enc, dec = _build(graph, neutral, **TINY)
     _freeze(enc, dec)

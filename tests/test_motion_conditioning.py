@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from dextele.motion.conditioning import (ConditioningParams, OneEuroParams, StreamingConditioner, condition_motion,
                                          fill_gaps, hand_angular_rate, mirror_hand)
-from dextele.motion.rotations import rotation_angle
+from dextele.geometry import rotation_angle
 from dextele.motion.readers import CAMERA_TO_TORSO, motion_from_hand_joints
 from dextele.motion.skeleton import hand_frames
 from dextele.motion.synth import synthesize

@@ -7,7 +7,7 @@ import pytest
 
 from dextele.errors import MotionError
 from dextele.motion.readers import (motion_from_hand_joints, read_any, read_bvh, read_mediapipe, read_sign_h5)
-from dextele.motion.rotations import quat_angle, quat_to_matrix, rot_z
+from dextele.geometry import quat_angle, quat_to_matrix, rot_z
 from dextele.motion.synth import synthesize
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -49,7 +49,7 @@ def test_sign_h5_round_trip(tmp_path):
 
 
 def _quat(R):
-    from dextele.motion.rotations import matrix_to_quat
+    from dextele.geometry import matrix_to_quat
 
     return matrix_to_quat(R)
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from dextele.geometry import quat_angle, quat_to_matrix
 from dextele.motion.normalise import normalise
-from dextele.motion.rotations import quat_angle, quat_to_matrix
 from dextele.motion.skeleton import arm_quats, finger_angles
 from dextele.motion.synth import ROM, Body, forward, hand_shape, synthesize
 

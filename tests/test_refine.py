@@ -8,12 +8,13 @@ from dextele.motion.synth import synthesize
 from dextele.retarget.losses import SAG_WEIGHTS, RetargetLoss, make_targets
 from dextele.retarget.refine import GaussNewtonRefiner, segment_closest
 from dextele.robot import load_robot
+from dextele.robot.kinematics import kinematics_of
 
 
 @pytest.fixture(scope="module", params=["yumi", "rmc-da"])
 def setup(request):
     robot = load_robot(request.param)
-    kin = robot.kinematics()
+    kin = kinematics_of(robot)
     loss = RetargetLoss(kin)
     clip = synthesize(1.0, 30.0, seed=11, noise=0.0)
     return robot, kin, loss, clip, make_targets(clip, kin)

@@ -7,6 +7,7 @@ import pytest
 
 from dextele.motion import save_motion
 from dextele.motion.synth import synthesize
+from dextele.robot.kinematics import kinematics_of
 
 T = 6
 
@@ -38,7 +39,7 @@ def test_scene_matches_kinematics_and_renders(twoarm):
     from dextele.capture.scene import RobotScene
 
     q = np.random.default_rng(0).uniform(twoarm.limits[:, 0], twoarm.limits[:, 1])
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     with RobotScene(twoarm, width=64, height=48) as scene:
         scene.set_q(q)
         positions = np.stack([scene.body_position(name) for name in kin.frame_names])

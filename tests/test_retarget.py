@@ -16,6 +16,7 @@ from dextele.retarget.graphs import human_graphs, robot_graph
 from dextele.retarget.latent import NLORetargeter, SAGGCNRetargeter
 from dextele.retarget.losses import SAG_WEIGHTS, RetargetLoss, make_targets, segment_distance, weighted_total
 from dextele.retarget.train import synthetic_corpus, train
+from dextele.robot.kinematics import kinematics_of
 
 TINY = {"hidden": 16, "latent": 8}
 FAST = {"iters": 15, "stream_iters": 2}
@@ -36,7 +37,7 @@ def tiny_ckpt(twoarm, tmp_path_factory):
 
 
 def test_model_shapes(twoarm, clip):
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     g = human_graphs(clip)
     assert g.arm.shape == (clip.T, 6, 7) and g.hand.shape == (clip.T, 42, 7) and g.valid.all()
     graph = robot_graph(kin)
@@ -102,7 +103,7 @@ def _self_targets(loss: RetargetLoss, q: torch.Tensor, tg):
 
 
 def test_loss_terms_hand_computed(twoarm, clip):
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     loss = RetargetLoss(kin)
     q = torch.tensor(np.tile(np.clip(twoarm.neutral + 0.3, twoarm.limits[:, 0], twoarm.limits[:, 1]), (2, 1)),
                      dtype=torch.float32)
@@ -146,7 +147,7 @@ def test_segment_distance_hand_computed():
 
 
 def test_collision_term_penalises_crossing_forearms(twoarm):
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     loss = RetargetLoss(kin)
     assert loss.has_collision
     q_apart = torch.tensor(twoarm.neutral[None], dtype=torch.float32)
@@ -162,7 +163,7 @@ def test_collision_term_penalises_crossing_forearms(twoarm):
 
 
 def test_gradient_flows_to_latent(twoarm, clip):
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     enc, dec, loss = SAGGCNRetargeter.build_networks(twoarm, TINY)
     g, tg = human_graphs(clip)[:4], make_targets(clip, kin)[:4]
     z = enc(g.arm, g.hand).detach().requires_grad_(True)
@@ -183,7 +184,7 @@ def test_training_reduces_loss(twoarm, tiny_ckpt):
 
     _, state = tiny_ckpt
     assert len(state["train"]["history"]) == 3
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     corpus = Corpus(synthetic_corpus(20, 0), kin, 4)
     g, tg = corpus.batch(corpus.starts[::7][:64])
 
@@ -247,7 +248,7 @@ def test_checkpoint_refused_for_another_robot(twoarm_dir, tiny_ckpt, tmp_path):
 
 def test_latent_optimisation_improves_on_the_encoder(twoarm, tiny_ckpt, clip):
     path, _ = tiny_ckpt
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     rt = SAGGCNRetargeter(twoarm, checkpoint=path, iters=30)
     g, tg = human_graphs(clip), make_targets(clip, kin)
     with torch.no_grad():
@@ -265,7 +266,7 @@ def test_streaming_is_the_offline_path(twoarm, tiny_ckpt, clip):
     from dextele.metrics import evaluate
 
     path, _ = tiny_ckpt
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     offline = SAGGCNRetargeter(twoarm, checkpoint=path).retarget(clip)
     rt = SAGGCNRetargeter(twoarm, checkpoint=path)
     stream = np.stack([rt.step(clip.frame(t)) for t in range(clip.T)])
@@ -283,7 +284,7 @@ def test_latent_adam_streaming_matches_offline(twoarm, tiny_ckpt, clip):
     from dextele.metrics import evaluate
 
     path, _ = tiny_ckpt
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     offline = SAGGCNRetargeter(twoarm, checkpoint=path, refine="latent-adam", iters=30).retarget(clip)
     rt = SAGGCNRetargeter(twoarm, checkpoint=path, refine="latent-adam", stream_iters=8)
     stream = np.stack([rt.step(clip.frame(t)) for t in range(clip.T)])
@@ -351,7 +352,7 @@ def test_untrained_robot_still_retargets_sanely(twoarm, clip):
     """No checkpoint at all: latent optimisation through a random decoder beats standing still."""
     from dextele.metrics import evaluate
 
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     rt = SAGGCNRetargeter(twoarm, iters=40, untrained_iters=40)
     assert not rt.trained
     q = rt.retarget(clip)
@@ -364,7 +365,7 @@ def test_small_batch_loss_uses_pinocchio_with_same_value_and_gradient(twoarm, cl
     """Batch-1 loss terms (Pinocchio FK) equal the TorchFK ones, gradients included."""
     from dextele.retarget import losses
 
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     loss = RetargetLoss(kin)
     tg = make_targets(clip, kin)[3:4]
     q0 = torch.as_tensor(twoarm.neutral + 0.2, dtype=torch.float32)[None]
@@ -387,7 +388,7 @@ def test_small_batch_loss_uses_pinocchio_with_same_value_and_gradient(twoarm, cl
 def test_robot_lengths_cached_per_kinematics(twoarm):
     from dextele.motion.mapping import _robot_lengths, robot_lengths
 
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     first = robot_lengths(kin)
     assert robot_lengths(kin) is first
     fresh = _robot_lengths(kin)
@@ -401,7 +402,7 @@ def test_collision_gradient_only_from_pairs_in_reach_matches_all_pairs(twoarm):
     all-pairs formula (batch of a clear pose and crossing forearms, TorchFK and Pinocchio FK paths)."""
     from dextele.retarget.losses import COLLISION_MARGIN
 
-    kin = twoarm.kinematics()
+    kin = kinematics_of(twoarm)
     loss = RetargetLoss(kin)
     rows = []
     for a in np.linspace(-2.0, 2.0, 21):

@@ -3,15 +3,16 @@
 import numpy as np
 import pytest
 
-from dextele.motion.rotations import matrix_to_quat
+from dextele.geometry import matrix_to_quat
 from dextele.motion.synth import synthesize
 from dextele.retarget.ik import TIP_INDEX, FrameTargets, IKRetargeter
-from dextele.robot.descriptor import ARM_POINTS, SIDES
+from dextele.robot.kinematics import kinematics_of
+from dextele.robot.schema import ARM_POINTS, SIDES
 
 
 def fk_targets(robot, q) -> FrameTargets:
     """Targets a perfect retargeter reaches exactly: the robot's own FK at ``q`` (hand frame from the descriptor)."""
-    kin, d = robot.kinematics(), robot.descriptor
+    kin, d = kinematics_of(robot), robot.descriptor
     targets = FrameTargets()
     for side in SIDES:
         pos, rot = kin.pin_fk(q, [getattr(d.arms[side].frames, p) for p in ARM_POINTS])
@@ -31,7 +32,7 @@ def random_q(robot, rng):
 
 def frame_errors(robot, q_a, q_b) -> np.ndarray:
     """[F] distances [m] between the descriptor frames (arm points and finger frames) at two configurations."""
-    kin = robot.kinematics()
+    kin = kinematics_of(robot)
     return np.linalg.norm(kin.pin_fk(q_a)[0] - kin.pin_fk(q_b)[0], axis=-1)
 
 

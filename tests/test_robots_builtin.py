@@ -12,9 +12,10 @@ import torch
 from click.testing import CliRunner
 
 from dextele.robot import load_descriptor
-from dextele.robot.descriptor import SIDES
+from dextele.robot.kinematics import kinematics_of
 from dextele.robot.parts import builtin
 from dextele.robot.parts import inspire_hand as ih
+from dextele.robot.schema import SIDES
 
 NAMES = ("yumi", "unitree-h1", "rmc-da")
 URDF_FILE = {"yumi": "yumi.urdf", "unitree-h1": "unitree_h1.urdf", "rmc-da": "rmc_da.urdf"}
@@ -169,7 +170,7 @@ def test_loads_in_pinocchio_and_mujoco(robot):
 
 
 def test_torch_fk_matches_pinocchio(robot):
-    kin = robot.kinematics(dtype=torch.float64)
+    kin = kinematics_of(robot, dtype=torch.float64)
     qs = _random_q(robot, 100, seed=1)
     pos, rot = kin.fk(torch.as_tensor(qs))
     worst = 0.0
@@ -194,7 +195,7 @@ def _hand_frame_from_landmarks(kin, robot, side, q):
 
 def test_hand_rotation_gives_the_human_hand_frame(robot):
     """R_root_wrist @ R_wrist_hand equals the human hand frame built from the robot hand's landmarks."""
-    kin = robot.kinematics(dtype=torch.float64)
+    kin = kinematics_of(robot, dtype=torch.float64)
     d = robot.descriptor
     for q in _random_q(robot, 20, seed=2):
         for side in SIDES:
@@ -213,7 +214,7 @@ def test_hand_rotation_gives_the_human_hand_frame(robot):
 
 
 def test_root_frame_and_neutral_pose(robot):
-    kin = robot.kinematics(dtype=torch.float64)
+    kin = kinematics_of(robot, dtype=torch.float64)
     d = robot.descriptor
     lim = robot.limits
     assert np.all(robot.neutral >= lim[:, 0]) and np.all(robot.neutral <= lim[:, 1])
@@ -248,7 +249,7 @@ def _max_reach(kin, robot, side) -> float:
 
 def test_arm_and_hand_size_match_published_figures(robot):
     torch.set_num_threads(1)
-    kin = robot.kinematics(dtype=torch.float64)
+    kin = kinematics_of(robot, dtype=torch.float64)
     d = robot.descriptor
     measure, published = PUBLISHED_ARM[robot.name]
     for side in SIDES:
@@ -277,7 +278,7 @@ def _capsules_world(kin, robot, q):
 
 
 def test_collision_capsules_cover_arms_and_hands(robot):
-    kin = robot.kinematics(dtype=torch.float64)
+    kin = kinematics_of(robot, dtype=torch.float64)
     d = robot.descriptor
     groups = {c.group for c in d.collision.capsules}
     assert groups == {"left_arm", "right_arm", "left_hand", "right_hand"}

@@ -15,6 +15,7 @@ import pytest
 
 from dextele.motion import load_motion
 from dextele.robot import load_robot
+from dextele.robot.kinematics import kinematics_of
 from dextele.style import SIDE_RGBA
 
 SAMPLE = Path(__import__("dextele").__file__).parent / "data" / "sample_motion.npz"
@@ -44,7 +45,7 @@ def test_per_frame_metrics_average_to_the_clip_metrics():
     from dextele.metrics import evaluate, per_frame
 
     robot = load_robot("yumi")
-    kin = robot.kinematics()
+    kin = kinematics_of(robot)
     motion = load_motion(SAMPLE).slice(0, 40)
     q = raised_arms_trajectory(robot, motion.T)
     whole, frames = evaluate(motion, kin, q), per_frame(motion, kin, q)
@@ -77,7 +78,7 @@ def test_per_frame_metrics_are_nan_where_the_human_part_is_missing():
     hand[6] = np.nan
     quat = np.where(np.isnan(arm[..., :1]), np.nan, motion.left_arm_quat)
     motion = motion.replace(left_arm_pos=arm, left_arm_quat=quat, right_hand_pos=hand)
-    frames = per_frame(motion, robot.kinematics(), raised_arms_trajectory(robot, 10))
+    frames = per_frame(motion, kinematics_of(robot), raised_arms_trajectory(robot, 10))
     assert np.isnan(frames["wrist"]["left"][4]) and np.isnan(frames["hand_angle"]["left"][4])
     assert np.isfinite(frames["wrist"]["right"][4]) and np.isfinite(frames["mpjpe"][4])  # the other arm counts
     assert np.isnan(frames["finger"]["right"][6]) and np.isfinite(frames["finger"]["left"][6])
@@ -154,7 +155,7 @@ def test_show_frame_poses_each_link_by_forward_kinematics():
     from dextele.viewer import Skeleton, Viewer
 
     robot = load_robot("yumi")
-    kin = robot.kinematics()
+    kin = kinematics_of(robot)
     q = raised_arms_trajectory(robot, 5)[-1]
     motion = load_motion(SAMPLE)
     with Viewer(robot, port=free_port(), layout="overlay") as viewer:
@@ -261,7 +262,7 @@ def test_browser_shows_the_robot_and_the_slider_moves_it(tmp_path):
     T = 30
     q = raised_arms_trajectory(robot, T)
     motion = load_motion(SAMPLE).slice(0, T)
-    targets = map_to_robot(motion, robot.kinematics())
+    targets = map_to_robot(motion, kinematics_of(robot))
     skeletons = [Skeleton.from_targets(targets, t) for t in range(T)]
     viewer = Viewer(robot, port=free_port())
     player = TrajectoryPlayer(viewer, q, 30.0, skeletons, frame_figures(robot, q, 30.0, motion, targets))
@@ -383,5 +384,5 @@ def test_play_runs_to_the_end_and_stops_without_loop():
         wrist = robot.descriptor.arms["right"].frames.wrist
         from dextele.metrics import robot_points
 
-        expected = robot_points(robot.kinematics(), q[-1:])["arm_pos"]["right"][0, 2]
+        expected = robot_points(kinematics_of(robot), q[-1:])["arm_pos"]["right"][0, 2]
         np.testing.assert_allclose(viewer._link_nodes[wrist].position, expected, atol=1e-9)

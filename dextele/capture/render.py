@@ -201,8 +201,9 @@ def render_video(traj: Trajectory, robot, output: os.PathLike | str, *, motion=N
         if motion.T != traj.T:
             raise InputError(f"--motion: {motion.T} frames; expected {traj.T}, the frames of {source}")
         from dextele.motion.mapping import map_to_robot
+        from dextele.robot.kinematics import kinematics_of
 
-        targets = map_to_robot(motion, robot.kinematics())
+        targets = map_to_robot(motion, kinematics_of(robot))
     fps = float(fps or traj.fps)
     width, height = size
     render_s = 0.0

@@ -157,7 +157,9 @@ class RobotScene:
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
 
-        kin = robot.kinematics()
+        from dextele.robot.kinematics import kinematics_of
+
+        kin = kinematics_of(robot)
         self._A, self._b = kin.A, kin.b
         names = [kin.model.names[j] for j in range(1, kin.model.njoints)]
         self._qpos_adr = np.array([self.model.jnt_qposadr[self.model.joint(name).id] for name in names])

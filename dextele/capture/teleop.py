@@ -430,13 +430,14 @@ def replay_session(viewer, recorder: SessionRecorder):
         The :class:`dextele.viewer.TrajectoryPlayer`.
     """
     from dextele.motion.mapping import map_to_robot
+    from dextele.robot.kinematics import kinematics_of
     from dextele.viewer import Skeleton, TrajectoryPlayer, frame_figures
 
     q = np.stack(recorder.q_command)
     motion = recorder.motion()
     targets = skeletons = None
     if motion is not None:
-        targets = map_to_robot(motion, recorder.robot.kinematics())
+        targets = map_to_robot(motion, kinematics_of(recorder.robot))
         skeletons = [Skeleton.from_targets(targets, t) for t in range(len(q))]
     extra = {"latency_ms": np.asarray(recorder.latency_ms)}
     if len(recorder.hand_force) == len(q):
@@ -449,9 +450,10 @@ def _session_metrics(recorder: SessionRecorder, robot) -> dict:
     """The paper's metrics of the commanded trajectory against the motion the loop saw ({} if unavailable)."""
     try:
         from dextele.metrics import evaluate
+        from dextele.robot.kinematics import kinematics_of
     except ImportError:
         return {}
     motion = recorder.motion()
     if motion is None or len(recorder) < 3:
         return {}
-    return evaluate(motion, robot.kinematics(), np.stack(recorder.q_command))
+    return evaluate(motion, kinematics_of(robot), np.stack(recorder.q_command))

@@ -23,9 +23,9 @@ from typing import Optional
 import numpy as np
 
 from dextele.errors import require
+from dextele.geometry import quat_to_matrix
 from dextele.grasp.objects import GraspObject
 from dextele.grasp.policy import ACTUATORS, FORCE_LIMIT_G, HandSpec
-from dextele.motion.rotations import quat_to_matrix
 
 G = 9.81
 LEVER_M = 0.05

@@ -40,9 +40,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from dextele.geometry import matrix_to_quat, quat_to_matrix, rotation_angle
 from dextele.motion.filters import OneEuroFilter
 from dextele.motion.format import SIDES, Motion
-from dextele.motion.rotations import matrix_to_quat, quat_to_matrix, rotation_angle
 from dextele.motion.skeleton import arm_frames, hand_frames, unit
 
 #: parent of each of the 21 hand points (MediaPipe order; the wrist 0 is the root)

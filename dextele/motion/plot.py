@@ -31,7 +31,7 @@ def draw_skeleton(ax, motion: Motion, t: int, frames: bool = False, axis_length:
         frames: Also draw each segment frame's axes (x red, y green, z blue).
         axis_length: Length [m] of the drawn frame axes.
     """
-    from dextele.motion.rotations import quat_to_matrix
+    from dextele.geometry import quat_to_matrix
 
     for side in SIDES:
         arm = motion.arm_pos(side)[t]
@@ -160,9 +160,9 @@ def frames_figure(out: os.PathLike | str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from dextele.geometry import quat_to_matrix
     from dextele.io import atomic_path
     from dextele.motion.format import Motion
-    from dextele.motion.rotations import quat_to_matrix
     from dextele.motion.synth import Body, forward
 
     body = Body(1.75)

@@ -19,9 +19,9 @@ import numpy as np
 from dextele.errors import MotionError, require
 from dextele.io import (NUMPY_BUFFER_GLOBALS, DisallowedGlobal, max_input_bytes, over_cap, read_npy, read_npz,
                         unpickle_allowed)
+from dextele.geometry import quat_to_matrix, rot_x, rot_y, rot_z
 from dextele.motion.conditioning import condition_motion, fill_gaps as _fill_gaps
 from dextele.motion.format import FPS_RANGE, SIDES, Motion, check_coordinates
-from dextele.motion.rotations import quat_to_matrix, rot_x, rot_y, rot_z
 from dextele.motion.skeleton import arm_quats, hand_frames, unit as unit_vector
 
 #: where hand-only inputs put the wrist in the torso frame [m] (in front of the chest, below the shoulders)

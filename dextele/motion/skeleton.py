@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dextele.motion.rotations import matrix_to_quat
+from dextele.geometry import matrix_to_quat
 
 #: MediaPipe hand joint names, index = position in the 21-point arrays
 HAND_JOINTS = (

@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dextele.geometry import axis_angle_to_matrix, matrix_to_quat, rot_x, rot_y, rot_z
 from dextele.motion.format import Motion
-from dextele.motion.rotations import axis_angle_to_matrix, matrix_to_quat, rot_x, rot_y, rot_z
 from dextele.motion.skeleton import arm_quats
 
 N_JOINTS = 27

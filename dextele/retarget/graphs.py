@@ -28,9 +28,9 @@ import numpy as np
 import pinocchio as pin
 import torch
 
+from dextele.geometry import quat_to_matrix
 from dextele.motion.normalise import normalise
-from dextele.motion.rotations import quat_to_matrix
-from dextele.robot.descriptor import FINGERS, SIDES
+from dextele.robot.schema import FINGERS, SIDES
 
 PARTS = ("left_arm", "right_arm", "left_hand", "right_hand")
 N_ARM_NODES = 6

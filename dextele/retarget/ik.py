@@ -49,13 +49,13 @@ import numpy as np
 
 from dextele import hookimpl
 from dextele.errors import RetargetError, first_line, require
+from dextele.geometry import quat_to_matrix, rotation_angle
 from dextele.motion.mapping import HumanLengths
-from dextele.motion.rotations import quat_to_matrix, rotation_angle
 from dextele.motion.skeleton import hand_frames
 from dextele.progress import advance
 from dextele.retarget.base import Retargeter
 from dextele.robot import Robot
-from dextele.robot.descriptor import FINGERS, SIDES
+from dextele.robot.schema import FINGERS, SIDES
 from dextele.robot.urdf_file import urdf_without_meshes
 
 # Iterations stop when a step lowers the cost by less than this fraction.
@@ -410,7 +410,9 @@ class IKRetargeter(Retargeter):
         super().__init__(robot, **options)
         self.options = {**self.DEFAULTS, **{k: v for k, v in options.items() if k in self.DEFAULTS}}
         placo = require("placo", "ik")
-        self.kin = robot.kinematics()
+        from dextele.robot.kinematics import kinematics_of
+
+        self.kin = kinematics_of(robot)
         d = robot.descriptor
         self.slices = d.joint_slices()
         self.limits = robot.limits

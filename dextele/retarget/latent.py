@@ -36,14 +36,15 @@ import numpy as np
 import torch
 
 from dextele.errors import MotionError, RetargetError
-from dextele.progress import advance
 from dextele.motion.mapping import HumanLengths
+from dextele.progress import advance
 from dextele.retarget.base import Retargeter
 from dextele.retarget.checkpoint import bundled_checkpoint, load_checkpoint
 from dextele.retarget.graphs import human_graphs, robot_graph
 from dextele.retarget.limiter import MotionLimits, velocity_bounds
 from dextele.retarget.losses import NLO_WEIGHTS, SAG_WEIGHTS, RetargetLoss, make_targets, weighted_total
 from dextele.retarget.model import GCNDecoder, GCNEncoder, SAGDecoder, SAGEncoder
+from dextele.robot.kinematics import kinematics_of
 
 DEFAULTS = {
     "refine": "gauss-newton",  # after decoding: Gauss-Newton in joint space (v2), or "latent-adam" (v1, the paper's)
@@ -108,7 +109,7 @@ class LatentRetargeter(Retargeter):
     @classmethod
     def build_networks(cls, robot, config: dict, collision: bool = True):
         """Encoder, decoder and loss module of this method for ``robot`` (sizes from ``config``)."""
-        kin = robot.kinematics()
+        kin = kinematics_of(robot)
         enc_cls, dec_cls = cls.architecture
         neutral = torch.as_tensor(robot.neutral, dtype=torch.float32)
         return (enc_cls(config["hidden"], config["latent"]),
@@ -126,7 +127,7 @@ class LatentRetargeter(Retargeter):
             raise RetargetError(f"{self.name}: unknown option {sorted(unknown)[0]!r}; available: {', '.join(DEFAULTS)}")
         super().__init__(robot, checkpoint=checkpoint, **options)
         self.cfg = DEFAULTS | self.option_defaults | options
-        self.kin = robot.kinematics()
+        self.kin = kinematics_of(robot)
         path = self.resolve_checkpoint(robot.name, checkpoint)
         state = load_checkpoint(path, self.kin, self.name) if path is not None else None
         self.checkpoint_path = path

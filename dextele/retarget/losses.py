@@ -38,10 +38,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from dextele.motion.rotations import quat_to_matrix
+from dextele.geometry import quat_to_matrix
 from dextele.motion.skeleton import FINGER_ANGLE_POINTS, FINGERS, hand_frames
-from dextele.robot.descriptor import SIDES
 from dextele.robot.kinematics import PinocchioFK, TorchFK
+from dextele.robot.schema import SIDES
 
 SAG_WEIGHTS = {"ee": 1000.0, "ori": 100.0, "norm": 1000.0, "d": 1000.0, "fin1": 100.0, "fin2": 100.0,
                "col": 1000.0}

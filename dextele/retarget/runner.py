@@ -68,8 +68,9 @@ def trajectory_metrics(motion, robot, q: np.ndarray, raw: np.ndarray | None, tar
     """
     from dextele.metrics import evaluate
     from dextele.retarget.limiter import MotionLimits, safety_report
+    from dextele.robot.kinematics import kinematics_of
 
-    metrics = evaluate(motion, robot.kinematics(), q, targets)
+    metrics = evaluate(motion, kinematics_of(robot), q, targets)
     metrics["safety"] = safety_report(q, raw, MotionLimits.from_robot(robot), motion.fps)
     return metrics
 
@@ -124,10 +125,11 @@ def eval_clip(key: str, name: str, motion, clean_motion, streaming: bool, keep: 
     from dextele.metrics import evaluate
     from dextele.motion.mapping import map_to_robot
     from dextele.progress import progress_bar
+    from dextele.robot.kinematics import kinematics_of
     from dextele.trajectory import Trajectory
 
     robot, rt = loaded(key)
-    kin = robot.kinematics()
+    kin = kinematics_of(robot)
     target = map_to_robot(motion, kin)
     start = time.perf_counter()
     with progress_bar(motion.T, f"eval {rt.name or key} {name}"):

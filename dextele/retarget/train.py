@@ -23,6 +23,7 @@ from dextele.errors import CheckpointError, InputError, MotionError
 from dextele.retarget.checkpoint import FORMAT, kinematic_hash, load_checkpoint, save_checkpoint
 from dextele.retarget.graphs import HumanGraphs, human_graphs
 from dextele.retarget.losses import Targets, make_targets, weighted_total
+from dextele.robot.kinematics import kinematics_of
 
 
 class Corpus:
@@ -92,7 +93,7 @@ def train(robot, method, motions, out: Path, epochs: int = 20, seed: int = 0, lr
     if not (math.isfinite(lr) and lr > 0):
         raise InputError(f"train: --lr: got {lr}; expected a finite number > 0")
     out = Path(out)
-    kin = robot.kinematics()
+    kin = kinematics_of(robot)
     torch.manual_seed(seed)
     config = {"hidden": hidden, "latent": latent}
     encoder, decoder, loss_mod = method.build_networks(robot, config)

@@ -1,4 +1,10 @@
-"""Robots: descriptors (``robot.yaml``), URDF validation and kinematics."""
+"""Robots: descriptors (``robot.yaml``), URDF validation and kinematics.
+
+Modules, each depending only on those above it: :mod:`.robot_yaml` (reading ``robot.yaml``),
+:mod:`.schema` (its pydantic models), :mod:`.urdf_file` (reading the URDF), :mod:`.validate` (the
+descriptor against the URDF), :mod:`.robot` (the :class:`Robot` and :func:`load_descriptor`),
+:mod:`.kinematics` (Pinocchio and torch FK of a robot, :func:`~.kinematics.kinematics_of`).
+"""
 
 from __future__ import annotations
 
@@ -6,7 +12,8 @@ import os
 from pathlib import Path
 from typing import Iterable
 
-from dextele.robot.descriptor import Robot, RobotDescriptor, load_descriptor
+from dextele.robot.robot import Robot, load_descriptor
+from dextele.robot.schema import RobotDescriptor
 
 __all__ = ["Robot", "RobotDescriptor", "load_descriptor", "load_robot"]
 

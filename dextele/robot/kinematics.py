@@ -19,7 +19,22 @@ import torch
 from torch import nn
 
 from dextele.errors import DescriptorError, KinematicsError, first_line
-from dextele.robot.descriptor import ARM_POINTS, SIDES, Robot
+from dextele.robot.robot import Robot
+from dextele.robot.schema import ARM_POINTS, FINGERS, SIDES
+
+def kinematics_of(robot: Robot, dtype: torch.dtype | None = None) -> "RobotKinematics":
+    """The :class:`RobotKinematics` of a robot, built once per dtype and kept in ``robot.derived``.
+
+    Args:
+        robot: The validated robot.
+        dtype: Torch dtype of the FK buffers (default: torch's default dtype when first built).
+    """
+    cache = robot.derived.setdefault("kinematics", {})
+    key = str(dtype)
+    if key not in cache:
+        cache[key] = RobotKinematics(robot, dtype=dtype)
+    return cache[key]
+
 
 _AXIS_OF_SHORTNAME = {"X": (1.0, 0.0, 0.0), "Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
 
@@ -90,7 +105,7 @@ class RobotKinematics:
             names += [getattr(d.arms[side].frames, p) for p in ARM_POINTS]
         if d.hands:
             for side in SIDES:
-                for finger in sorted(d.hands[side].fingers, key=("thumb", "index", "middle", "ring", "pinky").index):
+                for finger in sorted(d.hands[side].fingers, key=FINGERS.index):
                     ff = d.hands[side].fingers[finger]
                     names += [ff.base, ff.middle, ff.tip]
         return list(dict.fromkeys(names))
@@ -385,7 +400,7 @@ def estimate_hand_rotation(kin: RobotKinematics, side: str, q: np.ndarray | None
 
     Returns:
         The rotation of the human-aligned hand frame in the robot's wrist frame (``hand_rotation_rpy`` is
-        :func:`~dextele.robot.descriptor.matrix_to_rpy` of it).
+        :func:`~dextele.geometry.matrix_to_rpy` of it).
 
     Raises:
         DescriptorError: the hand has fewer than two non-thumb fingers.

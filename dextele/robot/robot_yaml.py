@@ -117,3 +117,12 @@ def read_bounded(path: Path, max_bytes: int, shown: str, what: str) -> bytes:
         raise DescriptorError(f"{path}: file size: {path.stat().st_size} bytes; expected at most {max_bytes} "
                               f"bytes ({shown}) for a {what}")
     return raw
+
+
+def peek_robot_name(folder: Path) -> str:
+    """The ``name`` field of ``folder/robot.yaml`` without full validation (for plugin listing)."""
+    path = Path(folder) / "robot.yaml"
+    data = read_robot_yaml(path)
+    if not isinstance(data, dict) or not isinstance(data.get("name"), str):
+        raise DescriptorError(f"{path}: name: missing; expected the robot's name as a string")
+    return data["name"]

@@ -16,6 +16,9 @@ otherwise hang, crash or quietly produce NaN further on:
 ``ROS_PACKAGE_PATH``, a folder of that package name above the robot, or the robot folder itself), and
 :func:`check_meshes` reports the first mesh that does not resolve. :func:`urdf_without_meshes` gives the
 URDF text without mesh geometry for consumers that need only the kinematics.
+
+:class:`UrdfInfo` then reads the checked file's joint tree, limits and mimic tags (yourdfpy, no meshes) for
+the descriptor's validation and the :class:`~dextele.robot.robot.Robot`.
 """
 
 from __future__ import annotations
@@ -26,8 +29,11 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Optional
 
-from dextele.errors import DescriptorError
+import numpy as np
+
+from dextele.errors import DescriptorError, first_line
 from dextele.robot.robot_yaml import read_bounded
+from dextele.robot.schema import SIDES, Capsule, MimicSpec, RobotDescriptor
 
 #: [bytes] largest URDF read (16 MiB; the built-in ones are about 55 KiB); larger files are refused unread
 URDF_MAX_BYTES = 16 << 20
@@ -296,7 +302,6 @@ def load_mesh(path: Path, scale=None):
         ValueError: trimesh cannot read it (``"<exception type>: <its first line>"``), or it holds no
             triangles.
     """
-    import numpy as np
     import trimesh
 
     try:
@@ -345,3 +350,100 @@ def mesh_free_root(urdf_path: Path) -> ET.Element:
 def urdf_without_meshes(urdf_path: Path) -> str:
     """The text of :func:`mesh_free_root`."""
     return ET.tostring(mesh_free_root(urdf_path), encoding="unicode")
+
+
+class UrdfInfo:
+    """The joint tree of a URDF, checked by :func:`~dextele.robot.urdf_file.check_urdf`, then read with
+    yourdfpy (no meshes loaded; its log lines silenced, the error is ours)."""
+
+    def __init__(self, path: Path):
+        import logging
+
+        import yourdfpy
+
+        self.path = path
+        check_urdf(path)
+        log = logging.getLogger("yourdfpy.urdf")  # the logger yourdfpy's parser writes to
+        was_disabled, log.disabled = log.disabled, True
+        try:
+            urdf = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
+                                      build_collision_scene_graph=False, load_collision_meshes=False)
+        except Exception as exc:
+            raise DescriptorError(f"{path}: cannot parse URDF: {first_line(exc)}") from None
+        finally:
+            log.disabled = was_disabled
+        self._urdf = urdf
+        self.links = [link.name for link in urdf.robot.links]
+        self.joints = {j.name: j for j in urdf.robot.joints}
+        self.parent_joint_of_link = {j.child: j.name for j in urdf.robot.joints}
+        self.limits: dict[str, tuple[float, float]] = {}
+        for j in urdf.robot.joints:
+            if j.type == "continuous" or j.limit is None:
+                self.limits[j.name] = (-np.pi, np.pi) if j.type in ("continuous", "revolute") else (-1.0, 1.0)
+            else:
+                self.limits[j.name] = (float(j.limit.lower), float(j.limit.upper))
+        self.velocity: dict[str, float | None] = {
+            j.name: (float(j.limit.velocity) if j.limit is not None and j.limit.velocity else None)
+            for j in urdf.robot.joints}
+        self.urdf_mimic = {
+            j.name: MimicSpec(joint=j.name, source=j.mimic.joint,
+                              multiplier=float(j.mimic.multiplier if j.mimic.multiplier is not None else 1.0),
+                              offset=float(j.mimic.offset or 0.0))
+            for j in urdf.robot.joints if j.mimic is not None
+        }
+
+    def collision_capsules(self) -> list[Capsule]:
+        """Capsules approximating the URDF's collision primitives (meshes are skipped)."""
+        out = []
+        for link in self._urdf.robot.links:
+            for col in link.collisions:
+                g = col.geometry
+                T = np.eye(4) if col.origin is None else np.asarray(col.origin)
+                if g.cylinder is not None or g.capsule is not None:
+                    prim = g.cylinder or g.capsule
+                    half, radius = prim.length / 2, prim.radius
+                    a, b = T @ [0, 0, -half, 1], T @ [0, 0, half, 1]
+                elif g.sphere is not None:
+                    radius = g.sphere.radius
+                    a = b = T @ [0, 0, 0, 1]
+                elif g.box is not None:
+                    size = np.asarray(g.box.size, dtype=float)
+                    k = int(np.argmax(size))
+                    radius = float(np.delete(size, k).max() / 2)
+                    axis = np.zeros(4)
+                    axis[k] = max(size[k] / 2 - radius, 0.0)
+                    a, b = T @ (np.r_[0, 0, 0, 1] - axis), T @ (np.r_[0, 0, 0, 1] + axis)
+                else:
+                    continue
+                out.append(Capsule(link=link.name, a=tuple(a[:3]), b=tuple(b[:3]), radius=float(radius)))
+        return out
+
+    def movable(self, joint: str) -> bool:
+        """Whether a joint moves (revolute, continuous or prismatic)."""
+        return self.joints[joint].type in ("revolute", "continuous", "prismatic")
+
+    def ancestors_of_link(self, link: str) -> list[str]:
+        """Joints from ``link`` up to the root, nearest first."""
+        out = []
+        while link in self.parent_joint_of_link:
+            joint = self.parent_joint_of_link[link]
+            out.append(joint)
+            link = self.joints[joint].parent
+        return out
+
+    def effective_mimic(self, d: RobotDescriptor) -> list[MimicSpec]:
+        """Mimic couplings of the hands: explicit lists, else the URDF tags below each flange."""
+        if not d.hands:
+            return []
+        out: list[MimicSpec] = []
+        for side in SIDES:
+            hand = d.hands[side]
+            if hand.mimic is not None:
+                out += hand.mimic
+                continue
+            flange = d.arms[side].joints[-1]
+            for name, spec in self.urdf_mimic.items():
+                if flange in self.ancestors_of_link(self.joints[name].child):
+                    out.append(spec)
+        return out
+

@@ -29,7 +29,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from dextele.robot.descriptor import matrix_to_rpy, rpy_to_matrix
+from dextele.geometry import matrix_to_rpy, rpy_to_matrix
 from dextele.robot.parts import inspire_hand as ih
 from dextele.robot.parts.urdf import Joint, Limit, UrdfBuilder, box, fmt, rod, sphere
 

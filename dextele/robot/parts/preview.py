@@ -18,7 +18,9 @@ import numpy as np
 import torch
 
 from dextele.errors import require
-from dextele.robot.descriptor import SIDES, Robot, load_descriptor
+from dextele.robot.kinematics import kinematics_of
+from dextele.robot.robot import Robot, load_descriptor
+from dextele.robot.schema import SIDES
 
 _COLOURS = {"hand": (0.80, 0.80, 0.83, 1.0), "arm": (0.92, 0.93, 0.95, 1.0), "joint": (0.38, 0.44, 0.55, 1.0),
             "body": (0.30, 0.31, 0.34, 1.0), "palm": (0.18, 0.18, 0.20, 1.0)}
@@ -33,7 +35,7 @@ def reaching_pose(robot: Robot, steps: int = 300, spread: float | None = None) -
         spread: Target distance [m] of each wrist from the root's x-z plane; ``None`` keeps each in front of
             its shoulder, 0 brings both wrists to one point (the hands then touch).
     """
-    kin = robot.kinematics(dtype=torch.float64)
+    kin = kinematics_of(robot, dtype=torch.float64)
     d = robot.descriptor
     lim = torch.as_tensor(robot.limits)
     q0 = torch.as_tensor(robot.neutral)[None]
@@ -96,7 +98,7 @@ def render_preview(robot: Robot, path: Path, size: int = 400) -> Path:
     imageio = require("imageio", "sim")
     from dextele.io import atomic_path
 
-    kin = robot.kinematics(dtype=torch.float64)
+    kin = kinematics_of(robot, dtype=torch.float64)
     model = mujoco.MjModel.from_xml_path(str(robot.urdf_path))
     model.vis.headlight.ambient[:] = (0.45, 0.45, 0.45)
     model.vis.headlight.diffuse[:] = (0.6, 0.6, 0.6)
