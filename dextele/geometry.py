@@ -10,7 +10,7 @@ Conventions, throughout DexTele:
 Every function takes batches ``[..., 4]`` / ``[..., 3, 3]`` of any leading shape. A quaternion or matrix
 with a NaN or infinite entry (a missing frame of a motion), or a zero quaternion, gives NaN instead of an
 exception. SciPy is imported on first use: ``scipy.spatial`` takes several times numpy's import time, which
-``import dextele.robot`` and ``dextele robots list`` should not pay.
+``import dextele.motion`` or ``dextele robots list`` need not pay.
 """
 
 from __future__ import annotations

@@ -1,0 +1,87 @@
+"""dextele.geometry against hand-computed rotations and Pinocchio's own conversions."""
+
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from dextele.geometry import (axis_angle_to_matrix, matrix_to_quat, matrix_to_rpy, quat_angle, quat_to_matrix,
+                              rot_x, rot_y, rot_z, rotation_angle, rpy_to_matrix)
+
+S = np.sqrt(0.5)
+RZ90 = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])  # x -> y, y -> -x
+RX90 = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # y -> z, z -> -y
+
+
+def test_quaternions_are_x_y_z_w():
+    assert np.allclose(quat_to_matrix([0, 0, S, S]), RZ90, atol=1e-15)
+    assert np.allclose(quat_to_matrix([2 * S, 0, 0, 2 * S]), RX90, atol=1e-15)  # normalised first
+    assert np.allclose(matrix_to_quat(RZ90), [0, 0, S, S], atol=1e-15)
+    assert np.allclose(matrix_to_quat(quat_to_matrix([0, 0, -S, -S])), [0, 0, S, S], atol=1e-15)  # w >= 0
+
+
+def test_batches_keep_their_shape_and_missing_items_are_nan():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(2, 3, 4))
+    q[1, 2] = np.nan
+    q[0, 1] = 0.0
+    R = quat_to_matrix(q)
+    assert R.shape == (2, 3, 3, 3)
+    assert np.isnan(R[1, 2]).all() and np.isnan(R[0, 1]).all() and np.isfinite(R[1, :2]).all()
+    for idx in [(0, 0), (1, 1)]:
+        w, x, y, z = q[idx][[3, 0, 1, 2]] / np.linalg.norm(q[idx])
+        assert np.allclose(R[idx], pin.Quaternion(w, x, y, z).toRotationMatrix(), atol=1e-14)
+    back = matrix_to_quat(R)
+    assert back.shape == (2, 3, 4) and np.isnan(back[1, 2]).all()
+    sign = np.sign(q[1, 0, 3])
+    assert np.allclose(back[1, 0], sign * q[1, 0] / np.linalg.norm(q[1, 0]), atol=1e-14)
+    assert np.isnan(quat_angle(q[1, 2], q[1, 1]))
+
+
+def test_axis_rotations_by_hand():
+    assert np.allclose(rot_z(np.pi / 2), RZ90, atol=1e-15)
+    assert np.allclose(rot_x(np.pi / 2), RX90, atol=1e-15)
+    assert np.allclose(rot_y(np.pi / 2) @ [0, 0, 1], [1, 0, 0], atol=1e-15)  # z -> x
+    assert rot_x(np.zeros((4, 5))).shape == (4, 5, 3, 3)
+    # 120 degrees about the diagonal cycles the axes x -> y -> z -> x.
+    cycle = axis_angle_to_matrix(np.ones(3) / np.sqrt(3), 2 * np.pi / 3)
+    assert np.allclose(cycle, [[0, 0, 1], [1, 0, 0], [0, 1, 0]], atol=1e-15)
+    axes = np.array([[1.0, 0, 0], [0, 0, 1]])
+    assert np.allclose(axis_angle_to_matrix(axes, np.array([np.pi / 2, np.pi / 2])), [RX90, RZ90], atol=1e-15)
+
+
+@pytest.mark.parametrize("rpy", [(0.1, 0.2, 0.3), (-2.9, 1.2, 3.0), (3.1, -0.4, -1.7)])
+def test_rpy_is_the_urdf_convention(rpy):
+    R = rpy_to_matrix(rpy)
+    assert np.allclose(R, rot_z(rpy[2]) @ rot_y(rpy[1]) @ rot_x(rpy[0]), atol=1e-15)
+    assert np.allclose(R, pin.rpy.rpyToMatrix(*rpy), atol=1e-15)
+    assert np.allclose(matrix_to_rpy(R), rpy, atol=1e-12)
+    assert np.allclose(matrix_to_rpy(R), pin.rpy.matrixToRpy(R), atol=1e-12)
+
+
+def test_rpy_at_gimbal_lock_puts_the_angle_in_roll_without_a_warning():
+    R = rpy_to_matrix((0.3, np.pi / 2, 0.2))  # only roll - yaw = 0.1 is defined
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        roll, pitch, yaw = matrix_to_rpy(R)
+    assert (roll, yaw) == (pytest.approx(0.1, abs=1e-12), 0.0) and pitch == pytest.approx(np.pi / 2)
+    assert np.allclose(rpy_to_matrix((roll, pitch, yaw)), R, atol=1e-12)
+
+
+def test_angles_between_rotations():
+    assert np.allclose(quat_angle([0, 0, 0, 1], [0, 0, S, S]), np.pi / 2)
+    assert np.allclose(quat_angle([0, 0, S, S], [0, 0, -S, -S]), 0.0, atol=1e-7)  # q and -q: one rotation
+    assert np.allclose(rotation_angle(np.eye(3), RZ90), np.pi / 2)
+    angles = np.array([0.3, 1.2, 3.0])
+    assert np.allclose(rotation_angle(np.eye(3), rot_y(angles)), angles)
+    assert np.allclose(quat_angle(matrix_to_quat(np.eye(3)), matrix_to_quat(rot_y(angles))), angles)
+    assert np.isnan(rotation_angle(np.full((3, 3), np.nan), np.eye(3)))
+
+
+def test_importing_the_motion_package_does_not_load_scipy():
+    code = "import sys, dextele.geometry, dextele.motion; print('scipy.spatial' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
