@@ -15,13 +15,16 @@ exception. SciPy is imported on first use: ``scipy.spatial`` takes several times
 
 from __future__ import annotations
 
+import functools
 import warnings
 from typing import Callable
 
 import numpy as np
 
 
+@functools.cache
 def _rotation():
+    """SciPy's ``Rotation`` class, imported once on first use."""
     from scipy.spatial.transform import Rotation
 
     return Rotation
