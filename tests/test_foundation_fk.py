@@ -38,6 +38,13 @@ def test_torch_fk_matches_pinocchio_on_random_configurations(robots):
         assert worst_p < 1e-6 and worst_r < 1e-6, (robot.name, worst_p, worst_r)
 
 
+def test_kinematics_are_built_once_per_robot_and_dtype(twoarm):
+    kin = kinematics_of(twoarm, torch.float64)
+    assert kinematics_of(twoarm, torch.float64) is kin and kin.robot is twoarm
+    assert kinematics_of(twoarm, torch.float32) is not kin
+    assert kinematics_of(twoarm, torch.float32).fk.A.dtype == torch.float32 and kin.fk.A.dtype == torch.float64
+
+
 def test_mimic_joints_follow_their_sources(twoarm):
     kin = kinematics_of(twoarm, torch.float64)
     q = np.zeros(kin.n)
