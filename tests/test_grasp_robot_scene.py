@@ -38,8 +38,9 @@ def test_plan_keeps_the_hand_level_in_reach(yumi, plans):
         np.testing.assert_allclose(np.linalg.inv(T) @ plan.T_root_base, T_table_base(side), atol=2e-3)
         # the plan's configuration puts the hand base where the plan says (Pinocchio FK)
         from dextele.grasp.robot_scene import hand_base_link
+        from dextele.robot.kinematics import kinematics_of
 
-        pos, rot = yumi.kinematics().pin_fk(plan.q_grasp, [hand_base_link(yumi, side)])
+        pos, rot = kinematics_of(yumi).pin_fk(plan.q_grasp, [hand_base_link(yumi, side)])
         np.testing.assert_allclose(pos[0], plan.T_root_base[:3, 3], atol=1e-9)
     # in front of the robot, the left hand on the left
     assert plans["left"].T_root_base[0, 3] > 0.2 and plans["left"].T_root_base[1, 3] > 0 > plans["right"].T_root_base[1, 3]

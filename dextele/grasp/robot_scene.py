@@ -34,7 +34,7 @@ from dextele.grasp.objects import GraspObject
 from dextele.grasp.policy import ACTUATORS, FORCE_LIMIT_G
 from dextele.grasp.sim import (G, HAND_BASE_POS, HAND_BASE_QUAT, JOINT_DAMPING, LEVER_M, OBJECT_Y, TIMESTEP_S,
                                Placement, _SERVO_KP)
-from dextele.motion.rotations import quat_to_matrix
+from dextele.geometry import quat_to_matrix
 from dextele.style import SIDE_RGBA
 
 SIDES = ("left", "right")
@@ -140,10 +140,10 @@ class ArmIK:
     """
 
     def __init__(self, robot, side: str):
-        from dextele.robot.kinematics import PinocchioFK
+        from dextele.robot.kinematics import PinocchioFK, kinematics_of
 
         self.robot, self.side = robot, side
-        self.kin = robot.kinematics()
+        self.kin = kinematics_of(robot)
         self.base = hand_base_link(robot, side)
         self.fk = PinocchioFK(self.kin, frames=[self.base])
         names = robot.descriptor.actuated_joints
@@ -443,7 +443,9 @@ class RobotGraspScene:
         self._servo_act = np.array(servo, dtype=int)
         self._servo_qadr = np.array([m.jnt_qposadr[m.actuator_trnid[a, 0]] for a in servo], dtype=int)
         # Each servo's target from the actuated q: its row of the kinematic map when it is a model joint.
-        kin = self.robot.kinematics()
+        from dextele.robot.kinematics import kinematics_of
+
+        kin = kinematics_of(self.robot)
         row = {kin.model.names[j]: j - 1 for j in range(1, kin.model.njoints)}
         self._servo_rows = np.array([row.get(m.joint(int(m.actuator_trnid[a, 0])).name, -1) for a in servo])
         self._A, self._b = kin.A, kin.b
