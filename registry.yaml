@@ -19,6 +19,9 @@ robots: [yumi, unitree-h1, rmc-da]
 defaults:
   robot: yumi
   retarget_method: sag-gcn
+  # The method that needs no trained model: teleop falls back to it (with a warning) when the chosen method
+  # cannot be built for a robot, and `dextele bench retarget` reports stream speeds relative to it.
+  retarget_baseline: ik
   grasp_policy: mpc-rf
   vlm_backend: catalog
 

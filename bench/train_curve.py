@@ -17,7 +17,7 @@ from pathlib import Path
 from click.testing import CliRunner
 
 from dextele.cli import cli
-from dextele.retarget.cli import evaluate_methods, resolve_robot
+from dextele.retarget.runner import evaluate_methods, resolve_robot
 from dextele.retarget.train import held_out_clips
 
 

@@ -87,14 +87,15 @@ def evaluate(motion: Motion, robot: Robot, q: np.ndarray, unlimited: np.ndarray 
     return trajectory_metrics(motion, robot, np.asarray(q, dtype=float), unlimited)
 
 
-def retarget_motion(motion: Motion, robot: Robot | str, method: str = "sag-gcn", stream: bool = False,
+def retarget_motion(motion: Motion, robot: Robot | str, method: str | None = None, stream: bool = False,
                     limit: bool = True, checkpoint: os.PathLike | str | None = None, **options) -> Trajectory:
     """Retarget a clip onto a robot and score it: what ``dextele retarget`` writes.
 
     Args:
         motion: The human clip.
         robot: A :class:`Robot` or a registered name / robot folder.
-        method: Registered retargeting method (``sag-gcn``, ``ik``, ``nlo``, a plugin's).
+        method: Registered retargeting method (``sag-gcn``, ``ik``, ``nlo``, a plugin's; None: registry.yaml's
+            ``defaults.retarget_method``).
         stream: Frame by frame with ``step()`` (the live path) instead of the offline ``retarget()``.
         limit: The motion limiter (on by default; off is for research only).
         checkpoint: Model checkpoint of a learned method (None: the robot's bundled one, if any).
@@ -103,8 +104,10 @@ def retarget_motion(motion: Motion, robot: Robot | str, method: str = "sag-gcn",
     Returns:
         The :class:`Trajectory` (``q`` [T, N], ``metrics`` as :func:`evaluate`), ready to ``save``.
     """
+    from dextele.plugins import default
     from dextele.retarget.runner import run_method
 
+    method = method or default("retarget_method")
     robot = load_robot(robot) if isinstance(robot, (str, os.PathLike)) else robot
     rt = make_retargeter(method, robot, checkpoint, limit=limit, **options)
     q, unlimited = run_method(rt, motion, stream)

@@ -96,23 +96,24 @@ def bench_fk(robot_name, robot_paths, seconds, threads, as_json) -> None:
 def bench_retarget_cmd(robot_name, robot_paths, methods, seconds, untrained, as_json) -> None:
     """Streaming p50/p95 ms per frame (both arms + both hands, motion limiter included; its own cost apart) and
     offline frames/s per method, one core."""
-    from dextele.plugins import get_registry
+    from dextele.plugins import default, get_registry
     from dextele.retarget.benchmark import bench_retarget
     from dextele.robot import load_robot
 
     robot = load_robot(robot_name, robot_paths)
     methods = list(methods) or get_registry(robot_paths).names("retarget_method")
     res = bench_retarget(robot, methods, seconds, untrained=untrained)
-    base = res["methods"].get("ik")
+    baseline = default("retarget_baseline")
+    base = res["methods"].get(baseline)
     for row in res["methods"].values():
         if base:
-            row["stream_p50_vs_ik"] = row["stream_p50_ms"] / base["stream_p50_ms"]
+            row[f"stream_p50_vs_{baseline}"] = row["stream_p50_ms"] / base["stream_p50_ms"]
     if as_json:
         echo_json(res)
         return
     click.echo(f"robot {res['robot']}: {res['frames']} frames, torch threads {res['torch_threads']}")
     for name, row in res["methods"].items():
-        ratio = f"  ({row['stream_p50_vs_ik']:.2f}x ik)" if base else ""
+        ratio = f"  ({row[f'stream_p50_vs_{baseline}']:.2f}x {baseline})" if base else ""
         click.echo(f"  {name:<18} stream p50 {row['stream_p50_ms']:7.2f} ms  p95 {row['stream_p95_ms']:7.2f} ms"
                    f"{ratio}   limiter p50 {row['limiter_p50_ms']:.3f} ms   offline {row['offline_frames_per_s']:8.1f} "
                    f"frames/s" + {True: "  (compiled)", False: "  (interpreted)"}.get(row.get("compiled"), ""))

@@ -3,9 +3,9 @@
 1. Human motion: the bundled synthetic clip (``dextele/data/sample_motion.npz``, made by
    ``dextele motion synth --seconds 5 --fps 30 --seed 11``), a motion file (``--motion``), or a video
    captured with MediaPipe (``--video``, the ``capture`` extra).
-2. Retargeting onto the robot (default YuMi) with every method (SAG-GCN, ``ik``, ``nlo``), scored with the
-   paper's metrics; one trajectory file per method.
-3. A side-by-side video (robot | human skeleton) of the SAG-GCN trajectory.
+2. Retargeting onto the robot (default YuMi) with every registered method (SAG-GCN, ``ik``, ``nlo`` and any
+   plugin's, the registry's default first), scored with the paper's metrics; one trajectory file per method.
+3. A side-by-side video (robot | human skeleton) of the default method's trajectory (SAG-GCN).
 4. One adaptive grasp in simulation (water bottle, the paper's policy) with its force plot.
 """
 
@@ -24,7 +24,6 @@ from dextele.io import atomic_write_text
 from dextele.progress import echo, printing, quiet_option, stages
 
 SAMPLE_MOTION = Path(__file__).resolve().parent / "data" / "sample_motion.npz"
-DEMO_METHODS = ("sag-gcn", "ik", "nlo")
 
 
 @click.command("demo")
@@ -36,7 +35,8 @@ DEMO_METHODS = ("sag-gcn", "ik", "nlo")
               help="Capture the human motion from this video first (needs the capture extra).")
 @click.option("-o", "--output", "--out", "out_dir", type=click.Path(file_okay=False), default="out/demo",
               show_default=True, help="Folder for the outputs.")
-@click.option("--methods", default=",".join(DEMO_METHODS), show_default=True, help="Comma-separated methods.")
+@click.option("--methods", default=None,
+              help="Comma-separated methods (default: every registered one, registry.yaml's default first).")
 @click.option("--render/--no-render", default=True, show_default=True, help="Write the side-by-side video.")
 @click.option("--grasp/--no-grasp", default=True, show_default=True, help="Run the grasp simulation.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable summary.")
@@ -48,7 +48,7 @@ def demo_cmd(robot_name, robot_paths, motion_path, video, out_dir, methods, rend
     Progress (on a terminal, on stderr): the demo's steps, and below them each method's frames and the
     video's frames; --quiet hides it.
     """
-    method_list = [m for m in methods.split(",") if m]
+    method_list = [m for m in methods.split(",") if m] if methods else _registered_methods(robot_paths)
     steps = (["capture"] if video else []) + ["retarget"] + (["render"] if render else []) + \
         (["grasp"] if grasp else [])
     with stages(steps, "demo") as step:
@@ -60,7 +60,8 @@ def _demo(step, robot_name, robot_paths, motion_path, video, out_dir, methods, r
     import torch
 
     from dextele.motion import load_motion
-    from dextele.retarget.cli import evaluate_methods, print_table, resolve_robot
+    from dextele.plugins import default
+    from dextele.retarget.runner import evaluate_methods, resolve_robot, table_lines
 
     torch.set_num_threads(1)
     out = Path(out_dir)
@@ -94,9 +95,11 @@ def _demo(step, robot_name, robot_paths, motion_path, video, out_dir, methods, r
     say(f"\nretargeting onto {robot.name} (the paper's metrics; lower is better):")
     if not as_json:
         with printing():
-            print_table(table)
+            for line in table_lines(table):
+                click.echo(line)
 
-    video_method = next((m for m in DEMO_METHODS if m in trajectories), next(iter(trajectories)))
+    first = default("retarget_method")
+    video_method = first if first in trajectories else next(iter(trajectories))
     if render:
         from dextele.capture.render import render_video
 
@@ -124,9 +127,18 @@ def _demo(step, robot_name, robot_paths, motion_path, video, out_dir, methods, r
         echo(f"  {what:<22} {path}")
 
 
+def _registered_methods(robot_paths) -> list[str]:
+    """Every registered retargeting method, ``defaults.retarget_method`` of registry.yaml first."""
+    from dextele.plugins import default, get_registry
+
+    names = get_registry(robot_paths).names("retarget_method")
+    first = default("retarget_method")
+    return ([first] if first in names else []) + [n for n in names if n != first]
+
+
 def _grasp(out: Path, outputs: dict) -> dict:
     """One water-bottle trial with the default policy and VLM backend; writes the force plot."""
-    from dextele.grasp.cli import plot_forces, simulate_one
+    from dextele.grasp.run import plot_forces, simulate_one
 
     logging.getLogger("dextele").setLevel(logging.ERROR)
     start = time.perf_counter()

@@ -11,6 +11,12 @@ contributed under which origin:
 A name claimed twice within a kind is a :class:`~dextele.errors.PluginError` naming both origins. A plugin
 that fails to load (or a robot folder whose ``robot.yaml`` cannot be read) is a ``PluginError`` naming it and
 the value of ``DEXTELE_DISABLE_PLUGINS`` (comma-separated) that switches it off, so the other plugins work.
+
+Every grasp policy, VLM backend and retargeting method is built one way, built-ins and third parties alike:
+``get_registry().create(kind, name, **options)``. The options a kind receives are the contract written in
+its base class (:data:`BASE_OF_KIND`), as the keyword parameters and docstring of the base's
+``from_options`` classmethod; ``create`` checks that the plugin subclasses the base and that every option
+is one the contract has, and the base's ``from_options`` passes a plugin only what it declares.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import functools
 import importlib
 import importlib.metadata
 import importlib.resources
+import inspect
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +48,14 @@ _HOOK_OF_KIND = {
     "retarget_method": "dextele_retarget_methods",
     "motion_reader": "dextele_motion_readers",
 }
+BASE_OF_KIND = {
+    "grasp_policy": "dextele.grasp.policy:GraspPolicy",
+    "vlm_backend": "dextele.vlm.base:VLMBackend",
+    "retarget_method": "dextele.retarget.base:Retargeter",
+}
+"""The base class every plugin of a constructed kind subclasses (``"module:qualname"``, imported on use). Its
+``from_options`` classmethod is the options contract of :meth:`Registry.create`. Robots are folders and
+motion readers are built by :mod:`dextele.motion.readers`; neither goes through ``create``."""
 
 
 @functools.lru_cache(maxsize=1)
@@ -161,7 +176,53 @@ class Registry:
             return self.entries[kind][name]
         except KeyError:
             choices = ", ".join(self.names(kind)) or "(none loaded)"
-            raise PluginError(f"unknown {kind.replace('_', ' ')} {name!r}; available: {choices}") from None
+            raise PluginError(f"unknown {_words(kind)} {name!r}; available: {choices}") from None
+
+    def plugin_class(self, kind: str, name: str) -> type:
+        """The class of the plugin ``name`` of ``kind``, checked to subclass the kind's base class.
+
+        Raises:
+            PluginError: no plugin of that name (listing the available ones), a kind that is not constructed
+                (robots, motion readers), or a class that does not subclass :data:`BASE_OF_KIND` ``[kind]``.
+        """
+        info = self.get(kind, name)
+        base = base_class(kind)
+        cls = info.value
+        if not (isinstance(cls, type) and issubclass(cls, base)):
+            raise PluginError(f"{_words(kind)} {name!r} of {info.origin}: {_where(info)} is not a subclass of "
+                              f"{BASE_OF_KIND[kind].replace(':', '.')}; expected a class deriving from it")
+        return cls
+
+    def create(self, kind: str, name: str, **options: Any) -> Any:
+        """An instance of the plugin ``name`` of ``kind``: the one way grasp policies, VLM backends and
+        retargeting methods are built.
+
+        ``options`` are the keyword parameters of the kind's contract, the base class's ``from_options``
+        (:class:`dextele.grasp.policy.GraspPolicy`: ``hand``, ``model_path``;
+        :class:`dextele.vlm.base.VLMBackend`: the backend's own ``Options``;
+        :class:`dextele.retarget.base.Retargeter`: ``robot``, ``checkpoint`` and the method's own options).
+        The base passes a plugin only the options it declares, e.g. ``model_path`` only to a policy with
+        ``uses_force_model``::
+
+            policy = get_registry().create("grasp_policy", "mpc-rf", hand=hand_spec(0.025), model_path=None)
+
+        Raises:
+            PluginError: an unknown name, a class that does not subclass the kind's base, or an option the
+                contract does not have (or a required one missing), in one line naming the plugin, the kind
+                and the options expected.
+            InputError: an option value the plugin refuses (its own subclass, e.g. ``VLMInputError``).
+        """
+        cls = self.plugin_class(kind, name)
+        contract = inspect.signature(base_class(kind).from_options)
+        try:
+            contract.bind(**options)
+        except TypeError as exc:
+            expected = ", ".join(p.name for p in contract.parameters.values() if p.kind == p.KEYWORD_ONLY
+                                 or p.kind == p.POSITIONAL_OR_KEYWORD) or "(none)"
+            own = " and its own options" if any(p.kind == p.VAR_KEYWORD for p in contract.parameters.values()) else ""
+            raise PluginError(f"{_words(kind)} {name!r}: {exc}; a {_words(kind)} takes {expected}{own} "
+                              f"(see {BASE_OF_KIND[kind].replace(':', '.')}.from_options)") from None
+        return cls.from_options(**options)
 
     def all(self) -> list[PluginInfo]:
         """Every contribution, sorted by kind then name."""
@@ -170,6 +231,21 @@ class Registry:
 
 def _where(info: PluginInfo) -> str:
     return info.as_json()["target"]
+
+
+def _words(kind: str) -> str:
+    return kind.replace("_", " ")
+
+
+def base_class(kind: str) -> type:
+    """The base class of a constructed kind (:data:`BASE_OF_KIND`).
+
+    Raises:
+        PluginError: ``kind`` is not built through :meth:`Registry.create`.
+    """
+    if kind not in BASE_OF_KIND:
+        raise PluginError(f"{kind}: not a kind built with Registry.create; expected one of {', '.join(BASE_OF_KIND)}")
+    return PluginInfo(kind, "(base)", "dextele", BASE_OF_KIND[kind]).value
 
 
 def disabled_plugins() -> frozenset[str]:

@@ -62,13 +62,13 @@ def batch_cmd(inputs, out_dir, robot_names, robot_paths, methods, checkpoint, jo
     from dextele.batch.run import find_inputs, plan, run_items
     from dextele.plugins import default
     from dextele.retarget.api import trainable_methods
-    from dextele.retarget.cli import resolve_robot
+    from dextele.retarget.runner import resolve_robot
 
     if chunk_frames != "auto" and not (chunk_frames.isdigit() and overlap >= 0):
         raise InputError(f"--chunk-frames/--overlap: {chunk_frames}/{overlap}; expected whole numbers >= 0 "
                          f"(--chunk-frames also 'auto')")
     files = find_inputs(inputs)
-    methods = list(dict.fromkeys(methods)) or [default("retarget_method") or "sag-gcn"]
+    methods = list(dict.fromkeys(methods)) or [default("retarget_method")]
     learned = [m for m in methods if m in trainable_methods()]
     if checkpoint and (len(learned) != 1 or len(robot_names) != 1):
         raise InputError("--checkpoint: given with several robots or learned methods; expected one --robot and "

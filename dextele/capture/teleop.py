@@ -89,7 +89,7 @@ class TeleopInputError(InputError):
     """A teleop option does not fit (no input, two inputs, unknown method, ...)."""
 
 
-def make_retargeter(robot, method: str | None, robot_paths=(), fallback: str | None = "ik", **options):
+def make_retargeter(robot, method: str | None, robot_paths=(), fallback: str | None = None, **options):
     """A streaming retargeter from the plugin registry (kind ``retarget_method``).
 
     Args:
@@ -97,7 +97,7 @@ def make_retargeter(robot, method: str | None, robot_paths=(), fallback: str | N
         method: Method name (None: the registry default, ``sag-gcn``).
         robot_paths: Extra robot folders (for the registry).
         fallback: Method used, with a warning, when ``method`` cannot be constructed for this robot (e.g.
-            no checkpoint); None: no fallback.
+            no checkpoint); None: registry.yaml's ``defaults.retarget_baseline``; an empty string: no fallback.
         options: Passed to :func:`dextele.retarget.api.make_retargeter` (``limit``, ``start``) and the
             method's constructor.
 
@@ -111,10 +111,11 @@ def make_retargeter(robot, method: str | None, robot_paths=(), fallback: str | N
     from dextele.retarget.api import make_retargeter as build
 
     name = method or default("retarget_method")
+    fallback = default("retarget_baseline") if fallback is None else fallback
     try:
         return build(name, robot, **options), name
     except InputError as exc:
-        if fallback is None or fallback == name or method is not None:
+        if not fallback or fallback == name or method is not None:
             raise
         if fallback not in get_registry(robot_paths).names("retarget_method"):
             raise

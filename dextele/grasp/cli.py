@@ -8,33 +8,15 @@ import sys
 import time
 
 import click
-import numpy as np
 
 from dextele.cli import echo_json
 from dextele.errors import InputError
-from dextele.progress import advance, progress_bar, quiet_option
-
-_FINGERS = ("pinky", "ring", "middle", "index", "thumb_bend")
+from dextele.progress import quiet_option
 
 
 @click.group("grasp")
 def grasp_group() -> None:
     """Adaptive grasping in simulation: sim, bench, collect, fit."""
-
-
-def make_policy(name: str, hand, model_path=None):
-    """An instance of the registered grasp policy ``name``.
-
-    ``model_path`` (a force-model file from ``grasp fit``) goes to policies whose constructor takes a
-    ``model_path`` (the MPC policies); the others use no force model and ignore it.
-    """
-    import inspect
-
-    from dextele.plugins import get_registry
-
-    cls = get_registry().get("grasp_policy", name).value
-    takes_model = "model_path" in inspect.signature(cls).parameters
-    return cls(hand, **({"model_path": model_path} if model_path and takes_model else {}))
 
 
 def _objects_option(func):
@@ -58,6 +40,8 @@ def _model_option(func):
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def sim_cmd(object_name, policy_name, vlm_name, seed, plot_path, catalog_path, model_path, as_json) -> None:
     """Run one grasp trial and report target, force deviation, oscillation, slip and success."""
+    from dextele.grasp.run import plot_forces, simulate_one
+
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     result, obj, policy = simulate_one(object_name, policy_name, vlm_name, seed, catalog_path, model_path)
     summary = result.summary()
@@ -73,78 +57,6 @@ def sim_cmd(object_name, policy_name, vlm_name, seed, plot_path, catalog_path, m
                f"(damage {obj.damage_force_g:.0f} g)  slip {result.slip_mm:.1f} mm  lifted {result.lifted}")
     click.echo(f"  {'SUCCESS' if result.success else 'FAILED'} (secure {result.secure}, damaged {result.damaged}); "
                f"policy step p50 {summary['step_ms_p50'] or 0:.2f} ms")
-
-
-def simulate_one(object_name: str, policy_name=None, vlm_name=None, seed: int = 0, catalog_path=None,
-                 model_path=None):
-    """One recorded grasp trial of a catalog object (defaults from ``registry.yaml``).
-
-    Returns:
-        ``(TrialResult, GraspObject, policy)``.
-    """
-    from dextele.grasp.objects import load_catalog
-    from dextele.grasp.sim import hand_spec
-    from dextele.grasp.trial import TrialConfig, run_trial, sample_setup
-    from dextele.plugins import default
-    from dextele.vlm.config import make_backend
-
-    catalog = load_catalog(catalog_path)
-    obj = catalog.get(object_name)
-    config = TrialConfig()
-    policy = make_policy(policy_name or default("grasp_policy"), hand_spec(config.control_dt), model_path)
-    setup = sample_setup(catalog, object_name, seed, config)
-    return run_trial(setup, obj, policy, make_backend(vlm_name), config, record=True), obj, policy
-
-
-def plot_forces(result, label: str, path) -> None:
-    """The five finger force curves against the target (PNG at ``path``)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from dextele.io import atomic_path
-
-    tr = result.trace
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    for i, name in enumerate(_FINGERS):
-        ax.plot(tr["t"], tr["force_true"][:, i], label=name, lw=1.4)
-    if result.target_g is not None:
-        ax.axhline(result.target_g, color="k", ls="--", lw=1, label=f"target {result.target_g:.0f} g")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("finger force [g]")
-    ax.set_title(f"{label}, {result.policy}: Dev {result.dev_pct:.1f} %, Osc {result.osc_pct:.1f} %, "
-                 f"{'success' if result.success else 'failed'}")
-    ax.legend(fontsize=8, ncol=3)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-
-
-def _bench_task(args):
-    policy_name, object_id, trials, catalog_path, model_path, vlm_name = args
-    from dextele.grasp.objects import load_catalog
-    from dextele.grasp.sim import hand_spec
-    from dextele.grasp.trial import TrialConfig, run_trial, sample_setup
-    from dextele.vlm.config import make_backend
-
-    logger = logging.getLogger("dextele")
-    level = logger.level
-    logger.setLevel(logging.ERROR)  # the trials' warnings, only while they run (--jobs 1 runs them in this process)
-    try:
-        catalog = load_catalog(catalog_path)
-        config = TrialConfig()
-        policy = make_policy(policy_name, hand_spec(config.control_dt), model_path)
-        backend = make_backend(vlm_name)
-        out = []
-        for seed in range(trials):
-            setup = sample_setup(catalog, object_id, seed, config)
-            r = run_trial(setup, catalog.get(object_id), policy, backend, config)
-            out.append((r.summary(), r.step_ms))
-    finally:
-        logger.setLevel(level)
-    return policy_name, object_id, out
 
 
 @grasp_group.command("bench")
@@ -165,51 +77,14 @@ def bench_cmd(trials, policies, object_names, vlm_name, jobs, ray_address, catal
               as_json) -> None:
     """The paper's two tables for every policy, plus policy step latency p50/p95 and wall time."""
     from dextele.grasp.objects import load_catalog
+    from dextele.grasp.run import bench_policies
+    from dextele.plugins import get_registry
 
     catalog = load_catalog(catalog_path)
     objects = [catalog.id_of(n) for n in object_names.split(",")] if object_names else catalog.names()
-    from dextele.plugins import get_registry
-
     names = [p.strip() for p in policies.split(",") if p.strip()] if policies else \
         get_registry().names("grasp_policy")
-
-    for p in names:
-        get_registry().get("grasp_policy", p)
-    tasks = [(p, o, trials, catalog_path, model_path, vlm_name) for p in names for o in objects]
-    from dextele.batch.executor import make_executor, map_ordered
-
-    start = time.perf_counter()
-    executor = make_executor(jobs, ray_address)
-    try:  # every trial is seeded by its index: the same results wherever the tasks run
-        with progress_bar(len(tasks) * trials, "grasp bench", unit="trial"):
-            results = map_ordered(executor, _bench_task, [(t,) for t in tasks], on_done=lambda i, r: advance(trials))
-    finally:
-        executor.shutdown()
-    wall = time.perf_counter() - start
-    report = {"trials": trials, "wall_s": wall, "jobs": jobs, "policies": {}}
-    for p in names:
-        rows, steps = {}, []
-        for pol, oid, out in results:
-            if pol != p:
-                continue
-            s = [o[0] for o in out]
-            for o in out:
-                steps += o[1]
-            targets = [x["target_g"] for x in s if x["target_g"] is not None]
-            rows[oid] = {
-                "target_g": float(np.mean(targets)) if targets else None,
-                "dev_pct": _nanmean([x["dev_pct"] for x in s]), "osc_pct": _nanmean([x["osc_pct"] for x in s]),
-                "secure": sum(x["secure"] for x in s), "success": sum(x["success"] for x in s),
-                "damaged": sum(x["damaged"] for x in s), "trials": len(s),
-                "spike_over_damage": sum(x["spike_force_g"] > catalog.get(oid).damage_force_g for x in s),
-            }
-        report["policies"][p] = {
-            "objects": rows, "mean_success": float(np.mean([r["success"] for r in rows.values()])),
-            "mean_dev_pct": _nanmean([r["dev_pct"] for r in rows.values()]),
-            "mean_osc_pct": _nanmean([r["osc_pct"] for r in rows.values()]),
-            "step_ms_p50": float(np.percentile(steps, 50)) if steps else None,
-            "step_ms_p95": float(np.percentile(steps, 95)) if steps else None,
-        }
+    report = bench_policies(names, objects, trials, catalog_path, model_path, vlm_name, jobs, ray_address)
     if as_json:
         echo_json(report)
         return
@@ -224,12 +99,7 @@ def bench_cmd(trials, policies, object_names, vlm_name, jobs, ray_address, catal
             click.echo(f"  {oid:<15}{tgt:>13}{r['dev_pct']:>8.1f}{r['osc_pct']:>8.1f}"
                        f"{r['secure']:>5}/{r['trials']:<2}{r['success']:>6}/{r['trials']:<2}{r['damaged']:>6}"
                        f"{r['spike_over_damage']:>9}")
-    click.echo(f"\nwall time {wall:.1f} s with {jobs} worker(s)")
-
-
-def _nanmean(values) -> float:
-    vals = [v for v in values if v is not None and np.isfinite(v)]
-    return float(np.mean(vals)) if vals else float("nan")
+    click.echo(f"\nwall time {report['wall_s']:.1f} s with {jobs} worker(s)")
 
 
 @grasp_group.command("collect")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
+from typing import ClassVar, Optional
 
 import numpy as np
 
@@ -53,17 +54,52 @@ class HandSpec:
 class GraspPolicy(abc.ABC):
     """A grasp policy.
 
-    Subclasses implement :meth:`reset` and :meth:`step`; they are constructed as ``cls(hand, **options)``
-    and registered through the ``dextele_grasp_policies`` hook. A policy need not enforce the hand's limits
-    itself: the caller passes every command through :class:`dextele.grasp.safety.SafetyFilter`.
+    Subclasses implement :meth:`reset` and :meth:`step` and are registered through the
+    ``dextele_grasp_policies`` hook. The framework builds every policy with
+    ``get_registry().create("grasp_policy", name, hand=..., model_path=...)``, which calls
+    :meth:`from_options`: the constructor receives ``hand`` positionally, plus ``model_path=`` when the
+    policy sets :attr:`uses_force_model`. A policy need not enforce the hand's limits itself: the caller
+    passes every command through :class:`dextele.grasp.safety.SafetyFilter`, which holds the last safe
+    command (and logs an error naming the policy, once per trial) when :meth:`step` returns NaN.
+
+    Attributes:
+        name: The name users select the policy by.
+        uses_force_model: True for a policy built on a force model (``dextele grasp fit``): its
+            constructor takes ``model_path`` (None: the built-in models) and the CLI's ``--model`` reaches it.
     """
 
     name: str = ""
+    uses_force_model: ClassVar[bool] = False
 
     def __init__(self, hand: HandSpec, **options):
         if options:
             raise TypeError(f"{type(self).__name__}: unknown options {sorted(options)}")
         self.hand = hand
+
+    @classmethod
+    def from_options(cls, *, hand: HandSpec, model_path: Optional[str] = None) -> "GraspPolicy":
+        """The options contract of a grasp policy: what :meth:`dextele.plugins.Registry.create` passes.
+
+        Args:
+            hand: The hand facts: joint limits [rad], force limit [g], servo stiffness [g/rad] and the
+                control period ``hand.dt`` [s] at which :meth:`step` is called.
+            model_path: A force-model file written by ``dextele grasp fit`` (None: the built-in models);
+                given to the constructor as ``model_path=`` only when :attr:`uses_force_model` is set.
+
+        Returns:
+            ``cls(hand)`` or ``cls(hand, model_path=model_path)``.
+
+        Raises:
+            PluginError: ``hand`` is not a :class:`HandSpec`.
+        """
+        from dextele.errors import PluginError
+
+        if not isinstance(hand, HandSpec):
+            raise PluginError(f"grasp policy {cls.name!r}: option hand: {type(hand).__name__}; expected a "
+                              f"dextele.grasp.policy.HandSpec")
+        if cls.uses_force_model and model_path is not None:
+            return cls(hand, model_path=model_path)
+        return cls(hand)
 
     @abc.abstractmethod
     def reset(self, target_force: np.ndarray) -> None:

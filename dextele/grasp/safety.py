@@ -5,7 +5,9 @@ Three rules, applied to every command whatever policy produced it:
 * a command never asks a finger for more than the hand's force limit: beyond the measured angle a
   position servo's force grows with ``stiffness * (theta1 - theta2)``, so ``theta1`` is capped at
   ``theta2 + force_limit / stiffness`` (and clipped into the joint limits);
-* a NaN or missing sensor reading (or a NaN command) holds the last command that passed these checks;
+* a NaN or missing sensor reading (or a NaN command) holds the last command that passed these checks; a
+  NaN or infinite command from the policy while the readings are good is also logged as an error naming the
+  policy, once per grasp (:meth:`SafetyFilter.reset`), so a broken policy is not silently held forever;
 * a target force outside the hand's range is clamped into it, with a warning.
 """
 
@@ -30,18 +32,27 @@ class SafetyFilter:
     Args:
         hand: The hand facts.
         margin_g: Force kept in reserve below the hand's limit [g].
+        source: What proposes the commands, as the error about a NaN command names it (e.g.
+            ``"grasp policy 'mpc-rf'"``).
+
+    Attributes:
+        holds: Commands held since :meth:`reset` (bad readings and bad commands).
+        bad_commands: Of those, the commands that were NaN or infinite while the readings were good.
     """
 
-    def __init__(self, hand: HandSpec, margin_g: float = 20.0):
+    def __init__(self, hand: HandSpec, margin_g: float = 20.0, source: str = "the grasp policy"):
         self.hand = hand
         self.max_force_g = hand.force_limit_g - margin_g
+        self.source = source
         self.last_safe: Optional[np.ndarray] = None
         self.holds = 0
+        self.bad_commands = 0
 
     def reset(self, theta_start: np.ndarray) -> None:
         """Forget history; ``theta_start`` [6] is the command held if the first reading is bad."""
         self.last_safe = self.hand.clip(np.asarray(theta_start, dtype=float))
         self.holds = 0
+        self.bad_commands = 0
 
     def filter(self, theta1: Optional[np.ndarray], theta2: Optional[np.ndarray],
                force: Optional[np.ndarray]) -> np.ndarray:
@@ -55,10 +66,17 @@ class SafetyFilter:
         Returns:
             [6] a safe command [rad].
         """
-        if any(v is None or not np.all(np.isfinite(v)) for v in (theta1, theta2, force)):
+        bad = [v is None or not np.all(np.isfinite(v)) for v in (theta1, theta2, force)]
+        if any(bad):
             self.holds += 1
             if self.last_safe is None:
                 raise ValueError("SafetyFilter.filter: bad reading before any safe command; call reset first")
+            if theta1 is not None and bad == [True, False, False]:
+                self.bad_commands += 1
+                if self.bad_commands == 1:
+                    log.error("%s returned a command that is not finite (%s) from good readings; holding the last "
+                              "safe command (logged once per grasp)", self.source,
+                              np.array2string(np.asarray(theta1, dtype=float), precision=3))
             return self.last_safe.copy()
         cap = np.asarray(theta2, dtype=float) + self.max_force_g / self.hand.stiffness_g_per_rad
         theta = np.where(GRIP, np.minimum(theta1, cap), theta1)

@@ -205,7 +205,7 @@ def run_trial(setup: TrialSetup, obj: GraspObject, policy: GraspPolicy, backend,
     hand = policy.hand
     sim = HandSim(obj, setup.placement, setup.force_noise_g, setup.angle_noise_rad, seed=setup.noise_seed)
     sim.reset(setup.operator_posture[5])
-    safety = SafetyFilter(hand)
+    safety = SafetyFilter(hand, source=f"grasp policy {policy.name!r}")
     safety.reset(sim.command)
     drop_rng = np.random.default_rng(setup.noise_seed + 1)
     n_sub = int(round(config.control_dt / TIMESTEP_S))

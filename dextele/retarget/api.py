@@ -14,13 +14,14 @@ def make_retargeter(method: str, robot, checkpoint=None, limit: bool = True, sta
     Args:
         method: Registered method name (``sag-gcn``, ``ik``, ``nlo`` or a third party's).
         robot: The :class:`~dextele.robot.Robot`.
-        checkpoint: Model checkpoint for a learned method (None: the method's default).
+        checkpoint: Model checkpoint, given to a learned method only (one with
+            :attr:`~dextele.retarget.base.Retargeter.uses_checkpoint`; None: the method's default).
         limit: Follow the method with the motion limiter (:mod:`dextele.retarget.limiter`), so every command
             respects the joints' position, velocity and acceleration limits. ``False`` is for research
             only: the commands may then be ones a real robot cannot follow.
         start: With ``limit``, the robot's command [N] before the first streaming ``step`` (e.g. its
             neutral pose); None: the first command is taken as it is.
-        options: Passed to the method's constructor.
+        options: The method's own options, passed to its constructor.
 
     Returns:
         A :class:`~dextele.retarget.base.Retargeter` (a
@@ -29,10 +30,7 @@ def make_retargeter(method: str, robot, checkpoint=None, limit: bool = True, sta
     from dextele.plugins import get_registry
     from dextele.retarget.limiter import LimitedRetargeter
 
-    cls = get_registry().get("retarget_method", method).value
-    if checkpoint is not None:
-        options["checkpoint"] = checkpoint
-    rt = cls(robot, **options)
+    rt = get_registry().create("retarget_method", method, robot=robot, checkpoint=checkpoint, **options)
     if not limit:
         warnings.warn(f"{method}: the motion limiter is off (research only): commands may exceed {robot.name}'s "
                       f"joint velocity and acceleration limits", stacklevel=2)

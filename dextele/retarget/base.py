@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -13,15 +14,53 @@ class Retargeter(abc.ABC):
     """Maps human motion onto a robot's actuated joints.
 
     Subclasses implement :meth:`retarget` (a whole clip) and :meth:`step` (one frame, for live use) and
-    are registered through the ``dextele_retarget_methods`` hook. The constructor takes the robot and
-    keyword options (e.g. ``checkpoint=...``).
+    are registered through the ``dextele_retarget_methods`` hook. The framework builds every method with
+    ``get_registry().create("retarget_method", name, robot=..., checkpoint=..., **options)`` (through
+    :func:`dextele.retarget.api.make_retargeter`), which calls :meth:`from_options`: the constructor receives
+    the robot positionally, ``checkpoint=`` only when the method sets :attr:`uses_checkpoint`, and the
+    method's own keyword options, which it validates itself (raising
+    :class:`~dextele.errors.RetargetError` that names an unknown one).
+
+    Attributes:
+        name: The name users select the method by (``--method``).
+        uses_checkpoint: True for a learned method: its constructor takes ``checkpoint`` (a model file;
+            None: the method's bundled one for the robot, if any).
     """
 
     name: str = ""
+    uses_checkpoint: ClassVar[bool] = False
 
     def __init__(self, robot: Robot, **options):
         self.robot = robot
         self.options = options
+
+    @classmethod
+    def from_options(cls, *, robot: Robot, checkpoint: Any = None, **options: Any) -> "Retargeter":
+        """The options contract of a retargeting method: what :meth:`dextele.plugins.Registry.create` passes.
+
+        Args:
+            robot: The :class:`~dextele.robot.Robot` to retarget onto; the method returns joint angles [rad]
+                in its ``descriptor.actuated_joints`` order.
+            checkpoint: A model checkpoint file (``dextele train``), or what the method documents (the learned
+                methods take ``False`` for "untrained"); None: the method's default. Given to the constructor
+                as ``checkpoint=`` only when :attr:`uses_checkpoint` is set (and it is not None).
+            **options: The method's own keyword options (e.g. ``ik``'s ``restarts``), passed on as they are.
+
+        Returns:
+            ``cls(robot, **options)`` (with ``checkpoint=`` for a learned method).
+
+        Raises:
+            PluginError: ``robot`` is not a :class:`~dextele.robot.Robot`.
+            RetargetError: an option the method does not have (the method's own check).
+        """
+        from dextele.errors import PluginError
+
+        if not isinstance(robot, Robot):
+            raise PluginError(f"retarget method {cls.name!r}: option robot: {type(robot).__name__}; expected a "
+                              f"dextele.robot.Robot")
+        if cls.uses_checkpoint and checkpoint is not None:
+            options["checkpoint"] = checkpoint
+        return cls(robot, **options)
 
     @abc.abstractmethod
     def retarget(self, motion) -> np.ndarray:

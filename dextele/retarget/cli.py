@@ -11,22 +11,8 @@ from dextele.cli import echo_json, no_limit_option, robot_path_option
 from dextele.errors import InputError, MotionError
 from dextele.progress import progress_bar, quiet_option
 from dextele.retarget.api import make_retargeter, trainable_methods
-from dextele.retarget.runner import (  # noqa: F401 (evaluate_methods, load_clips, run_method: re-exported)
-    FINGER_COLUMNS, SAFETY_COUNTS, evaluate_methods, load_clips, run_method, trajectory_metrics)
-
-
-def resolve_robot(robot_name, robot_paths):
-    """The robot named by ``--robot`` (a name or folder), or the single robot under ``--robot-path``."""
-    from dextele.plugins import robot_dirs_under
-    from dextele.robot import load_descriptor, load_robot
-
-    if robot_name:
-        return load_robot(robot_name, robot_paths)
-    dirs = [d for p in robot_paths for d in robot_dirs_under(p)]
-    if len(dirs) != 1:
-        raise InputError(f"--robot: missing; expected a robot name, or --robot-path naming exactly one robot "
-                         f"folder (got {len(dirs)})")
-    return load_descriptor(dirs[0])
+from dextele.retarget.runner import (evaluate_methods, load_clips, resolve_robot, run_method, table_lines,
+                                     trajectory_metrics)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -39,8 +25,9 @@ def resolve_robot(robot_name, robot_paths):
               help="Human motion files (repeatable); default: a synthetic corpus.")
 @click.option("--synth-seconds", type=float, default=None,
               help="Seconds of synthetic motion to train on (default 600 when --data is omitted).")
-@click.option("--method", default="sag-gcn", show_default=True,
-              help="A trainable registered method (sag-gcn, nlo or a third party's encoder-decoder).")
+@click.option("--method", default=None,
+              help="A trainable registered method (sag-gcn, nlo or a third party's encoder-decoder; default: "
+                   "registry.yaml's defaults.retarget_method).")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Checkpoint to write (.pt).")
 @click.option("--epochs", default=20, show_default=True, help="Epochs (passes over the data).")
 @click.option("--seed", default=0, show_default=True, help="Random seed (initialisation, shuffling, synthetic data).")
@@ -61,10 +48,12 @@ def train_cmd(robot_name, robot_paths, data, synth_seconds, method, output, epoc
     """Train a retargeting model for one robot on human motion alone (no paired robot data)."""
     import torch
 
+    from dextele.plugins import default
     from dextele.retarget.api import trainable_method
     from dextele.retarget.train import synthetic_corpus, train
 
     torch.set_num_threads(threads)
+    method = method or default("retarget_method")
     method_cls = trainable_method(method)
     motions, labels = [], []
     if data:
@@ -141,7 +130,7 @@ def retarget_cmd(motion_path, robot_name, robot_paths, method, checkpoint, strea
                           f"with 'dextele motion convert')")
     motion = clips[0][1]
     robot = resolve_robot(robot_name, robot_paths)
-    method = method or default("retarget_method") or "sag-gcn"
+    method = method or default("retarget_method")
     rt = make_retargeter(method, robot, checkpoint, limit=not no_limit)
     start = time.perf_counter()
     with progress_bar(motion.T, f"retarget {method}"):
@@ -167,37 +156,8 @@ def retarget_cmd(motion_path, robot_name, robot_paths, method, checkpoint, strea
 # --------------------------------------------------------------------------------------------------
 def print_table(table: dict) -> None:
     """The paper's table (one row per method), then the motion-safety table."""
-    cols = ["mpjpe", "quat", "ve", "ae", *FINGER_COLUMNS, "finger_mean", "frames_per_s"]
-    heads = ["MPJPE[m]", "Quat[rad]", "VE[m/s]", "AE[m/s2]", "thumb", "index", "middle", "ring", "pinky",
-             "fing.mean", "frames/s"]
-    click.echo(f"{'method':<9}" + "".join(f"{h:>10}" for h in heads))
-    for method, row in table.items():
-        cells = []
-        for c in cols:
-            v = row.get(c, float("nan"))
-            cells.append(f"{v:>10.1f}" if c == "frames_per_s" else f"{v:>10.4f}")
-        click.echo(f"{method:<9}" + "".join(cells))
-    if any("ve_clean" in row for row in table.values()):
-        click.echo("The metrics above compare with the held-out clips as given, 2 mm point noise included (VE/AE "
-                   "mostly measure it); against the same clips without noise:")
-        nan = float("nan")
-        for method, row in table.items():
-            click.echo(f"{method:<9}  VE {row.get('ve_clean', nan):.4f} m/s  AE {row.get('ae_clean', nan):.3f} m/s^2  "
-                       f"MPJPE {row.get('mpjpe_clean', nan):.4f} m  Quat {row.get('quat_clean', nan):.4f} rad  "
-                       f"(method output before the limiter: MPJPE {row.get('mpjpe_clean_unlimited', nan):.4f}, "
-                       f"Quat {row.get('quat_clean_unlimited', nan):.4f})")
-    limited = all(row.get("limited", True) for row in table.values())
-    click.echo("motion safety (" + ("limiter on" if limited else "limiter OFF: research only") + "; counts are "
-               "joint steps above the velocity / acceleration limits):")
-    heads = ["raw v>lim", "raw a>lim", "cmd v>lim", "cmd a>lim", "binds%", "rawjump", "maxjump", "lag[fr]",
-             "jerk", "MPJPE-raw", "Quat-raw"]
-    click.echo(f"{'method':<9}" + "".join(f"{h:>10}" for h in heads))
-    for method, row in table.items():
-        cells = [f"{row[k]:>10d}" for k in SAFETY_COUNTS[1:]]
-        cells += [f"{row['binds_pct']:>10.1f}", f"{row['raw_max_jump']:>10.3f}", f"{row['max_jump']:>10.3f}",
-                  f"{row.get('lag_frames', 0.0):>10.1f}", f"{row.get('jerk', float('nan')):>10.0f}",
-                  f"{row.get('mpjpe_unlimited', float('nan')):>10.4f}", f"{row.get('quat_unlimited', float('nan')):>10.4f}"]
-        click.echo(f"{method:<9}" + "".join(cells))
+    for line in table_lines(table):
+        click.echo(line)
 
 
 @click.command("eval")

@@ -87,6 +87,7 @@ class LatentRetargeter(Retargeter):
     """
 
     name = ""
+    uses_checkpoint = True
     architecture: tuple[type, type] = ()  # (encoder class, decoder class)
     weights: dict[str, float] = {}  # loss weights: training and latent-adam refinement
     refine_weights: dict[str, float] = {}  # loss weights of the Gauss-Newton refinement

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dextele.errors import MotionError
+from dextele.errors import InputError, MotionError
 from dextele.progress import advance
 
 
@@ -213,3 +213,63 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
                 r["trajectory"].method = method
                 trajectories.setdefault(method, {})[name] = r["trajectory"]
     return table
+
+
+def table_lines(table: dict) -> list[str]:
+    """The lines of the paper's table (one row per method, from :func:`evaluate_methods`), then of the
+    motion-safety table."""
+    lines = []
+    cols = ["mpjpe", "quat", "ve", "ae", *FINGER_COLUMNS, "finger_mean", "frames_per_s"]
+    heads = ["MPJPE[m]", "Quat[rad]", "VE[m/s]", "AE[m/s2]", "thumb", "index", "middle", "ring", "pinky",
+             "fing.mean", "frames/s"]
+    lines.append(f"{'method':<9}" + "".join(f"{h:>10}" for h in heads))
+    for method, row in table.items():
+        cells = []
+        for c in cols:
+            v = row.get(c, float("nan"))
+            cells.append(f"{v:>10.1f}" if c == "frames_per_s" else f"{v:>10.4f}")
+        lines.append(f"{method:<9}" + "".join(cells))
+    if any("ve_clean" in row for row in table.values()):
+        lines.append("The metrics above compare with the held-out clips as given, 2 mm point noise included (VE/AE "
+                     "mostly measure it); against the same clips without noise:")
+        nan = float("nan")
+        for method, row in table.items():
+            lines.append(f"{method:<9}  VE {row.get('ve_clean', nan):.4f} m/s  AE {row.get('ae_clean', nan):.3f} m/s^2  "
+                         f"MPJPE {row.get('mpjpe_clean', nan):.4f} m  Quat {row.get('quat_clean', nan):.4f} rad  "
+                         f"(method output before the limiter: MPJPE {row.get('mpjpe_clean_unlimited', nan):.4f}, "
+                         f"Quat {row.get('quat_clean_unlimited', nan):.4f})")
+    limited = all(row.get("limited", True) for row in table.values())
+    lines.append("motion safety (" + ("limiter on" if limited else "limiter OFF: research only") + "; counts are "
+                 "joint steps above the velocity / acceleration limits):")
+    heads = ["raw v>lim", "raw a>lim", "cmd v>lim", "cmd a>lim", "binds%", "rawjump", "maxjump", "lag[fr]",
+             "jerk", "MPJPE-raw", "Quat-raw"]
+    lines.append(f"{'method':<9}" + "".join(f"{h:>10}" for h in heads))
+    for method, row in table.items():
+        cells = [f"{row[k]:>10d}" for k in SAFETY_COUNTS[1:]]
+        cells += [f"{row['binds_pct']:>10.1f}", f"{row['raw_max_jump']:>10.3f}", f"{row['max_jump']:>10.3f}",
+                  f"{row.get('lag_frames', 0.0):>10.1f}", f"{row.get('jerk', float('nan')):>10.0f}",
+                  f"{row.get('mpjpe_unlimited', float('nan')):>10.4f}", f"{row.get('quat_unlimited', float('nan')):>10.4f}"]
+        lines.append(f"{method:<9}" + "".join(cells))
+    return lines
+
+
+def resolve_robot(robot_name, robot_paths):
+    """The robot named by ``--robot`` (a name or folder), or the single robot under ``--robot-path``.
+
+    Args:
+        robot_name: A registered robot name or a robot folder; None to take the one robot of ``robot_paths``.
+        robot_paths: Extra robot folders (``--robot-path``).
+
+    Raises:
+        InputError: no name and not exactly one robot under ``robot_paths``.
+    """
+    from dextele.plugins import robot_dirs_under
+    from dextele.robot import load_descriptor, load_robot
+
+    if robot_name:
+        return load_robot(robot_name, robot_paths)
+    dirs = [d for p in robot_paths for d in robot_dirs_under(p)]
+    if len(dirs) != 1:
+        raise InputError(f"--robot: missing; expected a robot name, or --robot-path naming exactly one robot "
+                         f"folder (got {len(dirs)})")
+    return load_descriptor(dirs[0])

@@ -72,9 +72,10 @@ class BackendOptions(BaseModel):
 class VLMBackend(abc.ABC):
     """A vision-language backend.
 
-    Subclasses implement :meth:`ask`. They are constructed with keyword options from ``registry.yaml``,
-    CLI flags or environment variables (see :func:`dextele.vlm.config.make_backend`) and registered
-    through the ``dextele_vlm_backends`` hook. A subclass declares its options as a
+    Subclasses implement :meth:`ask` and are registered through the ``dextele_vlm_backends`` hook. The
+    framework builds every backend with ``get_registry().create("vlm_backend", name, **options)`` (through
+    :func:`dextele.vlm.config.make_backend`, which merges the options from ``registry.yaml``, environment
+    variables and CLI flags), which calls :meth:`from_options`. A subclass declares its options as a
     :class:`BackendOptions` subclass in ``Options``; the constructor validates them into ``self.options``.
 
     Attributes:
@@ -94,6 +95,24 @@ class VLMBackend(abc.ABC):
             VLMInputError: an unknown option or a value of the wrong type, naming the option.
         """
         self.options = self.check_options(**options)
+
+    @classmethod
+    def from_options(cls, **options: Any) -> "VLMBackend":
+        """The options contract of a VLM backend: what :meth:`dextele.plugins.Registry.create` passes.
+
+        Args:
+            **options: The backend's own options, the fields of its :attr:`Options` model (e.g.
+                ``base_url``, ``model``, ``timeout_s`` [s]); none is required by the framework.
+
+        Returns:
+            ``cls(**options)``.
+
+        Raises:
+            VLMInputError: an option :attr:`Options` does not have or a value of the wrong type, naming the
+                backend, the option and its options.
+        """
+        cls.check_options(**options)
+        return cls(**options)
 
     @classmethod
     def check_options(cls, **options: Any) -> BackendOptions:

@@ -1,7 +1,7 @@
 """Choosing a backend and its options: CLI flags > environment > ``registry.yaml`` > the backend's defaults.
 
 * The backend name: the ``name`` argument (``--backend``), else ``DEXTELE_VLM_BACKEND``, else
-  ``defaults.vlm_backend`` in ``registry.yaml``, else ``catalog``.
+  ``defaults.vlm_backend`` in ``registry.yaml``.
 * Each option ``opt`` of that backend's :attr:`~dextele.vlm.base.VLMBackend.Options`: a keyword override
   (a CLI flag; None means "not given"), else ``DEXTELE_VLM_<OPT>`` (``DEXTELE_VLM_BASE_URL``,
   ``DEXTELE_VLM_MODEL``, ``DEXTELE_VLM_API_KEY_ENV``, ``DEXTELE_VLM_TIMEOUT_S``, ``DEXTELE_VLM_RETRIES``,
@@ -18,13 +18,13 @@ import os
 import typing
 from typing import Any, Optional
 
+from dextele.errors import PluginError
 from dextele.plugins import default, get_registry, read_registry
 from dextele.vlm.base import VLMBackend
 from dextele.vlm.errors import VLMInputError
 
 BACKEND_ENV = "DEXTELE_VLM_BACKEND"
 OPTION_ENV_PREFIX = "DEXTELE_VLM_"
-FALLBACK_BACKEND = "catalog"
 
 
 def option_env_name(option: str) -> str:
@@ -33,17 +33,26 @@ def option_env_name(option: str) -> str:
 
 
 def backend_name(name: Optional[str] = None) -> str:
-    """The backend to use: ``name``, else ``DEXTELE_VLM_BACKEND``, else ``defaults.vlm_backend``, else catalog."""
-    return name or os.environ.get(BACKEND_ENV) or default("vlm_backend") or FALLBACK_BACKEND
+    """The backend to use: ``name``, else ``DEXTELE_VLM_BACKEND``, else ``defaults.vlm_backend``.
+
+    Raises:
+        PluginError: none of them names a backend.
+    """
+    chosen = name or os.environ.get(BACKEND_ENV) or default("vlm_backend")
+    if not chosen:
+        raise PluginError(f"no VLM backend named: registry.yaml has no defaults.vlm_backend; expected --vlm/--backend "
+                          f"NAME or {BACKEND_ENV}")
+    return chosen
 
 
 def backend_class(name: str) -> type[VLMBackend]:
     """The registered class of a backend.
 
     Raises:
-        PluginError: no backend of that name, listing the available ones.
+        PluginError: no backend of that name (listing the available ones), or a class that does not subclass
+            :class:`~dextele.vlm.base.VLMBackend`.
     """
-    return get_registry().get("vlm_backend", name).value
+    return get_registry().plugin_class("vlm_backend", name)
 
 
 def registry_options(name: str) -> dict[str, Any]:
@@ -134,4 +143,4 @@ def make_backend(name: Optional[str] = None, **overrides: Any) -> VLMBackend:
         VLMInputError: an unknown option or a bad value, naming where it came from.
     """
     name = backend_name(name)
-    return backend_class(name)(**resolve_options(name, **overrides))
+    return get_registry().create("vlm_backend", name, **resolve_options(name, **overrides))

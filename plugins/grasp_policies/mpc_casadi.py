@@ -43,6 +43,7 @@ class MPCCasadiPolicy(GraspPolicy):
     """
 
     name = "mpc-casadi"
+    uses_force_model = True
 
     def __init__(self, hand: HandSpec, model_path: Optional[str] = None,
                  model: Optional[SmoothForceModel] = None, horizon: int = 4, lam: float = 0.05,

@@ -55,6 +55,7 @@ class MPCRFPolicy(GraspPolicy):
     """
 
     name = "mpc-rf"
+    uses_force_model = True
 
     def __init__(self, hand: HandSpec, model_path: Optional[str] = None, model: Optional[RFForceModel] = None,
                  lam: float = 0.05, lr: float = 0.02, iters: int = 3, fd_step: float = 0.02,
