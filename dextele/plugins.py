@@ -185,8 +185,8 @@ class Registry:
             PluginError: no plugin of that name (listing the available ones), a kind that is not constructed
                 (robots, motion readers), or a class that does not subclass :data:`BASE_OF_KIND` ``[kind]``.
         """
-        info = self.get(kind, name)
         base = base_class(kind)
+        info = self.get(kind, name)
         cls = info.value
         if not (isinstance(cls, type) and issubclass(cls, base)):
             raise PluginError(f"{_words(kind)} {name!r} of {info.origin}: {_where(info)} is not a subclass of "

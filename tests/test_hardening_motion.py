@@ -454,7 +454,7 @@ def test_ik_solver_failure_is_one_line(tmp_path, monkeypatch):
     import placo
 
     from dextele.errors import RetargetError
-    from dextele.retarget.cli import make_retargeter
+    from dextele.retarget.api import make_retargeter
     from dextele.robot import load_robot
     from dextele.motion.synth import synthesize
 
@@ -568,7 +568,7 @@ def test_progress_counts_every_frame(monkeypatch, twoarm_dir):
     pytest.importorskip("placo")
     import dextele.progress as progress
     from dextele.motion.synth import synthesize
-    from dextele.retarget.cli import make_retargeter
+    from dextele.retarget.api import make_retargeter
     from dextele.robot import load_robot
 
     class Counter:
