@@ -14,7 +14,10 @@ import yaml
 def _dextele(*args, env_extra=None, cwd=None):
     env = dict(os.environ)
     env.pop("DEXTELE_ROBOT_PATH", None)
-    env.update(env_extra or {})
+    extra = dict(env_extra or {})
+    if "PYTHONPATH" in extra and env.get("PYTHONPATH"):  # the package under test stays importable
+        extra["PYTHONPATH"] += os.pathsep + env["PYTHONPATH"]
+    env.update(extra)
     return subprocess.run([sys.executable, "-m", "dextele.cli", *args], capture_output=True, text=True,
                           env=env, cwd=cwd)
 
