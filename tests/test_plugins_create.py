@@ -284,3 +284,29 @@ def test_retarget_method_of_the_docs_runs_in_retarget(tmp_path):
 
     q = np.load(out_path)["q"]
     np.testing.assert_allclose(q, np.broadcast_to(load_robot("yumi").neutral, q.shape), atol=1e-9)
+
+
+def test_teleop_falls_back_to_the_registry_baseline(monkeypatch):
+    """teleop's fallback method is registry.yaml's defaults.retarget_baseline, not a name in the code."""
+    import types
+
+    from dextele.capture import teleop
+    from dextele.errors import InputError
+    from dextele.plugins import default
+    from dextele.retarget import api
+
+    built = []
+
+    def build(name, robot, **options):
+        if name == default("retarget_method"):
+            raise InputError(f"{name}: no checkpoint for {robot.name}")
+        built.append((name, options))
+        return f"retargeter {name}"
+
+    monkeypatch.setattr(api, "make_retargeter", build)
+    robot = types.SimpleNamespace(name="bot")
+    with pytest.warns(UserWarning, match=r"unavailable for bot .*; using 'ik'"):
+        assert teleop.make_retargeter(robot, None, checkpoint="x.pt") == ("retargeter ik", "ik")
+    assert default("retarget_baseline") == "ik" and built == [("ik", {})]
+    with pytest.raises(InputError, match="no checkpoint"):
+        teleop.make_retargeter(robot, None, fallback="")
