@@ -46,16 +46,15 @@ class GraspStage(Stage):
     def __init__(self, robot, policy_name: str, vlm_name: str | None, object_name: str | None, fps: float,
                  sides=SIDES, render: bool = False):
         from dextele.grasp.objects import load_catalog
-        from dextele.plugins import default, get_registry
+        from dextele.plugins import get_registry
 
         self.robot = robot
         self.sides = tuple(s for s in SIDES if s in sides)
         self.index = {side: hand_actuator_indices(robot, side) for side in SIDES}
-        registry = get_registry()
-        self.policy_cls = registry.get("grasp_policy", policy_name).value
+        self.registry = get_registry()
+        self.registry.plugin_class("grasp_policy", policy_name)   # an unknown or unfit policy fails here
         self.policy_name = policy_name
-        self.vlm_name = vlm_name or default("vlm_backend")
-        self.vlm_cls = registry.get("vlm_backend", self.vlm_name).value
+        self.vlm_name = vlm_name
         self.catalog = load_catalog()
         self.obj = self.catalog.get(object_name or self.catalog.names()[0])
         self.fps = float(fps)
@@ -66,14 +65,16 @@ class GraspStage(Stage):
         from dextele.grasp.hand_control import HandGrasp
         from dextele.grasp.robot_scene import RobotGraspScene, physics_steps
         from dextele.grasp.sim import hand_spec
+        from dextele.vlm.config import make_backend
 
         self.scene = RobotGraspScene(self.robot, {side: self.obj for side in self.sides})
         self.scene.frame_camera()
         self.steps_per_frame = physics_steps(self.fps)
-        vlm = self.vlm_cls()
+        vlm = make_backend(self.vlm_name)
         object_id = self.catalog.id_of(self.obj.label)
-        self.hands = {side: HandGrasp(self.scene, side, self.policy_cls(hand_spec(dt=1.0 / self.fps)), vlm,
-                                      object_id=object_id) for side in self.sides}
+        self.hands = {side: HandGrasp(self.scene, side, self.registry.create(
+            "grasp_policy", self.policy_name, hand=hand_spec(dt=1.0 / self.fps)), vlm, object_id=object_id)
+            for side in self.sides}
         self._events_seen = {side: 0 for side in self.sides}
         self.verdicts = {}
 

@@ -154,30 +154,6 @@ def fit_cmd(data_path, output, trees, max_depth, seed, as_json) -> None:
         click.echo(f"  {kind:<12} " + " ".join(f"{v:>12.3f}" for v in models.meta["r2"][kind]))
 
 
-def _scene_task(args):
-    robot_name, robot_paths, policy_name, object_id, sides, trials, catalog_path, model_path, vlm_name = args
-    from dextele.grasp.objects import load_catalog
-    from dextele.grasp.scripted import run_scene_trial
-    from dextele.robot import load_robot
-    from dextele.vlm.config import make_backend
-
-    logger = logging.getLogger("dextele")
-    level = logger.level
-    logger.setLevel(logging.ERROR)
-    try:
-        robot = load_robot(robot_name, robot_paths)
-        catalog = load_catalog(catalog_path)
-        backend = make_backend(vlm_name)
-        out = []
-        for seed in range(trials):
-            trial = run_scene_trial(robot, catalog, {side: object_id for side in sides},
-                                    lambda hand: make_policy(policy_name, hand, model_path), backend, seed=seed)
-            out.append({side: v.summary() for side, v in trial.verdicts.items()})
-    finally:
-        logger.setLevel(level)
-    return object_id, out
-
-
 @grasp_group.command("scene")
 @click.option("--robot", required=True, help="Robot name (dextele robots list) or robot folder; Inspire hands.")
 @robot_path_option
@@ -202,40 +178,18 @@ def scene_cmd(robot, robot_paths, policy_name, object_names, hands, trials, vlm_
     and not damaged, as `grasp sim` judges; `placed` counts objects standing upright on their table after
     the release.
     """
-    from dextele.batch.executor import make_executor, map_ordered
     from dextele.grasp.objects import load_catalog
-    from dextele.plugins import default, get_registry
-    from dextele.robot import load_robot
+    from dextele.grasp.scripted import scene_bench
 
-    load_robot(robot, robot_paths)  # a bad robot fails here, in one line
-    policy_name = policy_name or default("grasp_policy")
-    get_registry().get("grasp_policy", policy_name)
     catalog = load_catalog(catalog_path)
     objects = [catalog.id_of(n) for n in object_names.split(",")] if object_names else catalog.names()
     sides = ("left", "right") if hands == "both" else (hands,)
-    tasks = [(robot, tuple(robot_paths), policy_name, o, sides, trials, catalog_path, model_path, vlm_name)
-             for o in objects]
-    start = time.perf_counter()
-    executor = make_executor(jobs, None)
-    try:
-        with progress_bar(len(tasks) * trials, "grasp scene", unit="trial"):
-            results = map_ordered(executor, _scene_task, [(t,) for t in tasks], on_done=lambda i, r: advance(trials))
-    finally:
-        executor.shutdown()
-    report = {"robot": robot, "policy": policy_name, "trials": trials, "hands": list(sides),
-              "wall_s": time.perf_counter() - start, "objects": {}}
-    for oid, out in results:
-        row = {}
-        for side in sides:
-            cells = [trial[side] for trial in out]
-            row[side] = {"success": sum(c["success"] for c in cells), "held": sum(c["held"] for c in cells),
-                         "damaged": sum(c["damaged"] for c in cells), "placed": sum(bool(c["placed"]) for c in cells),
-                         "trials": len(cells), "verdicts": [c["verdict"] for c in cells]}
-        report["objects"][oid] = row
+    report = scene_bench(robot, tuple(robot_paths), policy_name, objects, sides, trials, catalog_path=catalog_path,
+                         model_path=model_path, vlm_name=vlm_name, jobs=jobs)
     if as_json:
         echo_json(report)
         return
-    click.echo(f"{robot} with {policy_name}: scripted reach-grasp-lift-place, {trials} trials per object")
+    click.echo(f"{robot} with {report['policy']}: scripted reach-grasp-lift-place, {trials} trials per object")
     click.echo(f"  {'object':<15}" + "".join(f"{side + ' success':>15}{'placed':>8}" for side in sides))
     for oid, row in report["objects"].items():
         click.echo(f"  {oid:<15}" + "".join(f"{row[s]['success']:>12}/{trials:<2}{row[s]['placed']:>6}/{trials:<2}"

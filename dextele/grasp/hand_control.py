@@ -13,7 +13,8 @@
   the previous one) until the operator's command is open past it, and a later contact engages the policy
   anew once every gripping finger has read below the contact threshold again.
 * Every command, the operator's or the policy's, goes through :class:`dextele.grasp.safety.SafetyFilter`.
-  A policy that returns a non-finite command is held by the filter, with one warning naming the policy.
+  A policy that returns a non-finite command is held by the filter, which logs it once, naming the policy
+  (:attr:`GraspVerdict.policy_nan` counts such commands).
 
 :class:`GraspVerdict` judges each engagement as ``dextele grasp sim`` judges a trial: from the moment the
 hand starts to rise (:data:`LIFT_START_M` above where it was at first contact) to the last moment it is at
@@ -25,7 +26,6 @@ release the object is *placed* when it stands upright on its table again.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -113,7 +113,7 @@ class HandGrasp:
 
         self.scene, self.side, self.policy, self.vlm, self.config = scene, side, policy, vlm, config
         self.hand = policy.hand
-        self.safety = SafetyFilter(self.hand)
+        self.safety = SafetyFilter(self.hand, source=f"grasp policy {getattr(policy, 'name', type(policy).__name__)!r}")
         obj = scene.hands[side].obj
         self.verdict = GraspVerdict(side=side, object_id=object_id, slip_limit_mm=config.slip_mm,
                                     damage_force_g=float(obj.damage_force_g) if obj is not None else float("nan"))
@@ -167,13 +167,6 @@ class HandGrasp:
             self._lift = {"z0": self.scene.hand_pose(self.side)[0][2], "start": None, "top": -np.inf}
         if self.engaged and np.all(np.isfinite(theta2)) and np.all(np.isfinite(force)):
             proposal = np.asarray(self.policy.step(prior, theta2, force), dtype=float)
-            if not np.all(np.isfinite(proposal)):
-                if v.policy_nan == 0:
-                    warnings.warn(f"grasp policy {getattr(self.policy, 'name', type(self.policy).__name__)!r} "
-                                  f"returned a non-finite command on the {self.side} hand; the safety filter "
-                                  f"holds the last safe command", stacklevel=2)
-                v.policy_nan += 1
-                proposal = None
         elif self.engaged:
             proposal = None          # a bad reading: the filter holds the last safe command
         elif self._opening is not None:
@@ -182,6 +175,7 @@ class HandGrasp:
         else:
             proposal = prior
         self._last = self.safety.filter(proposal, theta2, force)
+        v.policy_nan = self.safety.bad_commands
         return self._last
 
     def observe(self, true_forces: np.ndarray) -> None:

@@ -12,8 +12,9 @@ then passes through the robot's motion limiter (:class:`dextele.retarget.limiter
 live loop.
 
 :func:`run_scene_trial` runs one session through :class:`dextele.grasp.hand_control.HandGrasp` on each hand
-with an object, in one :class:`~dextele.grasp.robot_scene.RobotGraspScene`; :func:`run_scene_bench` runs
-seeded trials per object (both hands at once, each with its own object) and tabulates success per hand.
+with an object, in one :class:`~dextele.grasp.robot_scene.RobotGraspScene`; :func:`scene_bench` (``dextele
+grasp scene``) runs seeded trials per object (both hands at once, each with its own object) and tabulates
+success per hand.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from dextele.grasp.objects import Catalog
-from dextele.grasp.robot_scene import SIDES, ArmIK, HandPlan, RobotGraspScene, physics_steps, plan_grasp
+from dextele.grasp.robot_scene import ArmIK, HandPlan, RobotGraspScene, physics_steps, plan_grasp
 from dextele.grasp.sim import THUMB_ROTATE_RAD, Placement
 from dextele.grasp.trial import TrialConfig, sample_setup
 
@@ -220,33 +221,78 @@ def run_scene_trial(robot, catalog: Catalog, objects: dict[str, str], policy_fac
                       phases=phases)
 
 
-def run_scene_bench(robot, catalog: Catalog, object_ids: Sequence[str], policy_factory: Callable, vlm,
-                    trials: int = 10, fps: float | None = None, sides: Sequence[str] = SIDES,
-                    progress: Optional[Callable] = None) -> dict:
-    """Seeded trials per object with each hand in ``sides`` grasping its own copy of the object at once.
+def scene_bench_task(args) -> tuple[str, list[dict]]:
+    """One object's seeded trials (a worker's task): ``(object id, [{side: verdict summary}, ...])``.
+
+    ``args`` = ``(robot name or folder, robot paths, policy name, object id, sides, trials, catalog path,
+    force-model path, VLM backend name)``; policies and the backend come from the plugin registry.
+    """
+    import logging
+
+    from dextele.grasp.objects import load_catalog
+    from dextele.plugins import get_registry
+    from dextele.robot import load_robot
+    from dextele.vlm.config import make_backend
+
+    robot_name, robot_paths, policy_name, object_id, sides, trials, catalog_path, model_path, vlm_name = args
+    logger = logging.getLogger("dextele")
+    level = logger.level
+    logger.setLevel(logging.ERROR)  # the trials' warnings, only while they run
+    try:
+        robot = load_robot(robot_name, robot_paths)
+        catalog = load_catalog(catalog_path)
+        backend = make_backend(vlm_name)
+        registry = get_registry()
+        plans = {side: plan_grasp(robot, side) for side in sides}
+        arm_waypoints = {side: waypoints(robot, plans[side], ScriptTiming()) for side in sides}
+        out = []
+        for seed in range(trials):
+            trial = run_scene_trial(
+                robot, catalog, {side: object_id for side in sides},
+                lambda hand: registry.create("grasp_policy", policy_name, hand=hand, model_path=model_path), backend,
+                seed=seed, plans=plans, arm_waypoints=arm_waypoints)
+            out.append({side: v.summary() for side, v in trial.verdicts.items()})
+    finally:
+        logger.setLevel(level)
+    return object_id, out
+
+
+def scene_bench(robot: str, robot_paths, policy_name: str | None, objects: Sequence[str], sides: Sequence[str],
+                trials: int, catalog_path=None, model_path=None, vlm_name=None, jobs: int = 2) -> dict:
+    """Seeded scripted trials per object, objects spread over ``jobs`` worker processes (with a progress bar).
 
     Returns:
-        ``{object id: {side: {"success": k, "trials": n, "held": k, "placed": k, "damaged": k,
-        "verdicts": [...]}}}``.
+        ``{"robot", "policy", "trials", "hands", "wall_s", "objects": {id: {side: {"success", "held",
+        "damaged", "placed", "trials", "verdicts"}}}}``.
     """
-    plans = {side: plan_grasp(robot, side) for side in sides}
-    arm_waypoints = {side: waypoints(robot, plans[side], ScriptTiming()) for side in sides}
-    table: dict = {}
-    for obj in object_ids:
-        row = {side: {"success": 0, "held": 0, "placed": 0, "damaged": 0, "trials": 0, "verdicts": []}
-               for side in sides}
-        for seed in range(trials):
-            result = run_scene_trial(robot, catalog, {side: obj for side in sides}, policy_factory, vlm, seed=seed,
-                                     fps=fps, plans=plans, arm_waypoints=arm_waypoints)
-            for side, v in result.verdicts.items():
-                cell = row[side]
-                cell["trials"] += 1
-                cell["success"] += int(v.success)
-                cell["held"] += int(v.held)
-                cell["placed"] += int(bool(v.placed))
-                cell["damaged"] += int(v.damaged)
-                cell["verdicts"].append(v.verdict)
-            if progress is not None:
-                progress()
-        table[catalog.id_of(obj)] = row
-    return table
+    import time
+
+    from dextele.batch.executor import make_executor, map_ordered
+    from dextele.plugins import default, get_registry
+    from dextele.progress import advance, progress_bar
+    from dextele.robot import load_robot
+
+    load_robot(robot, robot_paths)  # a bad robot fails here, in one line
+    policy_name = policy_name or default("grasp_policy")
+    get_registry().plugin_class("grasp_policy", policy_name)
+    tasks = [(robot, tuple(robot_paths), policy_name, o, tuple(sides), trials, catalog_path, model_path, vlm_name)
+             for o in objects]
+    start = time.perf_counter()
+    executor = make_executor(jobs, None)
+    try:
+        with progress_bar(len(tasks) * trials, "grasp scene", unit="trial"):
+            results = map_ordered(executor, scene_bench_task, [(t,) for t in tasks],
+                                  on_done=lambda i, r: advance(trials))
+    finally:
+        executor.shutdown()
+    report = {"robot": robot, "policy": policy_name, "trials": trials, "hands": list(sides),
+              "wall_s": time.perf_counter() - start, "objects": {}}
+    for oid, out in results:
+        row = {}
+        for side in sides:
+            cells = [trial[side] for trial in out]
+            row[side] = {"success": sum(c["success"] for c in cells), "held": sum(c["held"] for c in cells),
+                         "damaged": sum(c["damaged"] for c in cells), "placed": sum(bool(c["placed"]) for c in cells),
+                         "trials": len(cells), "verdicts": [c["verdict"] for c in cells]}
+        report["objects"][oid] = row
+    return report
