@@ -6,9 +6,8 @@ from pathlib import Path
 
 import click
 
-from dextele.cli import echo_json, no_limit_option, robot_path_option
+from dextele.cli import axes_option, echo_json, no_limit_option, robot_path_option
 from dextele.errors import InputError
-from dextele.motion.cli import axes_option
 
 #: defaults of the chunking options [frames]
 CHUNK_FRAMES = 1800

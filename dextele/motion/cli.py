@@ -6,25 +6,7 @@ from pathlib import Path
 
 import click
 
-from dextele.cli import echo_json
-
-
-def _check_axes(ctx, param, value):
-    """``--axes``: validated on parsing (one line naming the option, the value and what is expected)."""
-    if value is not None:
-        from dextele.motion.axes import axes_text, parse_axes
-
-        value = axes_text(parse_axes(value))
-    return value
-
-
-def axes_option(func):
-    """``--axes A,B,C``: the source's axes for DexTele's x (forward), y (left), z (up) (docs/formats.md,
-    "Source axes"), for readers of other layouts."""
-    return click.option("--axes", default=None, metavar="A,B,C", callback=_check_axes,
-                        help="Source axes of a non-DexTele input, for DexTele's x (forward), y (left), z (up) in "
-                             "turn, e.g. -z,x,-y (camera facing the person), z,x,y (y up) or x,y,z (z up); "
-                             "default: the reader's own (docs/formats.md, 'Source axes').")(func)
+from dextele.cli import axes_option, echo_json
 
 
 @click.group("motion")

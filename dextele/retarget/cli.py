@@ -7,9 +7,8 @@ from pathlib import Path
 
 import click
 
-from dextele.cli import echo_json, no_limit_option, robot_path_option
+from dextele.cli import axes_option, echo_json, no_limit_option, robot_path_option
 from dextele.errors import InputError, MotionError
-from dextele.motion.cli import axes_option
 from dextele.progress import progress_bar, quiet_option
 from dextele.retarget.api import make_retargeter, trainable_methods
 from dextele.retarget.runner import (evaluate_methods, load_clips, resolve_robot, run_method, table_lines,
