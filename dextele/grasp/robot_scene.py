@@ -186,15 +186,20 @@ class ArmIK:
                     break
         return q, cost
 
-    def reach(self, q0: np.ndarray, p_target: np.ndarray, R_target: np.ndarray, w_pos: float = 10.0,
-              w_rot: float = 1.0) -> np.ndarray:
-        """[N] the configuration nearest ``q0`` that puts the hand base at ``(p_target, R_target)`` (weighted)."""
+    def reach(self, q0: np.ndarray, p_target: np.ndarray, R_target: np.ndarray, up_in_base: np.ndarray,
+              w_pos: float = 10.0, w_up: float = 3.0, w_rot: float = 0.3) -> np.ndarray:
+        """[N] the configuration nearest ``q0`` that puts the hand base at ``p_target`` [3] with the axis
+        ``up_in_base`` [3] (the base frame's direction that must point up) vertical, and otherwise as close to
+        ``R_target`` [3, 3] as the arm allows: position and the up axis are five conditions, which an arm of
+        five joints still meets; the rest of the orientation weighs less."""
         from pinocchio import log3
 
         def residual(p, R, J, q_arm):
+            up = R @ up_in_base
             e_rot = log3(R @ R_target.T)              # world-frame rotation error [rad]
-            r = np.concatenate([w_pos * (p - p_target), w_rot * e_rot, 1e-3 * (q_arm - q0[self.arm])])
-            Jr = np.vstack([w_pos * J[:3], w_rot * J[3:], 1e-3 * np.eye(len(q_arm))])
+            r = np.concatenate([w_pos * (p - p_target), w_up * (up - [0.0, 0.0, 1.0]), w_rot * e_rot,
+                                1e-3 * (q_arm - q0[self.arm])])
+            Jr = np.vstack([w_pos * J[:3], w_up * -_skew(up) @ J[3:], w_rot * J[3:], 1e-3 * np.eye(len(q_arm))])
             return r, Jr
 
         return self.solve(q0, residual)[0]
@@ -212,8 +217,9 @@ def plan_grasp(robot, side: str, seeds: int = 12, rng_seed: int = 0) -> HandPlan
 
     The grasp pose keeps the hand's table-up axis vertical (so the object stands upright under the hand as
     in the free-hand scene), the palm facing the robot's midline (fingers forward, thumb up, the way a
-    person reaches for a bottle), and the hand base near a point ahead of and below the shoulder (55 % and
-    35 % of the arm's length, at the shoulder's width). Damped least squares from the neutral pose and
+    person reaches for a bottle), the hand base near a point ahead of and below the shoulder (55 % and
+    35 % of the arm's length, at the shoulder's width), and every arm joint out of the outer 20 % of its
+    range (room to approach and lift from there). Damped least squares from the neutral pose and
     from ``seeds`` random configurations; the best is kept.
 
     Returns:
@@ -239,12 +245,18 @@ def _plan_grasp(robot, side: str, seeds: int, rng_seed: int) -> HandPlan:
     palm_in_base = np.array([-1.0, 0.0, 0.0])             # the palm normal in the base frame
     inward = np.array([0.0, 1.0 if side == "right" else -1.0, 0.0])
 
+    mid, half = ik.limits.mean(axis=1), np.diff(ik.limits, axis=1)[:, 0] / 2
+
     def residual(p, R, J, q_arm):
         up, palm = R @ up_in_base, R @ palm_in_base
+        # keep every joint out of the outer 20 % of its range: room to lift and approach from there
+        excess = np.abs(q_arm - mid) - 0.8 * half
+        margin = np.where(excess > 0, excess / half, 0.0)
+        dmargin = np.where(excess > 0, np.sign(q_arm - mid) / half, 0.0)
         r = np.concatenate([10.0 * (up - [0.0, 0.0, 1.0]), 1.0 * (palm - inward), 3.0 * (p - p_nominal),
-                            0.02 * (q_arm - q_neutral[ik.arm])])
+                            0.02 * (q_arm - q_neutral[ik.arm]), 2.0 * margin])
         Jr = np.vstack([10.0 * -_skew(up) @ J[3:], 1.0 * -_skew(palm) @ J[3:], 3.0 * J[:3],
-                        0.02 * np.eye(len(q_arm))])
+                        0.02 * np.eye(len(q_arm)), 2.0 * np.diag(dmargin)])
         return r, Jr
 
     rng = np.random.default_rng(rng_seed)

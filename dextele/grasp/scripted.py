@@ -58,13 +58,14 @@ def _min_jerk(s: np.ndarray) -> np.ndarray:
 def waypoints(robot, plan: HandPlan, timing: ScriptTiming) -> dict[str, np.ndarray]:
     """Arm configurations [N] of one hand's script: ``pre`` (behind and above the grasp), ``grasp`` and ``lift``."""
     ik = ArmIK(robot, plan.side)
-    from dextele.grasp.robot_scene import _MIRROR
+    from dextele.grasp.robot_scene import _MIRROR, T_table_base
 
     p, R = plan.T_root_base[:3, 3], plan.T_root_base[:3, :3]
     up = np.array([0.0, 0.0, 1.0])
+    up_in_base = T_table_base(plan.side)[:3, :3].T @ up
     offset = plan.T_root_table[:3, :3] @ (np.asarray(timing.approach) * _MIRROR[plan.side])
-    pre = ik.reach(plan.q_grasp, p + offset, R)
-    lift = ik.reach(plan.q_grasp, p + timing.lift_m * up, R)
+    pre = ik.reach(plan.q_grasp, p + offset, R, up_in_base)
+    lift = ik.reach(plan.q_grasp, p + timing.lift_m * up, R, up_in_base)
     return {"pre": pre, "grasp": plan.q_grasp, "lift": lift}
 
 
