@@ -25,15 +25,15 @@ model are built for).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from typing import Optional
 
 import numpy as np
 
 from dextele.errors import InputError, require
 from dextele.grasp.objects import GraspObject
-from dextele.grasp.policy import ACTUATORS, FORCE_LIMIT_G
+from dextele.grasp.policy import ACTUATORS
 from dextele.grasp.sim import (G, HAND_BASE_POS, HAND_BASE_QUAT, JOINT_DAMPING, LEVER_M, OBJECT_Y, TIMESTEP_S,
-                               Placement, _SERVO_KP)
+                               Placement, add_hand_servos, finger_bodies)
 from dextele.geometry import quat_to_matrix
 from dextele.style import SIDE_RGBA
 
@@ -43,9 +43,11 @@ ARM_KV = 40.0          # [N m s/rad]
 ARM_ARMATURE = 0.05    # [kg m^2] reflected rotor inertia of an arm joint (keeps the stiff servo stable)
 ROLLING_FRICTION_M = 0.01      # [m] object-table rolling friction: an object stands where it was put
 # Contact bits (type, affinity): hands touch tables and objects, objects touch each other, the floor and the
-# hands; an object and its table touch through an explicit pair that adds rolling friction.
-_HAND, _TABLE, _OBJECT = 1, 2, 4
-TABLE_HALF = (0.1, 0.1, 0.1)    # [m] half-size of each hand's table: deep, so a soft object never sinks through it
+# hands; an object and its table touch through an explicit pair that adds rolling friction. The floor
+# (the robot scene's, at the robot's lowest point) only catches objects: a hand reaching low passes it.
+_HAND, _TABLE, _OBJECT, _FLOOR = 1, 2, 4, 8
+TABLE_DEPTH_M = 0.2      # [m] each table is deep, so a soft object never sinks through it
+TABLE_MARGIN_M = 0.03    # [m] the table reaches this far beyond the object's footprint
 
 # The right hand's base in its table frame is dextele.grasp.sim's; the left hand is its mirror image
 # (index finger on +z of the left base instead of -z), so its scene is the right one mirrored in y.
@@ -66,6 +68,13 @@ def T_table_base(side: str) -> np.ndarray:
     T[:3, :3] = _R_TABLE_BASE[side]
     T[:3, 3] = HAND_BASE_POS * _MIRROR[side]
     return T
+
+
+def table_half_size(obj: GraspObject) -> np.ndarray:
+    """[3] half-size of the table under ``obj`` [m]: its footprint (any yaw) plus a margin, and deep."""
+    footprint = {"cylinder": obj.size[0], "box": float(np.hypot(obj.size[0], obj.size[1])),
+                 "ellipsoid": max(obj.size[0], obj.size[1])}[obj.shape]
+    return np.array([footprint + TABLE_MARGIN_M, footprint + TABLE_MARGIN_M, TABLE_DEPTH_M / 2])
 
 
 def object_pose_in_table(obj: GraspObject, side: str, placement: Placement = Placement()) -> np.ndarray:
@@ -359,6 +368,8 @@ class RobotGraspScene:
         for body in spec.bodies:
             if body.name != "world":
                 body.gravcomp = 1.0
+        floor = spec.geom("dextele_floor")
+        floor.contype, floor.conaffinity = _FLOOR, 0
         for geom in spec.geoms:  # hand collision geoms touch objects and tables, nothing else of the robot
             if geom.group == self._collision_group and geom.parent.name in hand_bodies:
                 geom.contype, geom.conaffinity = _HAND, _TABLE | _OBJECT
@@ -376,14 +387,8 @@ class RobotGraspScene:
             joint.armature = ARM_ARMATURE
             act = spec.add_actuator(name=f"servo:{joint.name}", target=joint.name, trntype=mj.mjtTrn.mjTRN_JOINT)
             act.set_to_position(kp=ARM_KP, kv=ARM_KV)
-        limit_nm = FORCE_LIMIT_G / 1000.0 * G * LEVER_M
         for side in SIDES:
-            for a, i in zip(ACTUATORS, self.index[side]):
-                act = spec.add_actuator(name=f"{side}:{a}", target=names[i], trntype=mj.mjtTrn.mjTRN_JOINT)
-                act.set_to_position(kp=_SERVO_KP, kv=0.002)
-                act.forcelimited = True
-                act.forcerange = [-limit_nm, limit_nm]
-                act.ctrlrange = [-2.0, 2.0]
+            add_hand_servos(spec, [names[i] for i in self.index[side]], [f"{side}:{a}" for a in ACTUATORS])
         for side, obj in self.objects.items():
             self._add_table_and_object(spec, side, obj, self.placements[side])
 
@@ -391,10 +396,12 @@ class RobotGraspScene:
         mj = self.mujoco
         T_root_table = self.plans[side].T_root_table
         wb = spec.worldbody
-        # The table's near edge is under the palm face (x = 0), so the hand reaches it from beside, not from below.
-        table_centre = T_root_table @ np.array([TABLE_HALF[0], OBJECT_Y * _MIRROR[side][1], -TABLE_HALF[2], 1.0])
+        # A table as small as the object's footprint allows: the arm reaches in from any side without sweeping
+        # the hand through it.
+        half = table_half_size(obj)
+        table_centre = T_root_table @ np.array([obj.half_depth, OBJECT_Y * _MIRROR[side][1], -half[2], 1.0])
         quat = _quat_wxyz(T_root_table[:3, :3])
-        wb.add_geom(name=f"table:{side}", type=mj.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF),
+        wb.add_geom(name=f"table:{side}", type=mj.mjtGeom.mjGEOM_BOX, size=list(half),
                     pos=table_centre[:3].tolist(), quat=quat, rgba=[0.62, 0.58, 0.5, 1.0],
                     friction=[0.8, 0.005, 0.0001], condim=4, contype=_TABLE, conaffinity=_HAND)
         T = T_root_table @ object_pose_in_table(obj, side, placement)
@@ -409,7 +416,7 @@ class RobotGraspScene:
                       friction=[mu, 0.005, 0.0001], condim=4, solref=[obj.softness, 1.0],
                       solimp=[0.9, 0.95, 0.001 + 3 * obj.softness, 0.5, 2.0],
                       rgba=list(SIDE_RGBA[side]),
-                      priority=1, contype=_OBJECT, conaffinity=_HAND | _OBJECT | 1)
+                      priority=1, contype=_OBJECT, conaffinity=_HAND | _OBJECT | _FLOOR)
         # Standing on the table: without rolling friction a tall ellipsoid topples before the hand arrives
         # (the free-hand scene's palm is there from the start; here the arm has to reach first).
         spec.add_pair(name=f"rest:{side}", geomname1=f"table:{side}", geomname2=f"object:{side}", condim=6,
@@ -425,25 +432,16 @@ class RobotGraspScene:
         wb.add_camera(name=f"grasp:{side}", pos=pos[:3].tolist(), xyaxes=[*xaxis, *yaxis])
 
     def _bind(self) -> None:
-        from dextele.robot.parts import inspire_hand as ih
-
         m = self.model
         names = self.robot.descriptor.actuated_joints
         self.hands: dict[str, HandState] = {}
         for side in SIDES:
             idx = self.index[side]
-            fingers = {}
-            p = ih.PREFIX[side]
-            for a, name in enumerate(ACTUATORS[:4]):
-                for part in ("proximal", "intermediate", "tip"):
-                    fingers[m.body(f"{p}{name}_{part}").id] = a
-            for part in ("proximal", "intermediate", "distal", "tip"):
-                fingers[m.body(f"{p}thumb_{part}").id] = 4
-            fingers[m.body(f"{p}thumb_proximal_base").id] = 5
             state = HandState(side=side, index=idx,
                               qadr=np.array([m.jnt_qposadr[m.joint(names[i]).id] for i in idx]),
                               act=np.array([m.actuator(f"{side}:{a}").id for a in ACTUATORS]),
-                              base_body=m.body(hand_base_link(self.robot, side)).id, finger_of_body=fingers)
+                              base_body=m.body(hand_base_link(self.robot, side)).id,
+                              finger_of_body=finger_bodies(m, side))
             if side in self.objects:
                 state.obj = self.objects[side]
                 state.obj_body = m.body(f"object:{side}").id
@@ -588,8 +586,9 @@ class RobotGraspScene:
         points = [self.data.xpos[sorted(ids)]]
         for state in self.hands.values():
             if state.obj is not None:
-                corners = np.array([[x, OBJECT_Y * _MIRROR[state.side][1] + y, z, 1.0]
-                                    for x in (0.0, 2 * TABLE_HALF[0]) for y in (-TABLE_HALF[1], TABLE_HALF[1])
+                half = table_half_size(state.obj)
+                corners = np.array([[state.obj.half_depth + x, OBJECT_Y * _MIRROR[state.side][1] + y, z, 1.0]
+                                    for x in (-half[0], half[0]) for y in (-half[1], half[1])
                                     for z in (0.0, 2 * state.obj.half_height)])
                 points.append((state.T_root_table @ corners.T).T[:, :3])
         self.view.frame(np.concatenate(points), 0.05)
@@ -619,7 +618,3 @@ def physics_steps(fps: float) -> int:
     """Physics steps per control frame at ``fps`` [1/s]."""
     return max(1, int(round(1.0 / (fps * TIMESTEP_S))))
 
-
-def sides_with(objects: Sequence[str]) -> list[str]:
-    """The sides in scene order."""
-    return [s for s in SIDES if s in objects]

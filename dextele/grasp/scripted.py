@@ -1,8 +1,10 @@
 """A scripted reach-grasp-lift-place session with the robot's own hands, and seeded trials of it.
 
 The script is what an operator does, as commands of the robot's joints at the loop's frame rate: from the
-neutral pose each arm reaches a pre-grasp pose (:attr:`ScriptTiming.approach_m` behind the palm,
-:attr:`ScriptTiming.approach_up_m` higher), approaches the object, turns the thumb into opposition, closes
+neutral pose each arm rises to :attr:`ScriptTiming.hover_m` above a pre-grasp pose beside the object
+(:attr:`ScriptTiming.approach`, in the table frame: behind the palm and towards the wrist), comes down to it
+(so the hand never sweeps through the table), turns the thumb part of the way into opposition, approaches
+the object, turns the thumb the rest of the way, closes
 the hand over ``close_s`` to the operator's grasp posture (drawn per trial, as in ``dextele grasp sim``:
 by itself it squeezes too hard or too softly), lifts ``lift_m``, holds, puts the object down, opens the
 hand (the thumb turning back out of opposition), waits for the fingers to clear the object and backs away.
@@ -35,7 +37,9 @@ class ScriptTiming:
     """Durations of the script's phases [s] and its approach offsets [m]."""
 
     settle_s: float = 0.3
-    reach_s: float = 1.6
+    rise_s: float = 1.2
+    reach_s: float = 0.8
+    turn_s: float = 0.3
     approach_s: float = 0.8
     preshape_s: float = 0.6
     close_s: float = 0.8
@@ -48,6 +52,7 @@ class ScriptTiming:
     clear_s: float = 0.4
     retreat_s: float = 0.8
     approach: tuple[float, float, float] = (-0.05, 0.05, 0.01)
+    hover_m: float = 0.15
     thumb_early: float = 0.5
 
 
@@ -56,7 +61,8 @@ def _min_jerk(s: np.ndarray) -> np.ndarray:
 
 
 def waypoints(robot, plan: HandPlan, timing: ScriptTiming) -> dict[str, np.ndarray]:
-    """Arm configurations [N] of one hand's script: ``pre`` (behind and above the grasp), ``grasp`` and ``lift``."""
+    """Arm configurations [N] of one hand's script: ``hover`` (``hover_m`` above ``pre``), ``pre`` (beside the
+    grasp, ``approach`` in the table frame), ``grasp`` and ``lift``."""
     ik = ArmIK(robot, plan.side)
     from dextele.grasp.robot_scene import _MIRROR, T_table_base
 
@@ -65,8 +71,9 @@ def waypoints(robot, plan: HandPlan, timing: ScriptTiming) -> dict[str, np.ndarr
     up_in_base = T_table_base(plan.side)[:3, :3].T @ up
     offset = plan.T_root_table[:3, :3] @ (np.asarray(timing.approach) * _MIRROR[plan.side])
     pre = ik.reach(plan.q_grasp, p + offset, R, up_in_base)
+    hover = ik.reach(pre, p + offset + timing.hover_m * up, R, up_in_base)
     lift = ik.reach(plan.q_grasp, p + timing.lift_m * up, R, up_in_base)
-    return {"pre": pre, "grasp": plan.q_grasp, "lift": lift}
+    return {"hover": hover, "pre": pre, "grasp": plan.q_grasp, "lift": lift}
 
 
 def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], fps: float,
@@ -90,7 +97,7 @@ def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], f
 
     names = robot.descriptor.actuated_joints
     phases: dict[str, tuple[int, int]] = {}
-    order = ["settle", "reach", "approach", "preshape", "close", "squeeze", "lift", "hold", "lower", "release",
+    order = ["settle", "rise", "reach", "turn", "approach", "preshape", "close", "squeeze", "lift", "hold", "lower", "release",
              "clear", "retreat"]
     k = 0
     for phase in order:
@@ -104,7 +111,8 @@ def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], f
         hand = hand_actuator_indices(robot, side)
         w = (arm_waypoints or {}).get(side) or waypoints(robot, plan, timing)
         # arm: waypoint at the end of each phase
-        at = {"settle": robot.neutral, "reach": w["pre"], "approach": w["grasp"], "preshape": w["grasp"],
+        at = {"settle": robot.neutral, "rise": w["hover"], "reach": w["pre"], "turn": w["pre"],
+              "approach": w["grasp"], "preshape": w["grasp"],
               "close": w["grasp"], "squeeze": w["grasp"], "lift": w["lift"], "hold": w["lift"],
               "lower": w["grasp"], "release": w["grasp"], "clear": w["grasp"], "retreat": w["pre"]}
         previous = robot.neutral
@@ -117,9 +125,9 @@ def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], f
             s = _min_jerk((np.arange(a, b) - a + 1) / (b - a))[:, None]
             q[a:b, arm] = previous[arm] + s * (at[phase][arm] - previous[arm])
             previous = at[phase]
-            if phase == "settle":
+            if phase in ("settle", "rise", "reach"):
                 q[a:b, hand] = 0.0
-            elif phase == "reach":
+            elif phase == "turn":
                 q[a:b, hand] = s * timing.thumb_early * thumb
             elif phase == "approach":
                 q[a:b, hand] = timing.thumb_early * thumb

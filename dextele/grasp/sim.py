@@ -54,6 +54,34 @@ def hand_spec(dt: float) -> HandSpec:
     return HandSpec(lower=lower, upper=upper, force_limit_g=FORCE_LIMIT_G, stiffness_g_per_rad=stiffness, dt=dt)
 
 
+def add_hand_servos(spec, joints, names) -> None:
+    """Position servos on an Inspire hand's six actuated ``joints`` (actuator order), named ``names``: the
+    grasp scene's gain, damping, force stop (the hand's 1000 g) and command range."""
+    mujoco = require("mujoco", "grasp")
+    limit_nm = FORCE_LIMIT_G / 1000.0 * G * LEVER_M
+    for name, joint in zip(names, joints):
+        act = spec.add_actuator(name=name, target=joint, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act.set_to_position(kp=_SERVO_KP, kv=0.002)
+        act.forcelimited = True
+        act.forcerange = [-limit_nm, limit_nm]
+        act.ctrlrange = [-2.0, 2.0]
+
+
+def finger_bodies(model, side: str) -> dict[int, int]:
+    """Body id -> actuator index for every finger link of the ``side`` Inspire hand in a compiled model."""
+    from dextele.robot.parts import inspire_hand as ih
+
+    out = {}
+    p = ih.PREFIX[side]
+    for a, name in enumerate(ACTUATORS[:4]):
+        for part in ("proximal", "intermediate", "tip"):
+            out[model.body(f"{p}{name}_{part}").id] = a
+    for part in ("proximal", "intermediate", "distal", "tip"):
+        out[model.body(f"{p}thumb_{part}").id] = 4
+    out[model.body(f"{p}thumb_proximal_base").id] = 5
+    return out
+
+
 @dataclass(frozen=True)
 class Placement:
     """One trial's randomised object (what the sampler drew).
@@ -106,13 +134,7 @@ class HandSim:
             if j.name != "lift":
                 j.damping = [JOINT_DAMPING, 0.0, 0.0]
                 j.armature = 1e-5
-        for name, joint in zip(ACTUATORS, joints):
-            act = spec.add_actuator(name=name, target=joint, trntype=mujoco.mjtTrn.mjTRN_JOINT)
-            act.set_to_position(kp=_SERVO_KP, kv=0.002)
-            limit_nm = FORCE_LIMIT_G / 1000.0 * G * LEVER_M
-            act.forcelimited = True
-            act.forcerange = [-limit_nm, limit_nm]
-            act.ctrlrange = [-2.0, 2.0]
+        add_hand_servos(spec, joints, ACTUATORS)
         lift = spec.add_actuator(name="lift", target="lift", trntype=mujoco.mjtTrn.mjTRN_JOINT)
         lift.set_to_position(kp=LIFT_KP * 10, kv=200.0)
         for g in spec.geoms:  # the hand's own links never collide with each other (contype/conaffinity)
@@ -137,7 +159,7 @@ class HandSim:
         self._act = np.array([m.actuator(a).id for a in ACTUATORS])
         self._lift_act = m.actuator("lift").id
         self._to_g = 1000.0 / (G * LEVER_M)
-        self._finger_of_body = self._finger_bodies(ih)
+        self._finger_of_body = finger_bodies(m, SIDE)
         self._obj_body = m.body("object").id if obj is not None else -1
         self._base_body = m.body(ih.base_link(SIDE)).id
         self.rng = np.random.default_rng(seed)
@@ -160,18 +182,6 @@ class HandSim:
                       solimp=[0.9, 0.95, 0.001 + 3 * obj.softness, 0.5, 2.0], rgba=[0.25, 0.5, 0.85, 1.0],
                       priority=1, contype=3, conaffinity=3)
 
-    def _finger_bodies(self, ih) -> dict[int, int]:
-        """Body id -> actuator index, for every finger link."""
-        m = self.model
-        out = {}
-        p = ih.PREFIX[SIDE]
-        for a, name in enumerate(ACTUATORS[:4]):
-            for part in ("proximal", "intermediate", "tip"):
-                out[m.body(f"{p}{name}_{part}").id] = a
-        for part in ("proximal", "intermediate", "distal", "tip"):
-            out[m.body(f"{p}thumb_{part}").id] = 4
-        out[m.body(f"{p}thumb_proximal_base").id] = 5
-        return out
 
     # ------------------------------------------------------------------------------------------ run
     def reset(self, thumb_rotate: float = THUMB_ROTATE_RAD) -> None:
