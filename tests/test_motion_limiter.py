@@ -319,3 +319,13 @@ def test_lag_frames_hand_computed():
     assert lag_frames(np.roll(x, 3, axis=0), x, lim) == 3  # trails by 3 frames
     assert lag_frames(np.roll(x, -2, axis=0), x, lim) == -2
     assert lag_frames(np.zeros((100, 3)), np.zeros((100, 3)), lim) == 0  # a still output: no lag
+
+
+def test_lag_frames_on_a_clip_shorter_than_the_largest_shift():
+    """Clips of fewer frames than ``max_lag`` (a 0.4 s clip) try only the shifts that leave frames to compare."""
+    from dextele.retarget.limiter import lag_frames
+
+    lim = toy_limits()
+    x = 0.3 * np.sin(np.arange(6)[:, None] / 2.0) * np.ones((1, 3))
+    assert lag_frames(x[:-1], x[1:], lim, max_lag=15) == 1   # limited[t] = unlimited[t - 1]
+    assert lag_frames(x[:1], x[:1], lim) == 0

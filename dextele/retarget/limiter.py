@@ -471,6 +471,7 @@ def lag_frames(limited: np.ndarray, unlimited: np.ndarray, limits: MotionLimits,
     from 0 outwards and a farther one must lower the error by 1 %, so an output that equals the method's, or
     a still one, gives 0."""
     T = len(limited)
+    max_lag = min(max_lag, T - 1)  # a shorter clip: only the shifts that leave frames to compare
     best, best_err = 0, np.inf
     for k in sorted(range(-max_lag, max_lag + 1), key=abs):
         a = limited[max(k, 0): T + min(k, 0)]
