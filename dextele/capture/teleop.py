@@ -69,22 +69,26 @@ class ScriptedSource:
         sides: The hands that reach and grasp (the others stay neutral).
         fps: Frame rate [1/s].
         seed: Draws the operator's grasp posture of each hand (as ``dextele grasp sim`` draws it).
+        object_name: The catalog object each hand reaches for (None: the catalog's first; the way in goes
+            over its table when the straight one would not).
         realtime: Release frame k no earlier than ``k / fps`` seconds after the first.
         max_frames: Stop after this many frames (None: the whole script).
     """
 
     def __init__(self, robot, sides, fps: float = 30.0, seed: int = 0, realtime: bool = False,
-                 max_frames: int | None = None):
+                 max_frames: int | None = None, object_name: str | None = None):
         from dextele.grasp.objects import load_catalog
         from dextele.grasp.robot_scene import plan_grasp
-        from dextele.grasp.scripted import script
+        from dextele.grasp.scripted import ScriptTiming, script, waypoints
         from dextele.grasp.trial import sample_setup
 
         catalog = load_catalog()
+        obj = catalog.get(object_name or catalog.names()[0])
         plans = {side: plan_grasp(robot, side) for side in sides}
-        postures = {side: sample_setup(catalog, catalog.names()[0], seed * 2 + (side == "right")).operator_posture
+        postures = {side: sample_setup(catalog, catalog.id_of(obj.label), seed * 2 + (side == "right")).operator_posture
                     for side in sides}
-        self.targets, self.phases = script(robot, plans, postures, fps)
+        ways = {side: waypoints(robot, plans[side], ScriptTiming(), obj) for side in sides}
+        self.targets, self.phases = script(robot, plans, postures, fps, arm_waypoints=ways)
         self.fps, self.realtime, self.max_frames = float(fps), realtime, max_frames
         self.live = bool(realtime)
 
@@ -345,7 +349,8 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
     stages: list[Stage] = []
     robot_obj = load_robot(robot, robot_paths)
     if scripted:
-        source = ScriptedSource(robot_obj, hands, fps=30.0, seed=seed, realtime=realtime, max_frames=max_frames)
+        source = ScriptedSource(robot_obj, hands, fps=30.0, seed=seed, realtime=realtime, max_frames=max_frames,
+                                object_name=object_name)
         input_name, source_name, fps = "scripted reach-grasp-lift-place", "script", source.fps
     elif motion_path is not None:
         from dextele.motion import load_motion

@@ -1,9 +1,9 @@
 """A scripted reach-grasp-lift-place session with the robot's own hands, and seeded trials of it.
 
 The script is what an operator does, as commands of the robot's joints at the loop's frame rate: from the
-neutral pose each arm rises to :attr:`ScriptTiming.hover_m` above a pre-grasp pose beside the object
-(:attr:`ScriptTiming.approach`, in the table frame: behind the palm and towards the wrist), comes down to it
-(so the hand never sweeps through the table), turns the thumb part of the way into opposition, approaches
+neutral pose each arm reaches a pre-grasp pose beside the object (:attr:`ScriptTiming.approach`, in the
+table frame: behind the palm and towards the wrist) -- over the table, from :attr:`ScriptTiming.hover_m`
+above, when the straight way would take a finger under the table top --, turns the thumb part of the way into opposition, approaches
 the object, turns the thumb the rest of the way, closes
 the hand over ``close_s`` to the operator's grasp posture (drawn per trial, as in ``dextele grasp sim``:
 by itself it squeezes too hard or too softly), lifts ``lift_m``, holds, puts the object down, opens the
@@ -60,9 +60,12 @@ def _min_jerk(s: np.ndarray) -> np.ndarray:
     return s ** 3 * (10 - 15 * s + 6 * s * s)
 
 
-def waypoints(robot, plan: HandPlan, timing: ScriptTiming) -> dict[str, np.ndarray]:
-    """Arm configurations [N] of one hand's script: ``hover`` (``hover_m`` above ``pre``), ``pre`` (beside the
-    grasp, ``approach`` in the table frame), ``grasp`` and ``lift``."""
+def waypoints(robot, plan: HandPlan, timing: ScriptTiming, obj=None) -> dict[str, np.ndarray]:
+    """Arm configurations [N] of one hand's script: ``pre`` (beside the grasp, ``approach`` in the table
+    frame), ``grasp``, ``lift``, and ``hover``: when the straight way from the neutral pose to ``pre`` would
+    take a finger into ``obj``'s table (default: a 20 cm table), the lowest of three heights up to
+    ``hover_m`` above ``pre`` from which both legs of the way stay clear of it; else (or when none does,
+    as for an arm that cannot keep the hand level that high) ``pre`` itself."""
     ik = ArmIK(robot, plan.side)
     from dextele.grasp.robot_scene import _MIRROR, T_table_base
 
@@ -71,9 +74,44 @@ def waypoints(robot, plan: HandPlan, timing: ScriptTiming) -> dict[str, np.ndarr
     up_in_base = T_table_base(plan.side)[:3, :3].T @ up
     offset = plan.T_root_table[:3, :3] @ (np.asarray(timing.approach) * _MIRROR[plan.side])
     pre = ik.reach(plan.q_grasp, p + offset, R, up_in_base)
-    hover = ik.reach(pre, p + offset + timing.hover_m * up, R, up_in_base)
     lift = ik.reach(plan.q_grasp, p + timing.lift_m * up, R, up_in_base)
+    from dextele.grasp.robot_scene import table_half_size
+
+    half = table_half_size(obj) if obj is not None else np.array([0.1, 0.1, 0.1])
+    centre_x = obj.half_depth if obj is not None else 0.05
+    hover = pre
+    if _sweeps_table(robot, plan, robot.neutral, pre, half, centre_x):
+        # over the table: the lowest hover (up to hover_m) from which both legs of the way stay clear of it
+        for height in np.linspace(timing.hover_m / 3, timing.hover_m, 3):
+            candidate = ik.reach(pre, p + offset + height * up, R, up_in_base)
+            if not (_sweeps_table(robot, plan, robot.neutral, candidate, half, centre_x)
+                    or _sweeps_table(robot, plan, candidate, pre, half, centre_x)):
+                hover = candidate
+                break
     return {"hover": hover, "pre": pre, "grasp": plan.q_grasp, "lift": lift}
+
+
+def _sweeps_table(robot, plan: HandPlan, q_from: np.ndarray, q_to: np.ndarray, half: np.ndarray,
+                  centre_x: float, samples: int = 24) -> bool:
+    """Whether the straight joint-space path ``q_from`` -> ``q_to`` [N] takes a finger of the plan's hand
+    into the table (``half`` [3] its half-size, centred at ``centre_x`` in its table frame, 1 cm of
+    clearance on top): then the reach goes over the table instead."""
+    from dextele.grasp.robot_scene import OBJECT_Y, _MIRROR
+    from dextele.robot.kinematics import kinematics_of
+
+    kin = kinematics_of(robot)
+    fingers = robot.descriptor.hands[plan.side].fingers.values()
+    frames = [name for f in fingers for name in (f.base, f.middle, f.tip)]
+    T_table_root = np.linalg.inv(plan.T_root_table)
+    centre = np.array([centre_x, OBJECT_Y * _MIRROR[plan.side][1]])
+    for s in np.linspace(0.0, 1.0, samples):
+        points, _ = kin.pin_fk(q_from + _min_jerk(np.array(s)) * (q_to - q_from), frames)
+        local = points @ T_table_root[:3, :3].T + T_table_root[:3, 3]
+        inside = (np.all(np.abs(local[:, :2] - centre) < half[:2], axis=1) & (local[:, 2] < 0.01)
+                  & (local[:, 2] > -2 * half[2]))
+        if inside.any():
+            return True
+    return False
 
 
 def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], fps: float,
@@ -201,6 +239,8 @@ def run_scene_trial(robot, catalog: Catalog, objects: dict[str, str], policy_fac
             hand = hand_spec(1.0 / fps)
             postures[side] = hand.lower + 0.5 * (hand.upper - hand.lower)
             postures[side][5] = THUMB_ROTATE_RAD
+    if arm_waypoints is None:
+        arm_waypoints = {side: waypoints(robot, plans[side], timing, catalog.get(objects[side])) for side in objects}
     targets, phases = script(robot, {side: plans[side] for side in objects}, postures, fps, timing, arm_waypoints)
     limiter = MotionLimiter(MotionLimits.from_robot(robot), fps, start=robot.neutral)
     any_setup = next(iter(setups.values()))
@@ -253,7 +293,7 @@ def scene_bench_task(args) -> tuple[str, list[dict]]:
         backend = make_backend(vlm_name)
         registry = get_registry()
         plans = {side: plan_grasp(robot, side) for side in sides}
-        arm_waypoints = {side: waypoints(robot, plans[side], ScriptTiming()) for side in sides}
+        arm_waypoints = {side: waypoints(robot, plans[side], ScriptTiming(), catalog.get(object_id)) for side in sides}
         out = []
         for seed in range(trials):
             trial = run_scene_trial(
