@@ -70,11 +70,15 @@ def T_table_base(side: str) -> np.ndarray:
     return T
 
 
-def table_half_size(obj: GraspObject) -> np.ndarray:
-    """[3] half-size of the table under ``obj`` [m]: its footprint (any yaw) plus a margin, and deep."""
+def table_box(obj: GraspObject) -> tuple[np.ndarray, np.ndarray]:
+    """The table under ``obj`` in its table frame: centre [3] and half-size [3] [m]. Its near edge is under
+    the palm face (x = 0), so a hand coming from behind the palm never meets it; it reaches
+    :data:`TABLE_MARGIN_M` beyond the object's footprint (at any yaw) on the other sides, and it is deep."""
     footprint = {"cylinder": obj.size[0], "box": float(np.hypot(obj.size[0], obj.size[1])),
                  "ellipsoid": max(obj.size[0], obj.size[1])}[obj.shape]
-    return np.array([footprint + TABLE_MARGIN_M, footprint + TABLE_MARGIN_M, TABLE_DEPTH_M / 2])
+    far = obj.half_depth + footprint + TABLE_MARGIN_M
+    half = np.array([far / 2, footprint + TABLE_MARGIN_M, TABLE_DEPTH_M / 2])
+    return np.array([far / 2, OBJECT_Y, -half[2]]), half
 
 
 def object_pose_in_table(obj: GraspObject, side: str, placement: Placement = Placement()) -> np.ndarray:
@@ -396,10 +400,8 @@ class RobotGraspScene:
         mj = self.mujoco
         T_root_table = self.plans[side].T_root_table
         wb = spec.worldbody
-        # A table as small as the object's footprint allows: the arm reaches in from any side without sweeping
-        # the hand through it.
-        half = table_half_size(obj)
-        table_centre = T_root_table @ np.array([obj.half_depth, OBJECT_Y * _MIRROR[side][1], -half[2], 1.0])
+        centre, half = table_box(obj)
+        table_centre = T_root_table @ np.append(centre * _MIRROR[side], 1.0)
         quat = _quat_wxyz(T_root_table[:3, :3])
         wb.add_geom(name=f"table:{side}", type=mj.mjtGeom.mjGEOM_BOX, size=list(half),
                     pos=table_centre[:3].tolist(), quat=quat, rgba=[0.62, 0.58, 0.5, 1.0],
@@ -586,8 +588,8 @@ class RobotGraspScene:
         points = [self.data.xpos[sorted(ids)]]
         for state in self.hands.values():
             if state.obj is not None:
-                half = table_half_size(state.obj)
-                corners = np.array([[state.obj.half_depth + x, OBJECT_Y * _MIRROR[state.side][1] + y, z, 1.0]
+                centre, half = table_box(state.obj)
+                corners = np.array([[centre[0] + x, (centre[1] + y) * _MIRROR[state.side][1], z, 1.0]
                                     for x in (-half[0], half[0]) for y in (-half[1], half[1])
                                     for z in (0.0, 2 * state.obj.half_height)])
                 points.append((state.T_root_table @ corners.T).T[:, :3])

@@ -27,7 +27,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from dextele.grasp.objects import Catalog
-from dextele.grasp.robot_scene import ArmIK, HandPlan, RobotGraspScene, physics_steps, plan_grasp
+from dextele.grasp.robot_scene import OBJECT_Y, ArmIK, HandPlan, RobotGraspScene, physics_steps, plan_grasp
 from dextele.grasp.sim import THUMB_ROTATE_RAD, Placement
 from dextele.grasp.trial import TrialConfig, sample_setup
 
@@ -66,49 +66,45 @@ def waypoints(robot, plan: HandPlan, timing: ScriptTiming, obj=None) -> dict[str
     take a finger into ``obj``'s table (default: a 20 cm table), the lowest of three heights up to
     ``hover_m`` above ``pre`` from which both legs of the way stay clear of it; else (or when none does,
     as for an arm that cannot keep the hand level that high) ``pre`` itself."""
-    ik = ArmIK(robot, plan.side)
-    from dextele.grasp.robot_scene import _MIRROR, T_table_base
+    from dextele.grasp.robot_scene import _MIRROR, T_table_base, table_box
 
+    ik = ArmIK(robot, plan.side)
     p, R = plan.T_root_base[:3, 3], plan.T_root_base[:3, :3]
     up = np.array([0.0, 0.0, 1.0])
     up_in_base = T_table_base(plan.side)[:3, :3].T @ up
     offset = plan.T_root_table[:3, :3] @ (np.asarray(timing.approach) * _MIRROR[plan.side])
     pre = ik.reach(plan.q_grasp, p + offset, R, up_in_base)
     lift = ik.reach(plan.q_grasp, p + timing.lift_m * up, R, up_in_base)
-    from dextele.grasp.robot_scene import table_half_size
-
-    half = table_half_size(obj) if obj is not None else np.array([0.1, 0.1, 0.1])
-    centre_x = obj.half_depth if obj is not None else 0.05
+    centre, half = table_box(obj) if obj is not None else (np.array([0.1, OBJECT_Y, -0.1]), np.full(3, 0.1))
     hover = pre
-    if _sweeps_table(robot, plan, robot.neutral, pre, half, centre_x):
+    if _sweeps_table(robot, plan, robot.neutral, pre, centre, half):
         # over the table: the lowest hover (up to hover_m) from which both legs of the way stay clear of it
         for height in np.linspace(timing.hover_m / 3, timing.hover_m, 3):
             candidate = ik.reach(pre, p + offset + height * up, R, up_in_base)
-            if not (_sweeps_table(robot, plan, robot.neutral, candidate, half, centre_x)
-                    or _sweeps_table(robot, plan, candidate, pre, half, centre_x)):
+            if not (_sweeps_table(robot, plan, robot.neutral, candidate, centre, half)
+                    or _sweeps_table(robot, plan, candidate, pre, centre, half)):
                 hover = candidate
                 break
     return {"hover": hover, "pre": pre, "grasp": plan.q_grasp, "lift": lift}
 
 
-def _sweeps_table(robot, plan: HandPlan, q_from: np.ndarray, q_to: np.ndarray, half: np.ndarray,
-                  centre_x: float, samples: int = 24) -> bool:
+def _sweeps_table(robot, plan: HandPlan, q_from: np.ndarray, q_to: np.ndarray, centre: np.ndarray,
+                  half: np.ndarray, samples: int = 24) -> bool:
     """Whether the straight joint-space path ``q_from`` -> ``q_to`` [N] takes a finger of the plan's hand
-    into the table (``half`` [3] its half-size, centred at ``centre_x`` in its table frame, 1 cm of
-    clearance on top): then the reach goes over the table instead."""
-    from dextele.grasp.robot_scene import OBJECT_Y, _MIRROR
+    into the table (``centre`` [3] and ``half`` [3] in the right hand's table frame, mirrored for the left;
+    1 cm of clearance on top): then the reach goes over the table instead."""
+    from dextele.grasp.robot_scene import _MIRROR
     from dextele.robot.kinematics import kinematics_of
 
     kin = kinematics_of(robot)
     fingers = robot.descriptor.hands[plan.side].fingers.values()
     frames = [name for f in fingers for name in (f.base, f.middle, f.tip)]
     T_table_root = np.linalg.inv(plan.T_root_table)
-    centre = np.array([centre_x, OBJECT_Y * _MIRROR[plan.side][1]])
+    centre = centre * _MIRROR[plan.side]
     for s in np.linspace(0.0, 1.0, samples):
         points, _ = kin.pin_fk(q_from + _min_jerk(np.array(s)) * (q_to - q_from), frames)
         local = points @ T_table_root[:3, :3].T + T_table_root[:3, 3]
-        inside = (np.all(np.abs(local[:, :2] - centre) < half[:2], axis=1) & (local[:, 2] < 0.01)
-                  & (local[:, 2] > -2 * half[2]))
+        inside = np.all(np.abs(local - centre) < half + [0.0, 0.0, 0.005], axis=1)
         if inside.any():
             return True
     return False
