@@ -42,6 +42,8 @@ def _convert(x: np.ndarray, core: int, out_core: tuple[int, ...], convert: Calla
     """
     lead = x.shape[: x.ndim - core]
     flat = x.reshape((-1,) + x.shape[x.ndim - core:])
+    if len(flat) == 0:  # no items (e.g. a frame with no hand): nothing to convert
+        return np.empty(lead + out_core)
     ok = np.isfinite(flat.reshape(len(flat), -1)).all(-1)
     if valid is not None:
         ok &= valid(flat)

@@ -85,3 +85,10 @@ def test_importing_the_motion_package_does_not_load_scipy():
     code = "import sys, dextele.geometry, dextele.motion; print('scipy.spatial' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_empty_batches_keep_their_shape():
+    """No items in, no items out (a clip part with zero frames, a frame with no points)."""
+    assert quat_to_matrix(np.zeros((0, 4))).shape == (0, 3, 3)
+    assert quat_to_matrix(np.zeros((2, 0, 4))).shape == (2, 0, 3, 3)
+    assert matrix_to_quat(np.zeros((0, 3, 3))).shape == (0, 4)
