@@ -18,7 +18,7 @@ def dextele(*args):
     (["capture", "-o", "m.npz"], "Error: capture: give exactly one input: a VIDEO file or --camera N"),
     (["capture", "a.mp4", "--camera", "0", "-o", "m.npz"], "Error: capture: give exactly one input"),
     (["capture", "missing.mp4", "-o", "m.npz"], "Error: missing.mp4: video: no such file"),
-    (["teleop", "--robot", "twoarm"], "Error: teleop: give exactly one input: --video FILE, --camera N or --motion FILE"),
+    (["teleop", "--robot", "twoarm"], "Error: teleop: give exactly one input: --video FILE, --camera N, --motion FILE or --scripted"),
     (["teleop", "--robot", "twoarm", "--motion", "a.npz", "--camera", "0"], "Error: teleop: give exactly one input"),
     (["teleop", "--robot", "twoarm", "--motion", "a.npz", "--vlm", "catalog"],
      "Error: teleop: --vlm and --object need --grasp-policy NAME"),

@@ -91,7 +91,7 @@ class GraspStage(Stage):
                            "contact": self.scene.contacts(side), "engaged": hand.engaged,
                            "target_force_g": hand.verdict.target_force_g}
             new = hand.verdict.events[self._events_seen[side]:]
-            events += [e for e in new if e.get("frame") is not None]
+            events += new
             self._events_seen[side] = len(hand.verdict.events)
         packet.data.update(q_command=q, q_measured=self.scene.q(), hands=hands, events=events)
         if "right" in hands:

@@ -87,7 +87,8 @@ class GraspVerdict:
         def clean(v):
             return None if isinstance(v, float) and not np.isfinite(v) else v
 
-        out = {k: clean(v) for k, v in self.__dict__.items() if k != "events"}
+        out = {k: clean(v) for k, v in self.__dict__.items()}
+        out["events"] = [{k: clean(v) for k, v in e.items()} for e in self.events]
         out.update(verdict=self.verdict, success=self.success)
         out["slip_mm"] = clean(round(self.slip_mm, 2)) if np.isfinite(self.slip_mm) else None
         out["peak_true_force_g"] = round(self.peak_true_force_g, 1)
@@ -129,6 +130,7 @@ class HandGrasp:
         self._last = self.hand.clip(self.scene.angles(self.side))
         self._lift: Optional[dict] = None
         self._forces: list[np.ndarray] = []
+        self._frame = 0             # the latest frame commanded (the frame an engagement is judged at)
 
     # ---- per frame --------------------------------------------------------------------------------
     def command(self, prior: np.ndarray, frame: int) -> np.ndarray:
@@ -139,6 +141,7 @@ class HandGrasp:
         prior = self.hand.clip(np.asarray(prior, dtype=float))
         theta2, force = self.scene.read(self.side)
         v = self.verdict
+        self._frame = frame
         grip = float(prior[GRIP].mean())
         touching = bool(np.nanmax(np.where(GRIP, force, -np.inf)) > self.config.contact_g)
         if self.engaged:
@@ -201,7 +204,7 @@ class HandGrasp:
         rise, height, slip = lift["judge"]
         lifted = bool(rise >= LIFT_MIN_M and height > rise - self.config.slip_mm / 1000)
         held = bool(lifted and slip < self.config.slip_mm)
-        v.events.append({"frame": None, "side": self.side, "event": "lift", "rise_m": float(rise),
+        v.events.append({"frame": self._frame, "side": self.side, "event": "lift", "rise_m": float(rise),
                          "object_rise_m": float(height), "slip_mm": slip, "held": held})
         # the verdict keeps the best engagement of the session: held, else lifted, else the highest rise
         if (held, lifted, rise) > (v.held, v.lifted, v.lift_m):
