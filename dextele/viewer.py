@@ -589,9 +589,11 @@ class TrajectoryPlayer:
             if position > self.T - 1:
                 if self.loop.value:
                     position %= self.T
-                else:
+                else:  # the last frame is on screen before the button says Play
                     position = self.T - 1
+                    self.show(self.T - 1)
                     self.set_playing(False)
+                    continue
             self.show(int(position))
 
     def stop(self) -> None:
