@@ -33,8 +33,8 @@ from dextele.errors import InputError, require
 from dextele.grasp.objects import GraspObject
 from dextele.grasp.policy import ACTUATORS
 from dextele.grasp.sim import (G, HAND_BASE_POS, HAND_BASE_QUAT, JOINT_DAMPING, LEVER_M, OBJECT_Y, TIMESTEP_S,
-                               Placement, add_hand_servos, finger_bodies)
-from dextele.geometry import quat_to_matrix
+                               Placement, add_hand_servos, finger_bodies, finger_contacts, sensor_reading)
+from dextele.geometry import matrix_to_quat, quat_to_matrix
 from dextele.style import SIDE_RGBA
 
 SIDES = ("left", "right")
@@ -515,24 +515,13 @@ class RobotGraspScene:
 
     def read(self, side: str) -> tuple[np.ndarray, np.ndarray]:
         """What one hand reports: ``(theta2 [6] [rad], force [6] [g])`` with sensor noise."""
-        theta2 = self.angles(side)
-        if self.angle_noise_rad:
-            theta2 = theta2 + self.rng.normal(0.0, self.angle_noise_rad, 6)
-        force = self.true_force(side)
-        if self.force_noise_g:
-            force = force + self.rng.normal(0.0, self.force_noise_g, 6)
-        return theta2, force
+        return sensor_reading(self.rng, self.angles(side), self.true_force(side), self.angle_noise_rad,
+                              self.force_noise_g)
 
     def contacts(self, side: str) -> np.ndarray:
         """[6] bool: which of one hand's actuators' finger links touch that hand's object now."""
-        d, state, out = self.data, self.hands[side], np.zeros(6, dtype=bool)
-        bodies = self.model.geom_bodyid
-        for i in range(d.ncon):
-            b1, b2 = bodies[d.contact[i].geom1], bodies[d.contact[i].geom2]
-            for a, b in ((b1, b2), (b2, b1)):
-                if b == state.obj_body and a in state.finger_of_body:
-                    out[state.finger_of_body[a]] = True
-        return out
+        state = self.hands[side]
+        return finger_contacts(self.model, self.data, state.obj_body, state.finger_of_body)
 
     def hand_pose(self, side: str) -> tuple[np.ndarray, np.ndarray]:
         """Hand base position [3] and rotation [3, 3] in the robot root frame, now."""
@@ -609,12 +598,10 @@ class RobotGraspScene:
         self.close()
 
 
+
 def _quat_wxyz(R: np.ndarray) -> list[float]:
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    return [float(w), float(x), float(y), float(z)]
-
+    """MuJoCo's (w, x, y, z) quaternion of a rotation matrix [3, 3]."""
+    return np.roll(matrix_to_quat(R), 1).tolist()
 
 def physics_steps(fps: float) -> int:
     """Physics steps per control frame at ``fps`` [1/s]."""

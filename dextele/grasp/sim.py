@@ -82,6 +82,30 @@ def finger_bodies(model, side: str) -> dict[int, int]:
     return out
 
 
+def finger_contacts(model, data, obj_body: int, finger_of_body: dict[int, int]) -> np.ndarray:
+    """[6] bool: which actuators' finger links (``finger_of_body``, :func:`finger_bodies`) touch body
+    ``obj_body`` in the current contacts."""
+    out = np.zeros(6, dtype=bool)
+    bodies = model.geom_bodyid
+    for i in range(data.ncon):
+        b1, b2 = bodies[data.contact[i].geom1], bodies[data.contact[i].geom2]
+        for a, b in ((b1, b2), (b2, b1)):
+            if b == obj_body and a in finger_of_body:
+                out[finger_of_body[a]] = True
+    return out
+
+
+def sensor_reading(rng, theta: np.ndarray, force: np.ndarray, angle_noise_rad: float,
+                   force_noise_g: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(theta [6] [rad], force [6] [g])`` as the hand reports them: Gaussian noise of the given std added
+    (angles drawn first), none where the std is 0."""
+    if angle_noise_rad:
+        theta = theta + rng.normal(0.0, angle_noise_rad, 6)
+    if force_noise_g:
+        force = force + rng.normal(0.0, force_noise_g, 6)
+    return theta, force
+
+
 @dataclass(frozen=True)
 class Placement:
     """One trial's randomised object (what the sampler drew).
@@ -221,11 +245,7 @@ class HandSim:
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
         """What the hand reports: ``(theta2 [6] [rad], force [6] [g])`` with sensor noise."""
-        theta2 = self.angles() + self.rng.normal(0.0, self.angle_noise_rad, 6) if self.angle_noise_rad else self.angles()
-        force = self.true_force()
-        if self.force_noise_g:
-            force = force + self.rng.normal(0.0, self.force_noise_g, 6)
-        return theta2, force
+        return sensor_reading(self.rng, self.angles(), self.true_force(), self.angle_noise_rad, self.force_noise_g)
 
     def object_in_hand(self) -> np.ndarray:
         """[3] object centre in the hand base frame [m]."""
@@ -243,14 +263,7 @@ class HandSim:
 
     def contacts(self) -> np.ndarray:
         """[6] bool: which actuators' finger links touch the object now."""
-        d, out = self.data, np.zeros(6, dtype=bool)
-        bodies = self.model.geom_bodyid
-        for i in range(d.ncon):
-            b1, b2 = bodies[d.contact[i].geom1], bodies[d.contact[i].geom2]
-            for a, b in ((b1, b2), (b2, b1)):
-                if b == self._obj_body and a in self._finger_of_body:
-                    out[self._finger_of_body[a]] = True
-        return out
+        return finger_contacts(self.model, self.data, self._obj_body, self._finger_of_body)
 
     def render(self, width: int = 320, height: int = 240) -> np.ndarray:
         """[H, W, 3] uint8 RGB image from the scene camera."""
