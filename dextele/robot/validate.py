@@ -87,14 +87,18 @@ def check_against_urdf(file: Path, d: RobotDescriptor, info: UrdfInfo) -> None:
             fail(field, f"{link!r} is not a link of {urdf_name}; {choices(link, info.links)}")
 
     seen: dict[str, str] = {}
+
+    def claim(field: str, joint: str) -> None:
+        """``joint`` exists and no other part listed it before ``field``."""
+        check_joint(field, joint)
+        if joint in seen:
+            fail(field, f"{joint!r} is already used by {seen[joint]}; each joint belongs to one part")
+        seen[joint] = field
+
     for side in SIDES:
         arm = d.arms[side]
         for i, joint in enumerate(arm.joints):
-            field = f"arms.{side}.joints[{i}]"
-            check_joint(field, joint)
-            if joint in seen:
-                fail(field, f"{joint!r} is already used by {seen[joint]}; each joint belongs to one part")
-            seen[joint] = field
+            claim(f"arms.{side}.joints[{i}]", joint)
         for prev, nxt in zip(arm.joints, arm.joints[1:]):
             above = info.ancestors_of_link(info.joints[nxt].parent)
             if prev not in above:
@@ -123,10 +127,7 @@ def check_against_urdf(file: Path, d: RobotDescriptor, info: UrdfInfo) -> None:
             flange = d.arms[side].joints[-1]
             for i, joint in enumerate(hand.joints):
                 field = f"hands.{side}.joints[{i}]"
-                check_joint(field, joint)
-                if joint in seen:
-                    fail(field, f"{joint!r} is already used by {seen[joint]}; each joint belongs to one part")
-                seen[joint] = field
+                claim(field, joint)
                 if flange not in info.ancestors_of_link(info.joints[joint].child):
                     fail(field, f"{joint!r} is not below the {side} arm's flange {flange!r}; expected the {side} "
                                 f"hand's joints")
