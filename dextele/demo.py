@@ -144,7 +144,7 @@ def _grasp(out: Path, outputs: dict) -> dict:
     start = time.perf_counter()
     result, obj, policy = simulate_one("water-bottle")
     path = out / "grasp_water-bottle.png"
-    plot_forces(result, obj.label, path)
+    plot_forces(result, policy.hand, obj.label, path)
     outputs["grasp_plot"] = str(path)
     return {"object": obj.label, "policy": policy.name, "vlm": result.vlm_backend, "target_g": result.target_g,
             "dev_pct": result.dev_pct, "osc_pct": result.osc_pct, "success": bool(result.success),

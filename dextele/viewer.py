@@ -52,8 +52,6 @@ BONE_RADIUS = 0.008
 BONE_RGB = (140, 158, 184)
 ARM_THICKNESS, HAND_THICKNESS = 0.014, 0.005
 LAYOUTS = ("beside", "overlay")
-#: Inspire actuators (grasp force order, :data:`dextele.grasp.policy.ACTUATORS`) -> finger whose tip shows it
-FORCE_FINGERS = ("pinky", "ring", "middle", "index", "thumb", "thumb")
 #: [g] force drawn as the largest force glyph (the grasp policies' force limit is of this order)
 FORCE_FULL_SCALE_G = 1000.0
 
@@ -376,15 +374,19 @@ class Viewer:
             "hands": scene.add_line_segments("/human/hands", empty, (0, 0, 0), thickness=HAND_THICKNESS),
         }
         self._force_tips = self._force_tip_links()
+        hm = self.robot.descriptor.hand_model
+        self._force_names = list(hm.actuators) if hm is not None else []
         self._forces = [scene.add_icosphere(f"/forces/{i}", radius=1.0, color=(255, 170, 0), visible=False,
                                             subdivisions=2) for i in range(len(self._force_tips))]
 
     def _force_tip_links(self) -> list[str]:
-        """Right-hand fingertip link per grasp force reading (empty without an Inspire-like right hand)."""
-        hands = self.robot.descriptor.hands
-        if not hands or not all(f in hands["right"].fingers for f in set(FORCE_FINGERS)):
+        """Right-hand fingertip link per grasp force reading, in the hand model's actuator order (empty
+        without a hand model)."""
+        if self.robot.descriptor.hand_model is None:
             return []
-        return [hands["right"].fingers[f].tip for f in FORCE_FINGERS]
+        from dextele.grasp.hand import GraspHand
+
+        return GraspHand(self.robot, "right").tip_of_actuator()
 
     def _build_gui(self, layout: str) -> None:
         gui = self.server.gui
@@ -459,7 +461,7 @@ class Viewer:
                     node.position, node.wxyz = p, wxyz
                 self._draw_human(human)
                 self._draw_forces(forces, dict(zip(self.geometry.links, pos)))
-                self.info.content = _info_table(info, forces)
+                self.info.content = _info_table(info, forces, self._force_names)
 
     def _draw_human(self, human: Skeleton | None) -> None:
         parts = human.segments(self._offset) if human is not None else {}
@@ -500,12 +502,12 @@ class Viewer:
         self.close()
 
 
-def _info_table(info: Mapping, forces) -> str:
+def _info_table(info: Mapping, forces, names: Sequence[str]) -> str:
     rows = [f"| {k} | {format_value(v)} |" for k, v in info.items()]
     if forces is not None:
-        from dextele.grasp.policy import ACTUATORS
-
-        rows += [f"| force {a} [g] | {format_value(float(f))} |" for a, f in zip(ACTUATORS, np.ravel(forces))]
+        forces = np.ravel(forces)
+        names = list(names) if len(names) == len(forces) else [str(i) for i in range(len(forces))]
+        rows += [f"| force {a} [g] | {format_value(float(f))} |" for a, f in zip(names, forces)]
     return "| | |\n|---|---|\n" + "\n".join(rows) if rows else ""
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dextele.grasp.objects import CatalogError, load_catalog
-from dextele.grasp.policy import GRIP, HandSpec, target_vector
+from dextele.grasp.policy import HandSpec
 from dextele.grasp.safety import SafetyFilter
 
 PAPER_OBJECTS = ["water bottle", "beer can", "paper box", "plastic mango", "sponge block", "plush toy", "rag",
@@ -17,9 +17,17 @@ PAPER_OBJECTS = ["water bottle", "beer can", "paper box", "plastic mango", "spon
 K = 2000.0  # fake plant stiffness [g/rad]
 
 
+GRIP = np.array([True, True, True, True, True, False])   # five gripping actuators and a thumb rotation
+
+
 def _hand(dt=0.025):
     return HandSpec(lower=np.array([0, 0, 0, 0, 0, -0.1]), upper=np.array([1.7, 1.7, 1.7, 1.7, 0.5, 1.3]),
-                    force_limit_g=1000.0, stiffness_g_per_rad=np.full(6, K), dt=dt)
+                    force_limit_g=1000.0, stiffness_g_per_rad=np.full(6, K), dt=dt,
+                    actuators=("pinky", "ring", "middle", "index", "thumb_bend", "thumb_rotate"), grip=GRIP)
+
+
+def target_vector(target_g):
+    return _hand().target(target_g)
 
 
 def _fake_force(theta1, theta2):
@@ -195,28 +203,28 @@ class _BrokenVLM:
 
 
 def test_trial_in_mujoco_with_vlm_failure_and_sensor_dropout():
-    from dextele.grasp.sim import FORCE_LIMIT_G, hand_spec
+    from dextele.grasp.hand import grasp_hand
     from dextele.grasp.trial import TrialConfig, run_trial, sample_setup
     from dextele_plugins.grasp_policies.baselines import PositionPolicy
 
     cat = load_catalog()
     config = TrialConfig(dropout=0.2, fallback_target_g=40.0)
     setup = sample_setup(cat, "paper-cup", 3, config)
-    result = run_trial(setup, cat.get("paper-cup"), PositionPolicy(hand_spec(config.control_dt)), _BrokenVLM(),
+    result = run_trial(setup, cat.get("paper-cup"), PositionPolicy(grasp_hand().spec(config.control_dt)), _BrokenVLM(),
                        config, record=True)
     assert result.contact_time_s is not None and result.vlm_fallback and result.target_g == 40.0
     assert result.safety_holds > 0
-    assert result.trace["force_true"].max() <= FORCE_LIMIT_G + 1e-6
-    assert result.peak_force_g <= FORCE_LIMIT_G + 1e-6
+    assert result.trace["force_true"].max() <= grasp_hand().force_limit_g + 1e-6
+    assert result.peak_force_g <= grasp_hand().force_limit_g + 1e-6
     assert result.trace["command"].shape == (int(round(config.duration_s / config.control_dt)), 6)
 
 
 def test_collected_samples_pair_each_command_with_the_reading_it_caused():
     from dextele.grasp.collect import collect_force_data
-    from dextele.grasp.sim import hand_spec
+    from dextele.grasp.hand import grasp_hand
 
     d = collect_force_data(load_catalog(), 3, seed=1)
-    k = hand_spec(0.025).stiffness_g_per_rad[0]
+    k = grasp_hand().spec(0.025).stiffness_g_per_rad[0]
     u, f = d["theta1"] - d["theta2"], d["force"]
     for i in np.flatnonzero(GRIP):
         ok = np.abs(f[:, i]) < 900                      # below the 1000 g force stop
@@ -241,14 +249,14 @@ class _Recorder:
 
 
 def test_policy_takes_over_in_the_contact_cycle():
-    from dextele.grasp.sim import hand_spec
+    from dextele.grasp.hand import grasp_hand
     from dextele.grasp.trial import TrialConfig, run_trial, sample_setup
     from dextele.vlm.config import make_backend
 
     cat = load_catalog()
     config = TrialConfig()
     setup = sample_setup(cat, "beer-can", 1, config)
-    pol = _Recorder(hand_spec(config.control_dt))
+    pol = _Recorder(grasp_hand().spec(config.control_dt))
     result = run_trial(setup, cat.get("beer-can"), pol, make_backend("catalog"), config, record=True)
     k = int(round(result.contact_time_s / config.control_dt))
     tr = result.trace

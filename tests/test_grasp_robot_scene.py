@@ -7,7 +7,9 @@ import pytest
 pytest.importorskip("mujoco")
 
 from dextele.grasp.objects import load_catalog  # noqa: E402
-from dextele.grasp.robot_scene import RobotGraspScene, T_table_base, object_pose_in_table, plan_grasp  # noqa: E402
+from dextele.grasp.hand import GraspHand  # noqa: E402
+from dextele.grasp.robot_scene import RobotGraspScene, plan_grasp  # noqa: E402
+from dextele.grasp.sim import Placement, object_pose  # noqa: E402
 from dextele.robot import load_robot  # noqa: E402
 
 
@@ -35,12 +37,11 @@ def test_plan_keeps_the_hand_level_in_reach(yumi, plans):
         # the table frame is level and the hand base sits in it where the free-hand scene has it
         T = plan.T_root_table
         np.testing.assert_allclose(T[:3, 2], [0, 0, 1], atol=1e-12)
-        np.testing.assert_allclose(np.linalg.inv(T) @ plan.T_root_base, T_table_base(side), atol=2e-3)
+        np.testing.assert_allclose(np.linalg.inv(T) @ plan.T_root_base, GraspHand(yumi, side).T_scene_base, atol=2e-3)
         # the plan's configuration puts the hand base where the plan says (Pinocchio FK)
-        from dextele.grasp.robot_scene import hand_base_link
         from dextele.robot.kinematics import kinematics_of
 
-        pos, rot = kinematics_of(yumi).pin_fk(plan.q_grasp, [hand_base_link(yumi, side)])
+        pos, rot = kinematics_of(yumi).pin_fk(plan.q_grasp, [GraspHand(yumi, side).base_link])
         np.testing.assert_allclose(pos[0], plan.T_root_base[:3, 3], atol=1e-9)
     # in front of the robot, the left hand on the left
     assert plans["left"].T_root_base[0, 3] > 0.2 and plans["left"].T_root_base[1, 3] > 0 > plans["right"].T_root_base[1, 3]
@@ -58,8 +59,8 @@ def test_object_meets_the_hand_as_in_the_free_hand_scene(yumi, plans, scene):
         free.close()
     # the left hand's scene is the right one mirrored: same distance from the palm, the index side flipped
     scene.reset(plans["left"].q_grasp)
-    T = object_pose_in_table(catalog.get("water-bottle"), "left")
-    expected = (np.linalg.inv(T_table_base("left")) @ T)[:3, 3]
+    T = object_pose(catalog.get("water-bottle"), "left", Placement())
+    expected = (np.linalg.inv(GraspHand(yumi, "left").T_scene_base) @ T)[:3, 3]
     np.testing.assert_allclose(scene.object_in_hand("left"), expected, atol=2e-3)
 
 

@@ -70,9 +70,9 @@ def _registry(**classes) -> Registry:
 
 @pytest.fixture(scope="module")
 def hand():
-    from dextele.grasp.sim import hand_spec
+    from dextele.grasp.hand import grasp_hand
 
-    return hand_spec(0.025)
+    return grasp_hand().spec(0.025)
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from dextele.grasp.robot_scene import RobotGraspError, hand_actuator_indices
+from dextele.grasp.robot_scene import RobotGraspError, grasp_hands
 from dextele.capture.teleop import run_teleop
 from dextele.motion import save_motion
 
@@ -52,10 +52,10 @@ def test_replayed_session_is_recorded_with_metrics(tmp_path, clip_file, twoarm, 
         assert json.loads(str(f["session"]))["input"] == str(clip_file)
 
 
-def test_grasp_needs_an_inspire_hand(twoarm):
-    with pytest.raises(RobotGraspError, match=r"robot twoarm: hands.right.joints: no joint matching the Inspire "
-                                              r"actuator 'R_pinky_proximal_joint'"):
-        hand_actuator_indices(twoarm, "right")
+def test_grasp_needs_a_hand_model(twoarm):
+    with pytest.raises(RobotGraspError, match=r"twoarm/robot.yaml: hand_model: missing; the grasp tools need a robot "
+                                              r"whose robot.yaml declares its hands and a hand_model"):
+        grasp_hands(twoarm)
 
 
 def test_session_cli_json_breakdown(tmp_path, clip_file, twoarm_dir):

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from dextele.capture.pipeline import Packet, Stage
-from dextele.grasp.robot_scene import SIDES, hand_actuator_indices
+from dextele.grasp.robot_scene import SIDES, grasp_hands, hand_actuator_indices
 
 
 class GraspStage(Stage):
@@ -50,7 +50,8 @@ class GraspStage(Stage):
 
         self.robot = robot
         self.sides = tuple(s for s in SIDES if s in sides)
-        self.index = {side: hand_actuator_indices(robot, side) for side in SIDES}
+        self.grasp_hands = grasp_hands(robot)
+        self.index = {side: hand_actuator_indices(h) for side, h in self.grasp_hands.items()}
         self.registry = get_registry()
         self.registry.plugin_class("grasp_policy", policy_name)   # an unknown or unfit policy fails here
         self.policy_name = policy_name
@@ -64,7 +65,6 @@ class GraspStage(Stage):
     def open(self) -> None:
         from dextele.grasp.hand_control import HandGrasp
         from dextele.grasp.robot_scene import RobotGraspScene, physics_steps
-        from dextele.grasp.sim import hand_spec
         from dextele.vlm.config import make_backend
 
         self.scene = RobotGraspScene(self.robot, {side: self.obj for side in self.sides})
@@ -73,7 +73,8 @@ class GraspStage(Stage):
         vlm = make_backend(self.vlm_name)
         object_id = self.catalog.id_of(self.obj.label)
         self.hands = {side: HandGrasp(self.scene, side, self.registry.create(
-            "grasp_policy", self.policy_name, hand=hand_spec(dt=1.0 / self.fps)), vlm, object_id=object_id)
+            "grasp_policy", self.policy_name, hand=self.grasp_hands[side].spec(dt=1.0 / self.fps)), vlm,
+            object_id=object_id)
             for side in self.sides}
         self._events_seen = {side: 0 for side in self.sides}
         self.verdicts = {}

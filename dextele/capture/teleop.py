@@ -78,15 +78,16 @@ class ScriptedSource:
     def __init__(self, robot, sides, fps: float = 30.0, seed: int = 0, realtime: bool = False,
                  max_frames: int | None = None, object_name: str | None = None):
         from dextele.grasp.objects import load_catalog
-        from dextele.grasp.robot_scene import plan_grasp
+        from dextele.grasp.robot_scene import grasp_hands, plan_grasp
         from dextele.grasp.scripted import ScriptTiming, script, waypoints
         from dextele.grasp.trial import sample_setup
 
         catalog = load_catalog()
         obj = catalog.get(object_name or catalog.names()[0])
+        hands = grasp_hands(robot)
         plans = {side: plan_grasp(robot, side) for side in sides}
-        postures = {side: sample_setup(catalog, catalog.id_of(obj.label), seed * 2 + (side == "right")).operator_posture
-                    for side in sides}
+        postures = {side: sample_setup(catalog, catalog.id_of(obj.label), seed * 2 + (side == "right"),
+                                       hand=hands[side]).operator_posture for side in sides}
         ways = {side: waypoints(robot, plans[side], ScriptTiming(), obj) for side in sides}
         self.targets, self.phases = script(robot, plans, postures, fps, arm_waypoints=ways)
         self.fps, self.realtime, self.max_frames = float(fps), realtime, max_frames
@@ -226,8 +227,9 @@ class SessionRecorder:
         if "q_measured" in data:
             self.q_measured.append(data["q_measured"])
         if "hands" in data:
+            n = max(len(h["force"]) for h in data["hands"].values())
             self.hand_force.append(np.stack([data["hands"][side]["force"] if side in data["hands"]
-                                             else np.full(6, np.nan) for side in ("left", "right")]))
+                                             else np.full(n, np.nan) for side in ("left", "right")]))
         if "motion" in data:
             self.motion_frames.append(data["motion"])
         self.t.append(float(data["t"]))
@@ -254,7 +256,7 @@ class SessionRecorder:
         robot: retargeted arms, hands after the grasp policy), ``metrics`` (JSON), and
         ``q_retarget`` [T, N] (before the grasp policy), ``t`` [T] input time stamps [s], ``frame_index``
         [T], ``latency_ms`` [T] (input to command), ``session`` (JSON: stage timings, fps, options);
-        when a simulation ran also ``q_measured`` [T, N], and with a grasp policy ``hand_force`` [T, 2, 6] [g]
+        when a simulation ran also ``q_measured`` [T, N], and with a grasp policy ``hand_force`` [T, 2, A] [g]
         (the left and right hands' six force readings, Inspire actuator order; NaN for a hand that does not
         grasp).
 

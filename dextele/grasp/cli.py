@@ -26,7 +26,18 @@ def _objects_option(func):
 
 def _model_option(func):
     return click.option("--model", "model_path", type=click.Path(dir_okay=False),
-                        help="Force-model file from `grasp fit` (default: the built-in one).")(func)
+                        help="Force-model file from `grasp fit` (default: the hand's own, robot.yaml "
+                             "hand_model.force_model).")(func)
+
+
+def _hand_options(func):
+    """``--robot``, ``--side`` and ``--robot-path``: whose hand grasps."""
+    func = robot_path_option(func)
+    func = click.option("--side", type=click.Choice(["right", "left"]), default="right", show_default=True,
+                        help="Which of the robot's hands.")(func)
+    return click.option("--robot", default=None,
+                        help="Robot whose hand grasps: a name (dextele robots list) or a robot folder whose "
+                             "robot.yaml declares a hand_model (default: registry.yaml's default robot).")(func)
 
 
 @grasp_group.command("sim")
@@ -37,21 +48,24 @@ def _model_option(func):
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), help="Write the finger force curves (PNG).")
 @_objects_option
 @_model_option
+@_hand_options
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-def sim_cmd(object_name, policy_name, vlm_name, seed, plot_path, catalog_path, model_path, as_json) -> None:
+def sim_cmd(object_name, policy_name, vlm_name, seed, plot_path, catalog_path, model_path, robot, side, robot_paths,
+            as_json) -> None:
     """Run one grasp trial and report target, force deviation, oscillation, slip and success."""
     from dextele.grasp.run import plot_forces, simulate_one
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
-    result, obj, policy = simulate_one(object_name, policy_name, vlm_name, seed, catalog_path, model_path)
+    result, obj, policy = simulate_one(object_name, policy_name, vlm_name, seed, catalog_path, model_path,
+                                       robot, side, robot_paths)
     summary = result.summary()
     if plot_path:
-        plot_forces(result, obj.label, plot_path)
+        plot_forces(result, policy.hand, obj.label, plot_path)
         summary["plot"] = str(plot_path)
     if as_json:
         echo_json(summary)
         return
-    click.echo(f"{obj.label} with {policy.name}: target {result.target_g} g ({result.vlm_category}"
+    click.echo(f"{obj.label} with {policy.name} on {policy.hand.name}: target {result.target_g} g ({result.vlm_category}"
                f"{', FALLBACK' if result.vlm_fallback else ''}), contact at {result.contact_time_s} s")
     click.echo(f"  Dev {result.dev_pct:.1f} %  Osc {result.osc_pct:.1f} %  peak {result.peak_force_g:.0f} g "
                f"(damage {obj.damage_force_g:.0f} g)  slip {result.slip_mm:.1f} mm  lifted {result.lifted}")
@@ -71,10 +85,11 @@ def sim_cmd(object_name, policy_name, vlm_name, seed, plot_path, catalog_path, m
               help="Run the (policy, object) tasks on Ray instead (ray extra; docs/batch.md).")
 @_objects_option
 @_model_option
+@_hand_options
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @quiet_option
-def bench_cmd(trials, policies, object_names, vlm_name, jobs, ray_address, catalog_path, model_path,
-              as_json) -> None:
+def bench_cmd(trials, policies, object_names, vlm_name, jobs, ray_address, catalog_path, model_path, robot, side,
+              robot_paths, as_json) -> None:
     """The paper's two tables for every policy, plus policy step latency p50/p95 and wall time."""
     from dextele.grasp.objects import load_catalog
     from dextele.grasp.run import bench_policies
@@ -83,11 +98,13 @@ def bench_cmd(trials, policies, object_names, vlm_name, jobs, ray_address, catal
     catalog = load_catalog(catalog_path)
     objects = [catalog.id_of(n) for n in object_names.split(",")] if object_names else catalog.names()
     names = [p.strip() for p in policies.split(",") if p.strip()] if policies else \
-        get_registry().names("grasp_policy")
-    report = bench_policies(names, objects, trials, catalog_path, model_path, vlm_name, jobs, ray_address)
+        get_registry(robot_paths).names("grasp_policy")
+    report = bench_policies(names, objects, trials, catalog_path, model_path, vlm_name, jobs, ray_address,
+                            robot, side, robot_paths)
     if as_json:
         echo_json(report)
         return
+    click.echo(f"hand: {report['hand']}")
     for p, rep in report["policies"].items():
         click.echo(f"\n{p}: mean success {rep['mean_success']:.2f}/{trials}, Dev {rep['mean_dev_pct']:.1f} %, "
                    f"Osc {rep['mean_osc_pct']:.1f} %, step p50 {rep['step_ms_p50'] or 0:.2f} ms "
@@ -106,25 +123,29 @@ def bench_cmd(trials, policies, object_names, vlm_name, jobs, ray_address, catal
 @click.option("--episodes", default=400, show_default=True, help="Randomised episodes.")
 @click.option("--seed", default=0, show_default=True)
 @_objects_option
+@_hand_options
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output .npz.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-def collect_cmd(episodes, seed, catalog_path, output, as_json) -> None:
-    """Log (theta1 commanded, theta2 measured, F measured) from randomised episodes into an .npz."""
+def collect_cmd(episodes, seed, catalog_path, robot, side, robot_paths, output, as_json) -> None:
+    """Log (theta1 commanded, theta2 measured, F measured) of a robot's hand from randomised episodes into an .npz."""
     from dextele.grasp.collect import collect_force_data
+    from dextele.grasp.hand import grasp_hand
     from dextele.grasp.objects import load_catalog
     from dextele.io import atomic_savez
 
     if episodes < 2:
         raise InputError(f"--episodes: {episodes}; expected at least 2")
     start = time.perf_counter()
-    data = collect_force_data(load_catalog(catalog_path), episodes, seed=seed)
+    hand = grasp_hand(robot, side, tuple(robot_paths))
+    data = collect_force_data(load_catalog(catalog_path), episodes, seed=seed, hand=hand)
     atomic_savez(output, **data)
-    info = {"output": str(output), "samples": int(len(data["episode"])), "episodes": episodes,
+    info = {"output": str(output), "hand": hand.name, "samples": int(len(data["episode"])), "episodes": episodes,
             "seconds": time.perf_counter() - start}
     if as_json:
         echo_json(info)
     else:
-        click.echo(f"wrote {info['samples']} samples from {episodes} episodes to {output} in {info['seconds']:.1f} s")
+        click.echo(f"wrote {info['samples']} samples of {hand.name} from {episodes} episodes to {output} in "
+                   f"{info['seconds']:.1f} s")
 
 
 @grasp_group.command("fit")
@@ -137,19 +158,19 @@ def collect_cmd(episodes, seed, catalog_path, output, as_json) -> None:
 def fit_cmd(data_path, output, trees, max_depth, seed, as_json) -> None:
     """Fit the random forest (and the smooth model for mpc-casadi); report held-out R^2 per finger."""
     from dextele.grasp.forcemodel import ForceModelError, fit_force_models
-    from dextele.grasp.policy import ACTUATORS
     from dextele.io import read_npz
 
     data = read_npz(data_path, ForceModelError, "force data from `dextele grasp collect` (.npz)")
     command = "dextele grasp fit " + " ".join(shlex.quote(a) for a in sys.argv[3:]) if len(sys.argv) > 3 else ""
     models = fit_force_models(data, seed=seed, n_trees=trees, max_depth=max_depth, command=command)
     models.save(output)
-    info = {"output": str(output), **models.meta, "actuators": list(ACTUATORS)}
+    info = {"output": str(output), **models.meta}
     if as_json:
         echo_json(info)
         return
-    click.echo(f"wrote {output}: {models.meta['n_train']} training / {models.meta['n_test']} held-out samples")
-    click.echo("  held-out R^2 " + " ".join(f"{a:>12}" for a in ACTUATORS))
+    click.echo(f"wrote {output}: {models.meta['n_train']} training / {models.meta['n_test']} held-out samples"
+               f"{' of ' + models.meta['hand'] if models.meta['hand'] else ''}")
+    click.echo("  held-out R^2 " + " ".join(f"{a:>12}" for a in models.meta["actuators"]))
     for kind in ("rf", "smooth"):
         click.echo(f"  {kind:<12} " + " ".join(f"{v:>12.3f}" for v in models.meta["r2"][kind]))
 

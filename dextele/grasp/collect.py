@@ -10,24 +10,30 @@ that command has acted -- the causal pairing ``F(k+1) = M(theta1(k), theta2(k+1)
 
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 
+from dextele.grasp.hand import GraspHand, grasp_hand
 from dextele.grasp.objects import Catalog
-from dextele.grasp.policy import GRIP
 from dextele.grasp.safety import SafetyFilter
-from dextele.grasp.sim import TIMESTEP_S, HandSim, hand_spec
+from dextele.grasp.sim import TIMESTEP_S, HandSim
 from dextele.grasp.trial import TrialConfig, operator_command, sample_setup
 
 
 def collect_force_data(catalog: Catalog, episodes: int, seed: int = 0, episode_s: float = 2.4,
-                       hold_s: float = 0.24, config: TrialConfig = TrialConfig()) -> dict[str, np.ndarray]:
-    """Run ``episodes`` randomised episodes and log every control cycle.
+                       hold_s: float = 0.24, config: TrialConfig = TrialConfig(),
+                       hand: Optional[GraspHand] = None) -> dict[str, np.ndarray]:
+    """Run ``episodes`` randomised episodes of ``hand`` (default: :func:`~dextele.grasp.hand.grasp_hand`)
+    and log every control cycle.
 
     Returns:
-        ``theta1``, ``theta2``, ``force`` [N, 6] ([rad], [rad], [g]) and ``episode`` [N] (int).
+        ``theta1``, ``theta2``, ``force`` [N, A] ([rad], [rad], [g]), ``episode`` [N] (int), and the hand:
+        ``actuators`` [A] (str) and ``hand`` (str, :attr:`GraspHand.name`).
     """
     rng = np.random.default_rng(seed)
-    hand = hand_spec(config.control_dt)
+    grasp = hand if hand is not None else grasp_hand()
+    hand = grasp.spec(config.control_dt)
     names = catalog.names()
     n_sub = int(round(config.control_dt / TIMESTEP_S))
     n_cycles = int(round(episode_s / config.control_dt))
@@ -35,10 +41,11 @@ def collect_force_data(catalog: Catalog, episodes: int, seed: int = 0, episode_s
     out = {k: [] for k in ("theta1", "theta2", "force", "episode")}
     for ep in range(episodes):
         oid = names[ep % len(names)]
-        setup = sample_setup(catalog, oid, int(rng.integers(2**31)), config)
+        setup = sample_setup(catalog, oid, int(rng.integers(2**31)), config, hand=grasp)
         obj = None if rng.random() < 1 / 8 else catalog.get(oid)
-        sim = HandSim(obj, setup.placement, setup.force_noise_g, setup.angle_noise_rad, seed=setup.noise_seed)
-        sim.reset(setup.operator_posture[5])
+        sim = HandSim(obj, setup.placement, setup.force_noise_g, setup.angle_noise_rad, seed=setup.noise_seed,
+                      hand=grasp)
+        sim.reset(grasp.open_pose(setup.operator_posture))
         safety = SafetyFilter(hand)
         safety.reset(sim.command)
         command = sim.command.copy()
@@ -48,7 +55,7 @@ def collect_force_data(catalog: Catalog, episodes: int, seed: int = 0, episode_s
             if t < config.close_s:
                 proposal = operator_command(setup, t, config)
             elif k % hold_cycles == 0:
-                proposal = np.where(GRIP, theta2 + rng.uniform(-0.1, 0.55, 6), command)
+                proposal = np.where(hand.grip, theta2 + rng.uniform(-0.1, 0.55, hand.n), command)
             else:
                 proposal = command
             command = safety.filter(proposal, theta2, force)
@@ -61,4 +68,5 @@ def collect_force_data(catalog: Catalog, episodes: int, seed: int = 0, episode_s
             out["force"].append(force_after)
             out["episode"].append(ep)
         sim.close()
-    return {k: np.asarray(v) for k, v in out.items()}
+    data = {k: np.asarray(v) for k, v in out.items()}
+    return {**data, "actuators": np.array(grasp.actuators), "hand": np.array(grasp.name)}

@@ -1,7 +1,8 @@
 """Force models ``M(theta1, theta2) -> F``: the random forest of the paper and a smooth one for CasADi.
 
-Both are fitted to logged ``(theta1 commanded [6], theta2 measured [6], F measured [6])`` samples
-(``dextele grasp collect``) and saved together in one file (``dextele grasp fit``):
+Both are fitted to logged ``(theta1 commanded [A], theta2 measured [A], F measured [A])`` samples of a hand
+with A actuators (``dextele grasp collect``) and saved together in one file (``dextele grasp fit``); a
+robot's ``hand_model.force_model`` names the file its policies use by default.
 
 * :class:`RFForceModel` -- one scikit-learn ``RandomForestRegressor`` per actuator on that actuator's
   ``[theta1_i, theta2_i, theta1_i - theta2_i]`` (the difference is what a position servo's force follows;
@@ -49,11 +50,11 @@ def features(theta1: np.ndarray, theta2: np.ndarray) -> np.ndarray:
     follow it).
 
     Args:
-        theta1: [B, 6] commands [rad].
-        theta2: [B, 6] or [6] measured angles [rad].
+        theta1: [B, A] commands [rad].
+        theta2: [B, A] or [A] measured angles [rad].
 
     Returns:
-        [6, B, 3] features per actuator.
+        [A, B, 3] features per actuator.
     """
     theta1 = np.atleast_2d(np.asarray(theta1, dtype=float))
     theta2 = np.broadcast_to(np.asarray(theta2, dtype=float), theta1.shape)
@@ -73,7 +74,7 @@ class RFForceModel:
 
     Args:
         nodes: ``feature`` [K] int, ``threshold`` [K], ``left`` [K] int, ``right`` [K] int, ``value`` [K]:
-            every node of every tree (a leaf points to itself and has threshold +inf); ``roots`` [6, T]
+            every node of every tree (a leaf points to itself and has threshold +inf); ``roots`` [A, T]
             int: each actuator's tree roots; ``depth``: the deepest tree's depth.
     """
 
@@ -85,6 +86,11 @@ class RFForceModel:
         self.value = np.asarray(nodes["value"], dtype=float)
         self.roots = np.asarray(nodes["roots"], dtype=np.intp)
         self.depth = int(nodes["depth"])
+
+    @property
+    def n_actuators(self) -> int:
+        """Actuators A the model predicts."""
+        return self.roots.shape[0]
 
     @property
     def n_trees(self) -> int:
@@ -100,7 +106,7 @@ class RFForceModel:
     @classmethod
     def fit(cls, theta1: np.ndarray, theta2: np.ndarray, force: np.ndarray, *, n_trees: int = 8,
             max_depth: int = 10, min_samples_leaf: int = 5, seed: int = 0) -> "RFForceModel":
-        """Fit one ``RandomForestRegressor`` per actuator to samples ``[N, 6]`` each, then flatten them."""
+        """Fit one ``RandomForestRegressor`` per actuator to samples ``[N, A]`` each, then flatten them."""
         ensemble = require("sklearn.ensemble", "grasp")
         x = features(theta1, theta2)
         parts = {k: [] for k in ("feature", "threshold", "left", "right", "value")}
@@ -127,10 +133,10 @@ class RFForceModel:
         return cls({**nodes, "roots": roots, "depth": depth})
 
     def predict(self, theta1: np.ndarray, theta2: np.ndarray) -> np.ndarray:
-        """Predicted readings [B, 6] [g] for commands ``theta1`` [B, 6] at measured angles ``theta2`` [6]."""
-        x = features(theta1, theta2)                                   # [6, B, 3]
+        """Predicted readings [B, A] [g] for commands ``theta1`` [B, A] at measured angles ``theta2`` [A]."""
+        x = features(theta1, theta2)                                   # [A, B, 3]
         n_act, batch, _ = x.shape
-        node = np.broadcast_to(self.roots[:, :, None], (n_act, self.n_trees, batch)).copy()   # [6, T, B]
+        node = np.broadcast_to(self.roots[:, :, None], (n_act, self.n_trees, batch)).copy()   # [A, T, B]
         act = np.arange(n_act)[:, None, None]
         row = np.arange(batch)[None, None, :]
         for _ in range(self.depth):
@@ -144,9 +150,9 @@ class SmoothForceModel:
     """Per actuator ``F = a * s * softplus((theta1 - theta2 - b) / s)`` [g].
 
     Attributes:
-        a: [6] slope far beyond contact [g/rad].
-        b: [6] offset of the knee [rad].
-        s: [6] width of the knee [rad].
+        a: [A] slope far beyond contact [g/rad].
+        b: [A] offset of the knee [rad].
+        s: [A] width of the knee [rad].
     """
 
     a: np.ndarray
@@ -155,11 +161,12 @@ class SmoothForceModel:
 
     @classmethod
     def fit(cls, theta1: np.ndarray, theta2: np.ndarray, force: np.ndarray) -> "SmoothForceModel":
-        """Least-squares fit per actuator to samples ``[N, 6]`` each."""
+        """Least-squares fit per actuator to samples ``[N, A]`` each."""
         optimize = require("scipy.optimize", "grasp")
         u_all = theta1 - theta2
-        a, b, s = np.zeros(6), np.zeros(6), np.zeros(6)
-        for i in range(6):
+        n = u_all.shape[1]
+        a, b, s = np.zeros(n), np.zeros(n), np.zeros(n)
+        for i in range(n):
             u, f = u_all[:, i], force[:, i]
 
             def residual(p, u=u, f=f):
@@ -173,7 +180,7 @@ class SmoothForceModel:
         return cls(a, b, s)
 
     def predict(self, theta1: np.ndarray, theta2: np.ndarray) -> np.ndarray:
-        """Predicted readings [B, 6] [g]."""
+        """Predicted readings [B, A] [g]."""
         theta1 = np.atleast_2d(theta1)
         return _softplus_np(theta1 - theta2, self.a, self.b, self.s)
 
@@ -211,13 +218,6 @@ class ForceModels:
         blob = {"format": FORMAT, "forest": self.rf.arrays(),
                 "smooth": {k: getattr(self.smooth, k).tolist() for k in ("a", "b", "s")}, "meta": self.meta}
         atomic_write_bytes(path, pickle.dumps(blob, protocol=pickle.HIGHEST_PROTOCOL))
-
-
-def builtin_model_path() -> Path:
-    """The force models shipped with DexTele."""
-    import importlib.resources
-
-    return Path(str(importlib.resources.files("dextele").joinpath("data/grasp/force_model.pkl")))
 
 
 _CACHE: dict[str, ForceModels] = {}
@@ -270,8 +270,6 @@ def _checked_forest(path: Path, forest: Any) -> RFForceModel:
                      ("roots", roots, n)):
         if v.min() < 0 or v.max() >= hi:
             raise ForceModelError(f"{path}: forest.{k}: values {v.min()}..{v.max()}; expected 0..{hi - 1}")
-    if roots.shape[0] != 6:
-        raise ForceModelError(f"{path}: forest.roots: shape {list(roots.shape)}; expected [6, trees]")
     if np.isnan(nodes["threshold"]).any() or not np.isfinite(nodes["value"]).all():
         raise ForceModelError(f"{path}: forest: NaN thresholds or non-finite values; expected finite numbers")
     depth = forest["depth"]
@@ -280,48 +278,63 @@ def _checked_forest(path: Path, forest: Any) -> RFForceModel:
     return RFForceModel({**nodes, "roots": roots, "depth": depth})
 
 
-def _checked_smooth(path: Path, smooth: Any) -> SmoothForceModel:
+def _checked_smooth(path: Path, smooth: Any, n: int) -> SmoothForceModel:
     if not isinstance(smooth, dict) or any(k not in smooth for k in ("a", "b", "s")):
-        raise ForceModelError(f"{path}: smooth: expected a mapping with a, b, s (6 numbers each)")
+        raise ForceModelError(f"{path}: smooth: expected a mapping with a, b, s ({n} numbers each)")
     params = []
     for k in ("a", "b", "s"):
         try:
             value = np.asarray(smooth[k], dtype=float)
         except (TypeError, ValueError):
             value = np.empty(0)
-        if value.shape != (6,) or not np.isfinite(value).all() or (k == "s" and (value <= 0).any()):
-            raise ForceModelError(f"{path}: smooth.{k}: expected 6 finite numbers{' > 0' if k == 's' else ''}")
+        if value.shape != (n,) or not np.isfinite(value).all() or (k == "s" and (value <= 0).any()):
+            raise ForceModelError(f"{path}: smooth.{k}: expected {n} finite numbers (one per actuator of "
+                                  f"forest.roots){' > 0' if k == 's' else ''}")
         params.append(value)
     return SmoothForceModel(*params)
 
 
-def load_force_models(path: Optional[Path | str] = None) -> ForceModels:
-    """Read a force-model file (the built-in one when None); cached per path.
+def load_force_models(path: Optional[Path | str] = None, hand=None) -> ForceModels:
+    """Read a force-model file; cached per path.
 
     Only dicts, lists, numbers, strings and numpy arrays are unpickled (a pickle naming any other class or
     function is refused unexecuted), the file is at most :data:`MAX_MODEL_BYTES`, and the forest's node
     arrays are checked to index each other in bounds.
 
+    Args:
+        path: The file (None: the hand's own, ``hand.force_model``).
+        hand: The :class:`~dextele.grasp.policy.HandSpec` the model is for: its actuator count must match.
+
     Raises:
-        ForceModelError: the file is missing, too large, not a DexTele force-model file, or inconsistent,
-            naming the field.
+        ForceModelError: no file is given and the hand has none, or the file is missing, too large, not a
+            DexTele force-model file, inconsistent (naming the field), or made for another number of actuators.
     """
-    path = Path(path) if path is not None else builtin_model_path()
+    if path is None and hand is not None:
+        path = hand.force_model
+    if path is None:
+        who = hand.name if hand is not None else "the hand"
+        raise ForceModelError(f"{who}: no force model: its robot.yaml declares no hand_model.force_model; fit "
+                              f"one (dextele grasp collect --robot R -o data.npz, then dextele grasp fit data.npz "
+                              f"-o FILE) and name it there, or pass --model FILE")
+    path = Path(path)
     key = str(path.resolve())
-    if key in _CACHE:
-        return _CACHE[key]
-    blob = _read_blob(path)
-    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        raise ForceModelError(f"{path}: format: expected {FORMAT!r}")
-    meta = blob.get("meta", {})
-    models = ForceModels(_checked_forest(path, blob.get("forest")), _checked_smooth(path, blob.get("smooth")),
-                         meta if isinstance(meta, dict) else {})
-    _CACHE[key] = models
+    if key not in _CACHE:
+        blob = _read_blob(path)
+        if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+            raise ForceModelError(f"{path}: format: expected {FORMAT!r}")
+        meta = blob.get("meta", {})
+        forest = _checked_forest(path, blob.get("forest"))
+        _CACHE[key] = ForceModels(forest, _checked_smooth(path, blob.get("smooth"), forest.n_actuators),
+                                  meta if isinstance(meta, dict) else {})
+    models = _CACHE[key]
+    if hand is not None and models.rf.n_actuators != hand.n:
+        raise ForceModelError(f"{path}: forest.roots: a model of {models.rf.n_actuators} actuators; {hand.name} has "
+                              f"{hand.n} ({', '.join(hand.actuators)}); expected a model fitted for this hand")
     return models
 
 
 def r2_per_actuator(y_true: np.ndarray, y_pred: np.ndarray) -> list[float]:
-    """Coefficient of determination per column of ``[N, 6]`` arrays."""
+    """Coefficient of determination per column of ``[N, A]`` arrays."""
     ss_res = ((y_true - y_pred) ** 2).sum(axis=0)
     ss_tot = ((y_true - y_true.mean(axis=0)) ** 2).sum(axis=0)
     return [float(1.0 - r / t) if t > 0 else float("nan") for r, t in zip(ss_res, ss_tot)]
@@ -332,7 +345,8 @@ def fit_force_models(data: dict[str, np.ndarray], *, holdout: float = 0.2, seed:
     """Fit both models with a held-out split by episode.
 
     Args:
-        data: ``theta1``, ``theta2``, ``force`` [N, 6] and ``episode`` [N] (from ``grasp collect``).
+        data: ``theta1``, ``theta2``, ``force`` [N, A] and ``episode`` [N] (from ``grasp collect``), and
+            optionally ``actuators`` [A] and ``hand`` (stored in ``meta``).
         holdout: Fraction of episodes held out for R².
         seed: Split and forest seed.
         n_trees: Trees in the forest.
@@ -346,8 +360,8 @@ def fit_force_models(data: dict[str, np.ndarray], *, holdout: float = 0.2, seed:
         if key not in data:
             raise ForceModelError(f"force data: missing array {key!r}")
     theta1, theta2, force, episode = (np.asarray(data[k]) for k in ("theta1", "theta2", "force", "episode"))
-    if theta1.ndim != 2 or theta1.shape[1] != 6 or theta2.shape != theta1.shape or force.shape != theta1.shape:
-        raise ForceModelError(f"force data: theta1/theta2/force: expected [N, 6] each, got "
+    if theta1.ndim != 2 or theta2.shape != theta1.shape or force.shape != theta1.shape:
+        raise ForceModelError(f"force data: theta1/theta2/force: expected [N, A] each, got "
                               f"{theta1.shape}, {theta2.shape}, {force.shape}")
     rng = np.random.default_rng(seed)
     episodes = np.unique(episode)
@@ -361,7 +375,13 @@ def fit_force_models(data: dict[str, np.ndarray], *, holdout: float = 0.2, seed:
           "smooth": r2_per_actuator(force[test], smooth.predict(theta1[test], theta2[test]))}
     import sklearn
 
+    names = [str(a) for a in np.ravel(data["actuators"])] if "actuators" in data else \
+        [f"actuator{i}" for i in range(theta1.shape[1])]
+    if len(names) != theta1.shape[1]:
+        raise ForceModelError(f"force data: actuators: {len(names)} names for {theta1.shape[1]} columns; expected "
+                              f"one per column")
     meta = {"command": command, "r2": r2, "n_train": int(train.sum()), "n_test": int(test.sum()),
             "episodes": int(len(episodes)), "n_trees": n_trees, "max_depth": max_depth,
-            "sklearn": sklearn.__version__}
+            "sklearn": sklearn.__version__, "actuators": names,
+            "hand": str(data["hand"]) if "hand" in data else ""}
     return ForceModels(rf, smooth, meta)

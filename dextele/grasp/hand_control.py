@@ -31,7 +31,6 @@ from typing import Optional
 
 import numpy as np
 
-from dextele.grasp.policy import GRIP, target_vector
 from dextele.grasp.trial import TrialConfig, peak_grip_force
 
 RELEASE_FRACTION = 0.5
@@ -126,7 +125,7 @@ class HandGrasp:
         self.engaged = False
         self._armed = True          # a contact may engage the policy (False after a release, until the readings drop)
         self._peak_grip = 0.0       # most the operator closed (gripping-finger mean [rad]) while engaged
-        self._opening: Optional[np.ndarray] = None   # [6] after a release: the command may only open from here
+        self._opening: Optional[np.ndarray] = None   # [A] after a release: the command may only open from here
         self._last = self.hand.clip(self.scene.angles(self.side))
         self._lift: Optional[dict] = None
         self._forces: list[np.ndarray] = []
@@ -134,7 +133,7 @@ class HandGrasp:
 
     # ---- per frame --------------------------------------------------------------------------------
     def command(self, prior: np.ndarray, frame: int) -> np.ndarray:
-        """[6] the hand command [rad] for this frame from the operator's ``prior`` [6] [rad]."""
+        """[A] the hand command [rad] for this frame from the operator's ``prior`` [A] [rad]."""
         from dextele.vlm.base import GraspContext
         from dextele.vlm.fallback import ask_with_fallback
 
@@ -142,8 +141,9 @@ class HandGrasp:
         theta2, force = self.scene.read(self.side)
         v = self.verdict
         self._frame = frame
-        grip = float(prior[GRIP].mean())
-        touching = bool(np.nanmax(np.where(GRIP, force, -np.inf)) > self.config.contact_g)
+        gripping = self.hand.grip
+        grip = float(prior[gripping].mean())
+        touching = bool(np.nanmax(np.where(gripping, force, -np.inf)) > self.config.contact_g)
         if self.engaged:
             self._peak_grip = max(self._peak_grip, grip)
             if self._peak_grip >= RELEASE_MIN_CLOSE_RAD and grip < RELEASE_FRACTION * self._peak_grip:
@@ -160,7 +160,7 @@ class HandGrasp:
                                    fallback_force_g=self.config.fallback_target_g)
             estimate = ask_with_fallback(self.vlm, self.scene.render_hand(self.side), context)
             target = self.safety.clamp_target(estimate.force_g)
-            self.policy.reset(target_vector(target))
+            self.policy.reset(self.hand.target(target))
             self.engaged, self._peak_grip, self._opening = True, grip, None
             if not v.engaged:
                 v.engaged, v.first_contact_frame = True, frame
@@ -173,7 +173,7 @@ class HandGrasp:
         elif self.engaged:
             proposal = None          # a bad reading: the filter holds the last safe command
         elif self._opening is not None:
-            proposal = np.where(GRIP, np.minimum(prior, self._opening), prior)
+            proposal = np.where(gripping, np.minimum(prior, self._opening), prior)
             self._opening = proposal
         else:
             proposal = prior
@@ -182,7 +182,7 @@ class HandGrasp:
         return self._last
 
     def observe(self, true_forces: np.ndarray) -> None:
-        """After the physics steps of a frame: ``true_forces`` [steps, 6] [g] and the object's motion."""
+        """After the physics steps of a frame: ``true_forces`` [steps, A] [g] and the object's motion."""
         self._forces.append(true_forces)
         if not self.engaged or self._lift is None:
             return
@@ -216,8 +216,8 @@ class HandGrasp:
         if self.engaged:
             self._finish_engagement()
         v = self.verdict
-        forces = np.concatenate(self._forces) if self._forces else np.zeros((1, 6))
-        v.peak_true_force_g = peak_grip_force(forces, self.config)
+        forces = np.concatenate(self._forces) if self._forces else np.zeros((1, self.hand.n))
+        v.peak_true_force_g = peak_grip_force(forces, self.hand.grip, self.config)
         v.damaged = bool(v.engaged and v.peak_true_force_g > v.damage_force_g)
         if v.released and self.scene.hands[self.side].obj is not None:
             v.placed = bool(self.scene.object_tilt_deg(self.side) < PLACED_TILT_DEG

@@ -5,39 +5,38 @@ per control cycle, so that each finger presses with the target force. The framew
 methods: :meth:`GraspPolicy.reset` when the target force is known (at first contact) and
 :meth:`GraspPolicy.step` every control cycle after that.
 
-Joint vectors have the hand's actuator order :data:`ACTUATORS`; angles are the actuated joints' angles in
-[rad] (0 = open, larger = more closed); forces are the hand's readings in [g].
+Joint vectors have the hand's actuator order (:attr:`HandSpec.actuators`, the order of the robot's
+``hands.<side>.joints``); angles are the actuated joints' angles in [rad] (the open pre-shape at or near the
+lower limits, larger = more closed); forces are the hand's readings in [g]. ``NaN`` in a reading means the
+sensor dropped it; a policy that returns ``NaN`` is held at the last safe command, with a warning.
 """
 
 from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
+from pathlib import Path
 from typing import ClassVar, Optional
 
 import numpy as np
 
-ACTUATORS = ("pinky", "ring", "middle", "index", "thumb_bend", "thumb_rotate")
-"""Actuator order of the Inspire hand (its drivers' order)."""
 
-GRIP = np.array([True, True, True, True, True, False])
-"""Actuators that press on the object; ``thumb_rotate`` only places the thumb and is not force-controlled."""
-
-FORCE_LIMIT_G = 1000.0
-"""The hand's force limit per finger [g] (Inspire RH56: 0..1000)."""
-
-
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class HandSpec:
-    """What a policy may know about the hand.
+    """What a policy may know about the hand (A actuators).
 
     Attributes:
-        lower: [6] lower joint limit of each actuated joint [rad].
-        upper: [6] upper joint limit [rad].
+        lower: [A] lower joint limit of each actuated joint [rad].
+        upper: [A] upper joint limit [rad].
         force_limit_g: Highest force any finger may be commanded to [g].
-        stiffness_g_per_rad: [6] static force reading per radian of command beyond the measured angle
+        stiffness_g_per_rad: [A] static force reading per radian of command beyond the measured angle
             [g/rad] (the position servo's gain expressed in force-reading units).
         dt: Control period [s].
+        actuators: [A] actuator names (the robot's ``hand_model.actuators``).
+        grip: [A] bool: the actuators that press on the object (force-controlled); the others only place
+            fingers and follow the operator's command.
+        force_model: The hand's fitted force model (``hand_model.force_model``; None: it has none).
+        name: The hand, for messages (``"<hand model> (<robot> <side>)"``).
     """
 
     lower: np.ndarray
@@ -45,10 +44,23 @@ class HandSpec:
     force_limit_g: float
     stiffness_g_per_rad: np.ndarray
     dt: float
+    actuators: tuple[str, ...]
+    grip: np.ndarray
+    force_model: Optional[Path] = None
+    name: str = "hand"
+
+    @property
+    def n(self) -> int:
+        """Number of actuators A."""
+        return len(self.actuators)
 
     def clip(self, theta: np.ndarray) -> np.ndarray:
-        """``theta`` [6] clipped into the joint limits."""
+        """``theta`` [A] clipped into the joint limits."""
         return np.clip(theta, self.lower, self.upper)
+
+    def target(self, target_g: float) -> np.ndarray:
+        """[A] per-actuator target: ``target_g`` on every gripping actuator, NaN on the others."""
+        return np.where(self.grip, float(target_g), np.nan)
 
 
 class GraspPolicy(abc.ABC):
@@ -65,7 +77,8 @@ class GraspPolicy(abc.ABC):
     Attributes:
         name: The name users select the policy by.
         uses_force_model: True for a policy built on a force model (``dextele grasp fit``): its
-            constructor takes ``model_path`` (None: the built-in models) and the CLI's ``--model`` reaches it.
+            constructor takes ``model_path`` (None: the hand's own, :attr:`HandSpec.force_model`) and the
+            CLI's ``--model`` reaches it.
     """
 
     name: str = ""
@@ -81,10 +94,12 @@ class GraspPolicy(abc.ABC):
         """The options contract of a grasp policy: what :meth:`dextele.plugins.Registry.create` passes.
 
         Args:
-            hand: The hand facts: joint limits [rad], force limit [g], servo stiffness [g/rad] and the
-                control period ``hand.dt`` [s] at which :meth:`step` is called.
-            model_path: A force-model file written by ``dextele grasp fit`` (None: the built-in models);
-                given to the constructor as ``model_path=`` only when :attr:`uses_force_model` is set.
+            hand: The hand facts: actuator names and which grip, joint limits [rad], force limit [g], servo
+                stiffness [g/rad], the hand's own force model and the control period ``hand.dt`` [s] at
+                which :meth:`step` is called.
+            model_path: A force-model file written by ``dextele grasp fit`` (None: the hand's own,
+                ``hand.force_model``); given to the constructor as ``model_path=`` only when
+                :attr:`uses_force_model` is set.
 
         Returns:
             ``cls(hand)`` or ``cls(hand, model_path=model_path)``.
@@ -106,8 +121,8 @@ class GraspPolicy(abc.ABC):
         """Start a grasp.
 
         Args:
-            target_force: [6] target reading per actuator [g]; NaN where the actuator is not
-                force-controlled (``thumb_rotate``).
+            target_force: [A] target reading per actuator [g]; NaN where the actuator is not
+                force-controlled (not in :attr:`HandSpec.grip`).
         """
 
     @abc.abstractmethod
@@ -115,15 +130,10 @@ class GraspPolicy(abc.ABC):
         """One control cycle.
 
         Args:
-            theta1_prior: [6] the operator's retargeted command [rad].
-            theta2: [6] measured joint angles [rad].
-            force: [6] measured force readings [g].
+            theta1_prior: [A] the operator's retargeted command [rad].
+            theta2: [A] measured joint angles [rad].
+            force: [A] measured force readings [g].
 
         Returns:
-            [6] the command to send [rad].
+            [A] the command to send [rad].
         """
-
-
-def target_vector(target_g: float) -> np.ndarray:
-    """[6] per-actuator target: ``target_g`` on every gripping finger, NaN on ``thumb_rotate``."""
-    return np.where(GRIP, float(target_g), np.nan)

@@ -15,11 +15,10 @@
   (the right hand's scene, mirrored for the left hand), so the two simulations test the same grasp, one on
   a free wrist and one at the end of the robot's arm.
 
-Frames: the robot root frame is the world frame (z up). Each hand has a *table frame*: the world frame of
-:mod:`dextele.grasp.sim` (table top at z = 0, palm facing +x) placed in the robot root frame at the planned
-grasp pose (:attr:`HandPlan.T_root_table`). Hands are found from the robot descriptor; the scene needs
-hands whose six actuated joints are an Inspire RH56's (the hand model the grasp policies and the force
-model are built for).
+Frames: the robot root frame is the world frame (z up). Each hand has a *table frame*: its scene frame of
+:mod:`dextele.grasp.hand` (the free-hand scene's world frame: table top at z = 0, palm facing +x) placed in
+the robot root frame at the planned grasp pose (:attr:`HandPlan.T_root_table`). Hands come from the robot
+descriptor: any robot whose ``robot.yaml`` declares its hands and a ``hand_model``.
 """
 
 from __future__ import annotations
@@ -30,11 +29,11 @@ from typing import Optional
 import numpy as np
 
 from dextele.errors import InputError, require
+from dextele.geometry import matrix_to_quat
+from dextele.grasp.hand import OBJECT_Y, PALM_NORMAL_IN_HAND, GraspHand
 from dextele.grasp.objects import GraspObject
-from dextele.grasp.policy import ACTUATORS
-from dextele.grasp.sim import (G, HAND_BASE_POS, HAND_BASE_QUAT, JOINT_DAMPING, LEVER_M, OBJECT_Y, TIMESTEP_S,
-                               Placement, add_hand_servos, finger_bodies, finger_contacts, sensor_reading)
-from dextele.geometry import matrix_to_quat, quat_to_matrix
+from dextele.grasp.sim import (JOINT_DAMPING, TIMESTEP_S, Placement, add_hand_servos, camera_axes, finger_bodies,
+                               finger_contacts, object_pose, sensor_reading)
 from dextele.style import SIDE_RGBA
 
 SIDES = ("left", "right")
@@ -49,25 +48,12 @@ _HAND, _TABLE, _OBJECT, _FLOOR = 1, 2, 4, 8
 TABLE_DEPTH_M = 0.2      # [m] each table is deep, so a soft object never sinks through it
 TABLE_MARGIN_M = 0.03    # [m] the table reaches this far beyond the object's footprint
 
-# The right hand's base in its table frame is dextele.grasp.sim's; the left hand is its mirror image
-# (index finger on +z of the left base instead of -z), so its scene is the right one mirrored in y.
-_R_TABLE_BASE = {
-    "right": quat_to_matrix(np.roll(HAND_BASE_QUAT, -1)),          # pi about y
-    "left": np.diag([-1.0, -1.0, 1.0]),                              # pi about z
-}
+# The left hand's table frame is the right one's mirror image in y.
 _MIRROR = {"right": np.array([1.0, 1.0, 1.0]), "left": np.array([1.0, -1.0, 1.0])}
 
 
 class RobotGraspError(InputError):
-    """The robot cannot form the two-hand grasp scene (no hands, not an Inspire hand, out of reach)."""
-
-
-def T_table_base(side: str) -> np.ndarray:
-    """[4, 4] pose of the ``side`` hand's base in its table frame (the grasp scene's, mirrored for the left)."""
-    T = np.eye(4)
-    T[:3, :3] = _R_TABLE_BASE[side]
-    T[:3, 3] = HAND_BASE_POS * _MIRROR[side]
-    return T
+    """The robot cannot form the two-hand grasp scene (no hands or no hand model, out of reach)."""
 
 
 def table_box(obj: GraspObject) -> tuple[np.ndarray, np.ndarray]:
@@ -81,46 +67,22 @@ def table_box(obj: GraspObject) -> tuple[np.ndarray, np.ndarray]:
     return np.array([far / 2, OBJECT_Y, -half[2]]), half
 
 
-def object_pose_in_table(obj: GraspObject, side: str, placement: Placement = Placement()) -> np.ndarray:
-    """[4, 4] the object's pose in the ``side`` table frame (on the table, in front of the lower palm)."""
-    m = _MIRROR[side]
-    yaw = placement.yaw * m[1]
-    T = np.eye(4)
-    T[:3, :3] = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
-    T[:3, 3] = [obj.half_depth + placement.dx, (OBJECT_Y + placement.dy) * m[1], obj.half_height + 0.0005]
-    return T
-
-
-def hand_base_link(robot, side: str) -> str:
-    """The link the ``side`` hand's fingers hang from: the deepest common ancestor of its finger base links."""
-    d = robot.descriptor
-    if not d.hands or side not in d.hands:
-        raise RobotGraspError(f"robot {robot.name}: hands.{side}: missing; the grasp scene needs both hands")
-    info = robot.urdf_info
-    chains = [[info.joints[j].parent for j in info.ancestors_of_link(f.base)] for f in d.hands[side].fingers.values()]
-    common = [link for link in chains[0] if all(link in c for c in chains[1:])]
-    return common[0]
-
-
-def hand_actuator_indices(robot, side: str) -> np.ndarray:
-    """[6] indices into the robot's actuated ``q`` of the ``side`` hand's joints, in the Inspire actuator order.
+def grasp_hands(robot) -> dict[str, GraspHand]:
+    """``{side: GraspHand}`` of both hands of ``robot``.
 
     Raises:
-        RobotGraspError: the robot has no Inspire hand on that side.
+        RobotGraspError: the robot's descriptor declares no hands or no hand model.
     """
-    from dextele.robot.parts import inspire_hand as ih
+    try:
+        return {side: GraspHand(robot, side) for side in SIDES}
+    except InputError as exc:
+        raise RobotGraspError(str(exc)) from None
 
-    names = robot.descriptor.actuated_joints
-    hand = set(robot.descriptor.hand_joints(side)) if robot.descriptor.hands else set()
-    out = []
-    for joint in ih.actuated_joints(side):
-        match = [i for i, n in enumerate(names) if n in hand and n.endswith(joint)]
-        if len(match) != 1:
-            raise RobotGraspError(
-                f"robot {robot.name}: hands.{side}.joints: no joint matching the Inspire actuator {joint!r} "
-                f"(got {sorted(hand) or 'no hand'}); grasp policies drive an Inspire hand")
-        out.append(match[0])
-    return np.asarray(out)
+
+def hand_actuator_indices(hand: GraspHand) -> np.ndarray:
+    """[A] indices into the robot's actuated ``q`` of ``hand``'s joints, in its actuator order."""
+    names = hand.robot.descriptor.actuated_joints
+    return np.array([names.index(j) for j in hand.joints])
 
 
 # --------------------------------------------------------------------------------------------- planning
@@ -156,8 +118,9 @@ class ArmIK:
         from dextele.robot.kinematics import PinocchioFK, kinematics_of
 
         self.robot, self.side = robot, side
+        self.hand = GraspHand(robot, side)
         self.kin = kinematics_of(robot)
-        self.base = hand_base_link(robot, side)
+        self.base = self.hand.base_link
         self.fk = PinocchioFK(self.kin, frames=[self.base])
         names = robot.descriptor.actuated_joints
         self.arm = np.array([names.index(j) for j in robot.descriptor.arm_joints(side)])
@@ -253,9 +216,10 @@ def _plan_grasp(robot, side: str, seeds: int, rng_seed: int) -> HandPlan:
     shoulder = points[0]
     length = float(np.linalg.norm(points[1] - points[0]) + np.linalg.norm(points[2] - points[1]))
     p_nominal = shoulder + np.array([0.55 * length, 0.0, -0.35 * length])
-    R_tb = _R_TABLE_BASE[side]
-    up_in_base = R_tb.T @ np.array([0.0, 0.0, 1.0])        # the table's z in the base frame
-    palm_in_base = np.array([-1.0, 0.0, 0.0])             # the palm normal in the base frame
+    hand = ik.hand
+    T_tb = hand.T_scene_base
+    up_in_base = T_tb[:3, :3].T @ np.array([0.0, 0.0, 1.0])                  # the table's z in the base frame
+    palm_in_base = hand.R_base_hand @ PALM_NORMAL_IN_HAND[side]             # the palm normal in the base frame
     inward = np.array([0.0, 1.0 if side == "right" else -1.0, 0.0])
 
     mid, half = ik.limits.mean(axis=1), np.diff(ik.limits, axis=1)[:, 0] / 2
@@ -285,7 +249,7 @@ def _plan_grasp(robot, side: str, seeds: int, rng_seed: int) -> HandPlan:
     p, R, _ = ik.pose(best)
     T_root_base = np.eye(4)
     T_root_base[:3, :3], T_root_base[:3, 3] = R, p
-    T_raw = T_root_base @ np.linalg.inv(T_table_base(side))
+    T_raw = T_root_base @ np.linalg.inv(T_tb)
     x = T_raw[:3, 0].copy()
     x[2] = 0.0
     x /= np.linalg.norm(x)
@@ -302,9 +266,10 @@ class HandState:
     """One hand of the scene: its joints, bodies and object (ids into the compiled model)."""
 
     side: str
-    index: np.ndarray                 # [6] indices into the robot's actuated q (actuator order)
-    qadr: np.ndarray                  # [6] qpos addresses of the actuated hand joints
-    act: np.ndarray                   # [6] actuator ids
+    hand: GraspHand
+    index: np.ndarray                 # [A] indices into the robot's actuated q (actuator order)
+    qadr: np.ndarray                  # [A] qpos addresses of the actuated hand joints
+    act: np.ndarray                   # [A] actuator ids
     base_body: int
     finger_of_body: dict[int, int]    # body id -> actuator index
     obj: Optional[GraspObject] = None
@@ -318,7 +283,7 @@ class RobotGraspScene:
     """The robot with both hands, and a table and an object for each hand, simulated.
 
     Args:
-        robot: The robot (two Inspire hands).
+        robot: The robot (its descriptor declares both hands and a ``hand_model``).
         objects: ``{side: GraspObject}`` (a side left out has no object; its hand still moves).
         plans: ``{side: HandPlan}`` (default: :func:`plan_grasp` for each side with an object).
         placements: ``{side: Placement}`` randomised pose, mass and friction of each object.
@@ -340,35 +305,25 @@ class RobotGraspScene:
             if side not in self.plans:
                 self.plans[side] = plan_grasp(robot, side)
         self.placements = {side: (placements or {}).get(side, Placement()) for side in self.objects}
-        self.index = {side: hand_actuator_indices(robot, side) for side in SIDES}
+        self.grasp_hands = grasp_hands(robot)
+        self.index = {side: hand_actuator_indices(h) for side, h in self.grasp_hands.items()}
         self._collision_group = COLLISION_GROUP
         self.view = RobotScene(robot, width=width, height=height, edit_spec=self._edit, keep_collision=True)
         self.model, self.data = self.view.model, self.view.data
         self._bind()
         self.rng = np.random.default_rng(seed)
         self.force_noise_g, self.angle_noise_rad = force_noise_g, angle_noise_rad
-        self._to_g = 1000.0 / (G * LEVER_M)
         self._renderers: dict[tuple[int, int], object] = {}
         self.reset()
 
     # ---- building ---------------------------------------------------------------------------------
-    def _hand_bodies(self, spec, side: str) -> set[str]:
-        """Names of the bodies of the ``side`` hand: its base link and everything below it."""
-        base = spec.body(hand_base_link(self.robot, side))
-        out, stack = set(), [base]
-        while stack:
-            body = stack.pop()
-            out.add(body.name)
-            stack.extend(body.bodies)
-        return out
-
     def _edit(self, spec) -> None:
         mj = self.mujoco
         spec.option.timestep = TIMESTEP_S
         spec.option.cone = mj.mjtCone.mjCONE_ELLIPTIC
         spec.option.impratio = 10.0
         spec.option.integrator = mj.mjtIntegrator.mjINT_IMPLICITFAST
-        hand_bodies = set().union(*(self._hand_bodies(spec, side) for side in SIDES))
+        hand_bodies = set().union(*(set(h.links()) for h in self.grasp_hands.values()))
         for body in spec.bodies:
             if body.name != "world":
                 body.gravcomp = 1.0
@@ -391,8 +346,8 @@ class RobotGraspScene:
             joint.armature = ARM_ARMATURE
             act = spec.add_actuator(name=f"servo:{joint.name}", target=joint.name, trntype=mj.mjtTrn.mjTRN_JOINT)
             act.set_to_position(kp=ARM_KP, kv=ARM_KV)
-        for side in SIDES:
-            add_hand_servos(spec, [names[i] for i in self.index[side]], [f"{side}:{a}" for a in ACTUATORS])
+        for side, hand in self.grasp_hands.items():
+            add_hand_servos(spec, hand, hand.joints, [f"{side}:{a}" for a in hand.actuators])
         for side, obj in self.objects.items():
             self._add_table_and_object(spec, side, obj, self.placements[side])
 
@@ -406,7 +361,7 @@ class RobotGraspScene:
         wb.add_geom(name=f"table:{side}", type=mj.mjtGeom.mjGEOM_BOX, size=list(half),
                     pos=table_centre[:3].tolist(), quat=quat, rgba=[0.62, 0.58, 0.5, 1.0],
                     friction=[0.8, 0.005, 0.0001], condim=4, contype=_TABLE, conaffinity=_HAND)
-        T = T_root_table @ object_pose_in_table(obj, side, placement)
+        T = T_root_table @ object_pose(obj, side, placement)
         shape = {"cylinder": mj.mjtGeom.mjGEOM_CYLINDER, "box": mj.mjtGeom.mjGEOM_BOX,
                  "ellipsoid": mj.mjtGeom.mjGEOM_ELLIPSOID}[obj.shape]
         size = list(obj.size) + [0.0] * (3 - len(obj.size))
@@ -425,25 +380,20 @@ class RobotGraspScene:
                       friction=[mu, mu, 0.005, ROLLING_FRICTION_M, ROLLING_FRICTION_M],
                       solref=[obj.softness, 1.0], solimp=[0.9, 0.95, 0.001 + 3 * obj.softness, 0.5, 2.0])
         # The free-hand scene's camera, carried into this hand's table frame (mirrored for the left hand).
-        m = _MIRROR[side]
-        pos = T_root_table @ np.append(np.array([0.38, -0.30, 0.26]) * m, 1.0)
-        xaxis = T_root_table[:3, :3] @ (np.array([0.62, 0.78, 0.0]) * m)
-        yaxis = T_root_table[:3, :3] @ (np.array([-0.35, 0.28, 0.89]) * m)
-        if side == "left":
-            xaxis = -xaxis   # a mirror flips handedness: turn the image's x back
-        wb.add_camera(name=f"grasp:{side}", pos=pos[:3].tolist(), xyaxes=[*xaxis, *yaxis])
+        pos, xaxis, yaxis = camera_axes(side, T_root_table)
+        wb.add_camera(name=f"grasp:{side}", pos=pos.tolist(), xyaxes=[*xaxis, *yaxis])
 
     def _bind(self) -> None:
         m = self.model
         names = self.robot.descriptor.actuated_joints
         self.hands: dict[str, HandState] = {}
-        for side in SIDES:
+        for side, hand in self.grasp_hands.items():
             idx = self.index[side]
-            state = HandState(side=side, index=idx,
+            state = HandState(side=side, hand=hand, index=idx,
                               qadr=np.array([m.jnt_qposadr[m.joint(names[i]).id] for i in idx]),
-                              act=np.array([m.actuator(f"{side}:{a}").id for a in ACTUATORS]),
-                              base_body=m.body(hand_base_link(self.robot, side)).id,
-                              finger_of_body=finger_bodies(m, side))
+                              act=np.array([m.actuator(f"{side}:{a}").id for a in hand.actuators]),
+                              base_body=m.body(hand.base_link).id,
+                              finger_of_body=finger_bodies(m, hand))
             if side in self.objects:
                 state.obj = self.objects[side]
                 state.obj_body = m.body(f"object:{side}").id
@@ -485,17 +435,17 @@ class RobotGraspScene:
         """Hold command ``q`` [N] (arm servos and hand actuators) for ``n_steps`` physics steps.
 
         Returns:
-            ``{side: [n_steps, 6]}`` each hand's true force readings after every physics step [g].
+            ``{side: [n_steps, A]}`` each hand's true force readings after every physics step [g].
         """
         q = np.asarray(q, dtype=float)
         self.command = q.copy()
         self._set_ctrl(q)
-        out = {side: np.empty((n_steps, 6)) for side in self.hands}
+        out = {side: np.empty((n_steps, len(state.act))) for side, state in self.hands.items()}
         for k in range(n_steps):
             self.mujoco.mj_step(self.model, self.data)
             for side, state in self.hands.items():
                 out[side][k] = self.data.actuator_force[state.act]
-        return {side: f * self._to_g for side, f in out.items()}
+        return {side: f * self.hands[side].hand.to_g for side, f in out.items()}
 
     def q(self) -> np.ndarray:
         """[N] the robot's measured actuated joint values (the model joints that are actuated)."""
@@ -506,22 +456,23 @@ class RobotGraspScene:
         return self.data.qpos[self._q_adr].copy()
 
     def true_force(self, side: str) -> np.ndarray:
-        """[6] noise-free force readings of one hand [g] (actuator torque over the lever arm)."""
-        return self.data.actuator_force[self.hands[side].act] * self._to_g
+        """[A] noise-free force readings of one hand [g] (actuator torque over the lever arm)."""
+        state = self.hands[side]
+        return self.data.actuator_force[state.act] * state.hand.to_g
 
     def angles(self, side: str) -> np.ndarray:
-        """[6] noise-free actuated joint angles of one hand [rad]."""
+        """[A] noise-free actuated joint angles of one hand [rad]."""
         return self.data.qpos[self.hands[side].qadr].copy()
 
     def read(self, side: str) -> tuple[np.ndarray, np.ndarray]:
-        """What one hand reports: ``(theta2 [6] [rad], force [6] [g])`` with sensor noise."""
+        """What one hand reports: ``(theta2 [A] [rad], force [A] [g])`` with sensor noise."""
         return sensor_reading(self.rng, self.angles(side), self.true_force(side), self.angle_noise_rad,
                               self.force_noise_g)
 
     def contacts(self, side: str) -> np.ndarray:
-        """[6] bool: which of one hand's actuators' finger links touch that hand's object now."""
+        """[A] bool: which of one hand's actuators' finger links touch that hand's object now."""
         state = self.hands[side]
-        return finger_contacts(self.model, self.data, state.obj_body, state.finger_of_body)
+        return finger_contacts(self.model, self.data, state.obj_body, state.finger_of_body, len(state.act))
 
     def hand_pose(self, side: str) -> tuple[np.ndarray, np.ndarray]:
         """Hand base position [3] and rotation [3, 3] in the robot root frame, now."""
@@ -546,7 +497,7 @@ class RobotGraspScene:
     def object_offset_on_table(self, side: str) -> float:
         """Horizontal distance of the hand's object from where it stood at the start [m]."""
         state = self.hands[side]
-        start = state.T_root_table @ object_pose_in_table(state.obj, side, self.placements[side])
+        start = state.T_root_table @ object_pose(state.obj, side, self.placements[side])
         return float(np.linalg.norm(self.data.xpos[state.obj_body][:2] - start[:2, 3]))
 
     def render_hand(self, side: str, width: int = 320, height: int = 240) -> np.ndarray:

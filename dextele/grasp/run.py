@@ -12,12 +12,8 @@ import time
 
 import numpy as np
 
-FINGERS = ("pinky", "ring", "middle", "index", "thumb_bend")
-"""The gripping fingers in actuator order (the force plot's curves)."""
-
-
 def simulate_one(object_name: str, policy_name=None, vlm_name=None, seed: int = 0, catalog_path=None,
-                 model_path=None):
+                 model_path=None, robot=None, side: str = "right", robot_paths=()):
     """One recorded grasp trial of a catalog object (defaults from ``registry.yaml``).
 
     Args:
@@ -26,13 +22,16 @@ def simulate_one(object_name: str, policy_name=None, vlm_name=None, seed: int = 
         vlm_name: VLM backend (None: ``DEXTELE_VLM_BACKEND``, else ``defaults.vlm_backend``).
         seed: The trial's randomisation seed.
         catalog_path: Object catalog YAML (None: the built-in one).
-        model_path: Force-model file for policies built on one (None: the built-in models).
+        model_path: Force-model file for policies built on one (None: the hand's own).
+        robot: The robot whose hand grasps (name or folder; None: ``defaults.robot``).
+        side: Which of its hands.
+        robot_paths: Extra robot folders (``--robot-path``).
 
     Returns:
         ``(TrialResult, GraspObject, policy)``.
     """
+    from dextele.grasp.hand import grasp_hand
     from dextele.grasp.objects import load_catalog
-    from dextele.grasp.sim import hand_spec
     from dextele.grasp.trial import TrialConfig, run_trial, sample_setup
     from dextele.plugins import default, get_registry
     from dextele.vlm.config import make_backend
@@ -40,17 +39,19 @@ def simulate_one(object_name: str, policy_name=None, vlm_name=None, seed: int = 
     catalog = load_catalog(catalog_path)
     obj = catalog.get(object_name)
     config = TrialConfig()
-    policy = get_registry().create("grasp_policy", policy_name or default("grasp_policy"),
-                                   hand=hand_spec(config.control_dt), model_path=model_path)
-    setup = sample_setup(catalog, object_name, seed, config)
+    hand = grasp_hand(robot, side, tuple(robot_paths))
+    policy = get_registry(robot_paths).create("grasp_policy", policy_name or default("grasp_policy"),
+                                              hand=hand.spec(config.control_dt), model_path=model_path)
+    setup = sample_setup(catalog, object_name, seed, config, hand=hand)
     return run_trial(setup, obj, policy, make_backend(vlm_name), config, record=True), obj, policy
 
 
-def plot_forces(result, label: str, path) -> None:
-    """The five finger force curves against the target (PNG at ``path``, written atomically).
+def plot_forces(result, hand, label: str, path) -> None:
+    """Each gripping actuator's force curve against the target (PNG at ``path``, written atomically).
 
     Args:
         result: A recorded :class:`~dextele.grasp.trial.TrialResult` (``record=True``).
+        hand: The :class:`~dextele.grasp.policy.HandSpec` it ran with (its actuator names and grip).
         label: The object's label, in the title.
         path: The PNG to write.
     """
@@ -63,8 +64,8 @@ def plot_forces(result, label: str, path) -> None:
 
     tr = result.trace
     fig, ax = plt.subplots(figsize=(7, 3.6))
-    for i, name in enumerate(FINGERS):
-        ax.plot(tr["t"], tr["force_true"][:, i], label=name, lw=1.4)
+    for i in np.flatnonzero(hand.grip):
+        ax.plot(tr["t"], tr["force_true"][:, i], label=hand.actuators[i], lw=1.4)
     if result.target_g is not None:
         ax.axhline(result.target_g, color="k", ls="--", lw=1, label=f"target {result.target_g:.0f} g")
     ax.set_xlabel("time [s]")
@@ -82,14 +83,15 @@ def bench_task(args):
     """The trials of one (policy, object) of :func:`bench_policies` (in a worker process or this one).
 
     Args:
-        args: ``(policy name, object id, trials, catalog path, model path, VLM backend name)``.
+        args: ``(policy name, object id, trials, catalog path, model path, VLM backend name, robot, side,
+            robot paths)``.
 
     Returns:
         ``(policy name, object id, [(TrialResult.summary(), step_ms)] per trial)``, trial ``i`` seeded ``i``.
     """
-    policy_name, object_id, trials, catalog_path, model_path, vlm_name = args
+    policy_name, object_id, trials, catalog_path, model_path, vlm_name, robot, side, robot_paths = args
+    from dextele.grasp.hand import grasp_hand
     from dextele.grasp.objects import load_catalog
-    from dextele.grasp.sim import hand_spec
     from dextele.grasp.trial import TrialConfig, run_trial, sample_setup
     from dextele.plugins import get_registry
     from dextele.vlm.config import make_backend
@@ -100,12 +102,13 @@ def bench_task(args):
     try:
         catalog = load_catalog(catalog_path)
         config = TrialConfig()
-        policy = get_registry().create("grasp_policy", policy_name, hand=hand_spec(config.control_dt),
-                                       model_path=model_path)
+        hand = grasp_hand(robot, side, tuple(robot_paths))
+        policy = get_registry(robot_paths).create("grasp_policy", policy_name, hand=hand.spec(config.control_dt),
+                                                  model_path=model_path)
         backend = make_backend(vlm_name)
         out = []
         for seed in range(trials):
-            setup = sample_setup(catalog, object_id, seed, config)
+            setup = sample_setup(catalog, object_id, seed, config, hand=hand)
             r = run_trial(setup, catalog.get(object_id), policy, backend, config)
             out.append((r.summary(), r.step_ms))
     finally:
@@ -114,7 +117,7 @@ def bench_task(args):
 
 
 def bench_policies(names, objects, trials: int, catalog_path=None, model_path=None, vlm_name=None, jobs: int = 2,
-                   ray_address=None) -> dict:
+                   ray_address=None, robot=None, side: str = "right", robot_paths=()) -> dict:
     """The paper's two tables for each policy over the objects, with policy step latency and wall time.
 
     Every (policy, object) is one task of ``trials`` trials seeded by their index, so the tables are the same
@@ -129,9 +132,12 @@ def bench_policies(names, objects, trials: int, catalog_path=None, model_path=No
         vlm_name: VLM backend (None: the default).
         jobs: Worker processes (1: this process).
         ray_address: Run the tasks on Ray instead.
+        robot: The robot whose hand grasps (name or folder; None: ``defaults.robot``).
+        side: Which of its hands.
+        robot_paths: Extra robot folders (``--robot-path``).
 
     Returns:
-        ``{"trials", "wall_s" [s], "jobs", "policies": {name: {"objects": {id: row}, "mean_success",
+        ``{"trials", "wall_s" [s], "jobs", "hand", "policies": {name: {"objects": {id: row}, "mean_success",
         "mean_dev_pct", "mean_osc_pct", "step_ms_p50", "step_ms_p95"}}}``; a row holds the mean VLM target
         [g], mean Dev and Osc [%] and the counts of secure, successful and damaged trials.
 
@@ -139,15 +145,18 @@ def bench_policies(names, objects, trials: int, catalog_path=None, model_path=No
         PluginError: an unknown policy, or one that does not subclass ``GraspPolicy``.
     """
     from dextele.batch.executor import make_executor, map_ordered
+    from dextele.grasp.hand import grasp_hand
     from dextele.grasp.objects import load_catalog
     from dextele.plugins import get_registry
     from dextele.progress import advance, progress_bar
 
     catalog = load_catalog(catalog_path)
-    registry = get_registry()
+    registry = get_registry(robot_paths)
     for p in names:
         registry.plugin_class("grasp_policy", p)
-    tasks = [(p, o, trials, catalog_path, model_path, vlm_name) for p in names for o in objects]
+    hand = grasp_hand(robot, side, tuple(robot_paths))   # an unknown robot or one without a hand model fails here
+    paths = tuple(str(p) for p in robot_paths)
+    tasks = [(p, o, trials, catalog_path, model_path, vlm_name, robot, side, paths) for p in names for o in objects]
     start = time.perf_counter()
     executor = make_executor(jobs, ray_address)
     try:  # every trial is seeded by its index: the same results wherever the tasks run
@@ -156,7 +165,7 @@ def bench_policies(names, objects, trials: int, catalog_path=None, model_path=No
     finally:
         executor.shutdown()
     wall = time.perf_counter() - start
-    report = {"trials": trials, "wall_s": wall, "jobs": jobs, "policies": {}}
+    report = {"trials": trials, "wall_s": wall, "jobs": jobs, "hand": hand.name, "policies": {}}
     for p in names:
         rows, steps = {}, []
         for pol, oid, out in results:

@@ -18,7 +18,7 @@ from typing import Optional
 
 import numpy as np
 
-from dextele.grasp.policy import GRIP, HandSpec
+from dextele.grasp.policy import HandSpec
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +49,7 @@ class SafetyFilter:
         self.bad_commands = 0
 
     def reset(self, theta_start: np.ndarray) -> None:
-        """Forget history; ``theta_start`` [6] is the command held if the first reading is bad."""
+        """Forget history; ``theta_start`` [A] is the command held if the first reading is bad."""
         self.last_safe = self.hand.clip(np.asarray(theta_start, dtype=float))
         self.holds = 0
         self.bad_commands = 0
@@ -59,12 +59,12 @@ class SafetyFilter:
         """The command to send.
 
         Args:
-            theta1: [6] proposed command [rad] (None or NaN: hold).
-            theta2: [6] measured angles [rad] (None or NaN: hold).
-            force: [6] measured forces [g] (None or NaN: hold).
+            theta1: [A] proposed command [rad] (None or NaN: hold).
+            theta2: [A] measured angles [rad] (None or NaN: hold).
+            force: [A] measured forces [g] (None or NaN: hold).
 
         Returns:
-            [6] a safe command [rad].
+            [A] a safe command [rad].
         """
         bad = [v is None or not np.all(np.isfinite(v)) for v in (theta1, theta2, force)]
         if any(bad):
@@ -79,7 +79,7 @@ class SafetyFilter:
                               np.array2string(np.asarray(theta1, dtype=float), precision=3))
             return self.last_safe.copy()
         cap = np.asarray(theta2, dtype=float) + self.max_force_g / self.hand.stiffness_g_per_rad
-        theta = np.where(GRIP, np.minimum(theta1, cap), theta1)
+        theta = np.where(self.hand.grip, np.minimum(theta1, cap), theta1)
         theta = self.hand.clip(theta)
         self.last_safe = theta
         return theta.copy()

@@ -27,8 +27,9 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from dextele.grasp.objects import Catalog
-from dextele.grasp.robot_scene import OBJECT_Y, ArmIK, HandPlan, RobotGraspScene, physics_steps, plan_grasp
-from dextele.grasp.sim import THUMB_ROTATE_RAD, Placement
+from dextele.grasp.hand import OBJECT_Y, GraspHand
+from dextele.grasp.robot_scene import ArmIK, HandPlan, RobotGraspScene, physics_steps, plan_grasp
+from dextele.grasp.sim import Placement
 from dextele.grasp.trial import TrialConfig, sample_setup
 
 
@@ -69,12 +70,12 @@ def waypoints(robot, plan: HandPlan, timing: ScriptTiming, obj=None) -> dict[str
     take a finger into ``obj``'s table (default: a 20 cm table), the lowest of three heights up to
     ``hover_m`` above ``pre`` from which both legs of the way stay clear of it; else (or when none does,
     as for an arm that cannot keep the hand level that high) ``pre`` itself."""
-    from dextele.grasp.robot_scene import _MIRROR, T_table_base, table_box
+    from dextele.grasp.robot_scene import _MIRROR, table_box
 
     ik = ArmIK(robot, plan.side)
     p, R = plan.T_root_base[:3, 3], plan.T_root_base[:3, :3]
     up = np.array([0.0, 0.0, 1.0])
-    up_in_base = T_table_base(plan.side)[:3, :3].T @ up
+    up_in_base = ik.hand.T_scene_base[:3, :3].T @ up
     offset = plan.T_root_table[:3, :3] @ (np.asarray(timing.approach) * _MIRROR[plan.side])
     pre = ik.reach(plan.q_grasp, p + offset, R, up_in_base)
     lift = ik.reach(plan.q_grasp, p + timing.lift_m * up, R, up_in_base)
@@ -121,8 +122,8 @@ def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], f
     Args:
         robot: The robot.
         plans: ``{side: HandPlan}`` of the hands that grasp (the others stay neutral).
-        postures: ``{side: [6]}`` the operator's grasp posture of each hand [rad] (actuator order; the last,
-            thumb rotation, is the pre-shape).
+        postures: ``{side: [A]}`` the operator's grasp posture of each hand [rad] (actuator order; its
+            non-gripping actuators, e.g. a thumb's rotation, are the pre-shape the hand turns to first).
         fps: Frame rate [1/s].
         timing: Phase durations and approach offsets.
         arm_waypoints: ``{side: waypoints(...)}`` already solved (default: solved here).
@@ -145,7 +146,8 @@ def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], f
     q = np.tile(robot.neutral, (T, 1))
     for side, plan in plans.items():
         arm = np.array([names.index(j) for j in robot.descriptor.arm_joints(side)])
-        hand = hand_actuator_indices(robot, side)
+        grasp = GraspHand(robot, side)
+        hand = hand_actuator_indices(grasp)
         w = (arm_waypoints or {}).get(side) or waypoints(robot, plan, timing)
         # arm: waypoint at the end of each phase
         at = {"settle": robot.neutral, "rise": w["hover"], "reach": w["pre"], "turn": w["pre"],
@@ -154,8 +156,8 @@ def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], f
               "lower": w["grasp"], "release": w["grasp"], "clear": w["grasp"], "retreat": w["pre"]}
         previous = robot.neutral
         posture = np.asarray(postures[side], dtype=float)
-        thumb = np.zeros(6)
-        thumb[5] = posture[5]
+        rest = robot.neutral[hand]
+        thumb = grasp.open_pose(posture)        # the pre-shape: the non-gripping actuators turned first
         closed = posture
         for phase in order:
             a, b = phases[phase]
@@ -163,21 +165,21 @@ def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], f
             q[a:b, arm] = previous[arm] + s * (at[phase][arm] - previous[arm])
             previous = at[phase]
             if phase in ("settle", "rise", "reach"):
-                q[a:b, hand] = 0.0
+                q[a:b, hand] = rest
             elif phase == "turn":
-                q[a:b, hand] = s * timing.thumb_early * thumb
+                q[a:b, hand] = rest + s * timing.thumb_early * (thumb - rest)
             elif phase == "approach":
-                q[a:b, hand] = timing.thumb_early * thumb
+                q[a:b, hand] = rest + timing.thumb_early * (thumb - rest)
             elif phase == "preshape":
-                q[a:b, hand] = (timing.thumb_early + s * (1 - timing.thumb_early)) * thumb
+                q[a:b, hand] = rest + (timing.thumb_early + s * (1 - timing.thumb_early)) * (thumb - rest)
             elif phase == "close":
                 q[a:b, hand] = thumb + s * (closed - thumb)
             elif phase in ("squeeze", "lift", "hold", "lower"):
                 q[a:b, hand] = closed
             elif phase == "release":
-                q[a:b, hand] = closed * (1 - s)
+                q[a:b, hand] = rest + (closed - rest) * (1 - s)
             else:
-                q[a:b, hand] = 0.0
+                q[a:b, hand] = rest
     return q, phases
 
 
@@ -219,7 +221,6 @@ def run_scene_trial(robot, catalog: Catalog, objects: dict[str, str], policy_fac
         arm_waypoints: ``{side: waypoints(...)}`` already solved for ``plans`` and ``timing``.
     """
     from dextele.grasp.hand_control import HandGrasp
-    from dextele.grasp.sim import hand_spec
     from dextele.retarget.limiter import MotionLimiter, MotionLimits
 
     fps = 1.0 / config.control_dt if fps is None else float(fps)
@@ -227,7 +228,8 @@ def run_scene_trial(robot, catalog: Catalog, objects: dict[str, str], policy_fac
     for side in objects:
         if side not in plans:
             plans[side] = plan_grasp(robot, side)
-    setups = {side: sample_setup(catalog, objects[side], seed * 2 + (side == "right"), config)
+    grasp = {side: GraspHand(robot, side) for side in objects}
+    setups = {side: sample_setup(catalog, objects[side], seed * 2 + (side == "right"), config, hand=grasp[side])
               for side in objects}
     placements = {side: s.placement if randomise else Placement() for side, s in setups.items()}
     postures = {}
@@ -235,9 +237,8 @@ def run_scene_trial(robot, catalog: Catalog, objects: dict[str, str], policy_fac
         if randomise:
             postures[side] = s.operator_posture
         else:
-            hand = hand_spec(1.0 / fps)
-            postures[side] = hand.lower + 0.5 * (hand.upper - hand.lower)
-            postures[side][5] = THUMB_ROTATE_RAD
+            lo, hi = grasp[side].limits.T
+            postures[side] = grasp[side].open_pose(lo + 0.5 * (hi - lo))
     if arm_waypoints is None:
         arm_waypoints = {side: waypoints(robot, plans[side], timing, catalog.get(objects[side])) for side in objects}
     targets, phases = script(robot, {side: plans[side] for side in objects}, postures, fps, timing, arm_waypoints)
@@ -247,7 +248,7 @@ def run_scene_trial(robot, catalog: Catalog, objects: dict[str, str], policy_fac
                             force_noise_g=any_setup.force_noise_g, angle_noise_rad=any_setup.angle_noise_rad,
                             seed=any_setup.noise_seed)
     try:
-        hands = {side: HandGrasp(scene, side, policy_factory(hand_spec(1.0 / fps)), vlm, config,
+        hands = {side: HandGrasp(scene, side, policy_factory(grasp[side].spec(1.0 / fps)), vlm, config,
                                  object_id=catalog.id_of(objects[side])) for side in objects}
         n_sub = physics_steps(fps)
         commands = np.empty_like(targets)
@@ -290,7 +291,7 @@ def scene_bench_task(args) -> tuple[str, list[dict]]:
         robot = load_robot(robot_name, robot_paths)
         catalog = load_catalog(catalog_path)
         backend = make_backend(vlm_name)
-        registry = get_registry()
+        registry = get_registry(robot_paths)
         plans = {side: plan_grasp(robot, side) for side in sides}
         arm_waypoints = {side: waypoints(robot, plans[side], ScriptTiming(), catalog.get(object_id)) for side in sides}
         out = []
@@ -320,9 +321,11 @@ def scene_bench(robot: str, robot_paths, policy_name: str | None, objects: Seque
     from dextele.progress import advance, progress_bar
     from dextele.robot import load_robot
 
-    load_robot(robot, robot_paths)  # a bad robot fails here, in one line
+    loaded = load_robot(robot, robot_paths)  # a bad robot, or one without a hand model, fails here in one line
+    for side in sides:
+        GraspHand(loaded, side)
     policy_name = policy_name or default("grasp_policy")
-    get_registry().plugin_class("grasp_policy", policy_name)
+    get_registry(robot_paths).plugin_class("grasp_policy", policy_name)
     tasks = [(robot, tuple(robot_paths), policy_name, o, tuple(sides), trials, catalog_path, model_path, vlm_name)
              for o in objects]
     start = time.perf_counter()

@@ -24,9 +24,10 @@ from typing import Any, Optional
 import numpy as np
 
 from dextele.grasp.objects import Catalog, GraspObject
-from dextele.grasp.policy import ACTUATORS, GRIP, GraspPolicy, target_vector
+from dextele.grasp.hand import GraspHand, grasp_hand
+from dextele.grasp.policy import GraspPolicy
 from dextele.grasp.safety import SafetyFilter
-from dextele.grasp.sim import TIMESTEP_S, THUMB_ROTATE_RAD, HandSim, Placement, hand_spec
+from dextele.grasp.sim import TIMESTEP_S, HandSim, Placement
 
 log = logging.getLogger(__name__)
 
@@ -75,19 +76,24 @@ class TrialConfig:
 
 @dataclass(frozen=True)
 class TrialSetup:
-    """What one trial's randomisation drew."""
+    """What one trial's randomisation drew, and the hand it is for."""
 
     object_id: str
     placement: Placement
-    operator_posture: np.ndarray        # [6] rad
+    operator_posture: np.ndarray        # [A] rad
     noise_seed: int
     force_noise_g: float
     angle_noise_rad: float
+    hand: GraspHand
 
 
 def sample_setup(catalog: Catalog, object_id: str, seed: int, config: TrialConfig = TrialConfig(),
-                 angle_noise_rad: float = 0.0005) -> TrialSetup:
-    """Draw one trial: object pose, mass, friction, the operator's posture and the sensor-noise seed."""
+                 angle_noise_rad: float = 0.0005, hand: Optional[GraspHand] = None) -> TrialSetup:
+    """Draw one trial: object pose, mass, friction, the operator's posture and the sensor-noise seed.
+
+    The posture closes each gripping actuator to a fraction ``config.closure`` (with per-finger jitter) of
+    its range; each other actuator is at the hand's pre-shape +- 0.1 rad. ``hand`` defaults to
+    :func:`~dextele.grasp.hand.grasp_hand`."""
     rng = np.random.default_rng(seed)
     obj = catalog.get(object_id)
     r = catalog.randomisation
@@ -95,21 +101,23 @@ def sample_setup(catalog: Catalog, object_id: str, seed: int, config: TrialConfi
                           yaw=np.deg2rad(rng.uniform(-1, 1) * r.yaw_deg),
                           mass=obj.mass * rng.uniform(1 - r.mass_rel, 1 + r.mass_rel),
                           friction=obj.friction * rng.uniform(1 - r.friction_rel, 1 + r.friction_rel))
-    hand = hand_spec(config.control_dt)
-    c = rng.uniform(*config.closure) + rng.uniform(-1, 1, 6) * config.closure_jitter
-    posture = hand.lower + np.clip(c, 0, 1) * (hand.upper - hand.lower)
-    posture[5] = THUMB_ROTATE_RAD + rng.uniform(-0.1, 0.1)
+    hand = hand if hand is not None else grasp_hand()
+    lo, hi = hand.limits.T
+    c = rng.uniform(*config.closure) + rng.uniform(-1, 1, hand.n) * config.closure_jitter
+    posture = lo + np.clip(c, 0, 1) * (hi - lo)
+    for i in np.flatnonzero(~hand.grip):
+        posture[i] = np.clip(hand.preshape[i] + rng.uniform(-0.1, 0.1), lo[i], hi[i])
     return TrialSetup(catalog.id_of(object_id), placement, posture, int(rng.integers(2**31)),
-                      r.sensor_noise_g, angle_noise_rad)
+                      r.sensor_noise_g, angle_noise_rad, hand)
 
 
 def operator_command(setup: TrialSetup, t: float, config: TrialConfig) -> np.ndarray:
-    """[6] the operator's retargeted command at time ``t`` [s]: a smooth ramp to the grasp posture."""
+    """[A] the operator's retargeted command at time ``t`` [s]: a smooth ramp from the open hand to the
+    grasp posture (the non-gripping actuators at the posture's values throughout)."""
     s = min(max(t / config.close_s, 0.0), 1.0)
     s = s * s * (3 - 2 * s)
-    out = setup.operator_posture * s
-    out[5] = setup.operator_posture[5]
-    return out
+    start = setup.hand.open_pose(setup.operator_posture)
+    return start + (setup.operator_posture - start) * s
 
 
 def windowed_peak(force: np.ndarray, n: int) -> np.ndarray:
@@ -127,10 +135,10 @@ def windowed_peak(force: np.ndarray, n: int) -> np.ndarray:
     return ((c[n:] - c[:-n]) / n).max(axis=0)
 
 
-def peak_grip_force(forces: np.ndarray, config: TrialConfig) -> float:
+def peak_grip_force(forces: np.ndarray, grip: np.ndarray, config: TrialConfig) -> float:
     """The damage criterion's force [g]: the largest mean over ``damage_window_s`` of any gripping finger's
-    true force, from the readings [steps, 6] of every physics step."""
-    return float(windowed_peak(forces[:, GRIP], max(1, int(round(config.damage_window_s / TIMESTEP_S)))).max())
+    (``grip`` [A] bool) true force, from the readings [steps, A] of every physics step."""
+    return float(windowed_peak(forces[:, grip], max(1, int(round(config.damage_window_s / TIMESTEP_S)))).max())
 
 
 def lift_outcome(sim: HandSim, start_in_hand: np.ndarray | None, config: TrialConfig) -> tuple[float, bool]:
@@ -152,8 +160,8 @@ def lift_height(t: float, config: TrialConfig) -> float:
 class TrialResult:
     """What one trial did (forces [g], times [s]).
 
-    ``trace`` holds per-cycle arrays when recorded: ``t`` [K], ``prior``/``command``/``theta2`` [K, 6] [rad],
-    ``force`` (measured) / ``force_true`` [K, 6] [g]. ``peak_force_g`` is the largest ``damage_window_s`` mean
+    ``trace`` holds per-cycle arrays when recorded: ``t`` [K], ``prior``/``command``/``theta2`` [K, A] [rad],
+    ``force`` (measured) / ``force_true`` [K, A] [g]. ``peak_force_g`` is the largest ``damage_window_s`` mean
     of a gripping finger's true reading (what the damage check uses), ``spike_force_g`` its largest 2 ms
     value (the same with the default window).
     """
@@ -194,7 +202,7 @@ def run_trial(setup: TrialSetup, obj: GraspObject, policy: GraspPolicy, backend,
     Args:
         setup: The randomised draw (:func:`sample_setup`).
         obj: The catalog object of ``setup.object_id``.
-        policy: The grasp policy (constructed for ``hand_spec(config.control_dt)``).
+        policy: The grasp policy (constructed for ``setup.hand.spec(config.control_dt)``).
         backend: A :class:`dextele.vlm.base.VLMBackend`.
         config: Timing and criteria.
         record: Keep the per-cycle trace.
@@ -203,8 +211,10 @@ def run_trial(setup: TrialSetup, obj: GraspObject, policy: GraspPolicy, backend,
     from dextele.vlm.fallback import ask_with_fallback
 
     hand = policy.hand
-    sim = HandSim(obj, setup.placement, setup.force_noise_g, setup.angle_noise_rad, seed=setup.noise_seed)
-    sim.reset(setup.operator_posture[5])
+    grip = setup.hand.grip
+    sim = HandSim(obj, setup.placement, setup.force_noise_g, setup.angle_noise_rad, seed=setup.noise_seed,
+                  hand=setup.hand)
+    sim.reset(setup.hand.open_pose(setup.operator_posture))
     safety = SafetyFilter(hand, source=f"grasp policy {policy.name!r}")
     safety.reset(sim.command)
     drop_rng = np.random.default_rng(setup.noise_seed + 1)
@@ -213,28 +223,28 @@ def run_trial(setup: TrialSetup, obj: GraspObject, policy: GraspPolicy, backend,
     lift_cycle = int(round(config.lift_start_s / config.control_dt))
     hold_cycle = int(round((config.lift_start_s + config.lift_s) / config.control_dt))
     keys = ("prior", "command", "theta2", "force", "force_true")
-    trace = {k: np.zeros((n_cycles, 6)) for k in keys}
+    trace = {k: np.zeros((n_cycles, hand.n)) for k in keys}
     contact_k: Optional[int] = None
     target = None
     estimate = None
     step_ms: list[float] = []
     forces_2ms = []
-    engaged_count = np.zeros(6)
+    engaged_count = np.zeros(hand.n)
     p_lift = None
     for k in range(n_cycles):
         t = k * config.control_dt
         prior = operator_command(setup, t, config)
         theta2, force = sim.read()
         if config.dropout and drop_rng.random() < config.dropout:
-            force = np.full(6, np.nan)
-        if contact_k is None and np.nanmax(np.where(GRIP, force, -np.inf)) > config.contact_g:
+            force = np.full(hand.n, np.nan)
+        if contact_k is None and np.nanmax(np.where(grip, force, -np.inf)) > config.contact_g:
             contact_k = k
             lo, hi = 10.0, safety.max_force_g
             context = GraspContext(object_hint=obj.label, force_range_g=(lo, hi),
                                    fallback_force_g=config.fallback_target_g)
             estimate = ask_with_fallback(backend, sim.render(), context)
             target = safety.clamp_target(estimate.force_g)
-            policy.reset(target_vector(target))
+            policy.reset(hand.target(target))
         if contact_k is not None and np.all(np.isfinite(force)):
             start = time.perf_counter()
             proposal = policy.step(prior, theta2, force)
@@ -253,12 +263,12 @@ def run_trial(setup: TrialSetup, obj: GraspObject, policy: GraspPolicy, backend,
             trace[key][k] = val
     slip_mm, lifted = lift_outcome(sim, p_lift, config)
     f_2ms = np.concatenate(forces_2ms)
-    peak_force = peak_grip_force(f_2ms, config)
-    spike_force = float(f_2ms[:, GRIP].max())
+    peak_force = peak_grip_force(f_2ms, grip, config)
+    spike_force = float(f_2ms[:, grip].max())
     damaged = peak_force > obj.damage_force_g
     secure = bool(lifted and slip_mm < config.slip_mm)
     window = trace["force_true"][hold_cycle:]
-    engaged = GRIP & (engaged_count >= 0.5 * len(window))
+    engaged = grip & (engaged_count >= 0.5 * len(window))
     if target is not None and engaged.any():
         f = window[:, engaged]
         dev = float(np.mean(np.abs(f.mean(axis=0) - target)) / target * 100)
@@ -272,7 +282,7 @@ def run_trial(setup: TrialSetup, obj: GraspObject, policy: GraspPolicy, backend,
         contact_time_s=contact_k * config.control_dt if contact_k is not None else None, lifted=bool(lifted),
         slip_mm=slip_mm, peak_force_g=peak_force, spike_force_g=spike_force, damaged=bool(damaged), secure=secure,
         success=bool(secure and not damaged), dev_pct=dev, osc_pct=osc,
-        engaged=[a for a, e in zip(ACTUATORS, engaged) if e], step_ms=step_ms, safety_holds=safety.holds,
+        engaged=[a for a, e in zip(hand.actuators, engaged) if e], step_ms=step_ms, safety_holds=safety.holds,
         vlm_backend=getattr(backend, "name", ""))
     if record:
         trace["t"] = np.arange(n_cycles) * config.control_dt

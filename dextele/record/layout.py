@@ -83,7 +83,7 @@ def frame_features(joint_names: list[str], hand_names: list[str]) -> dict[str, d
 
     Args:
         joint_names: The robot's actuated joints [N].
-        hand_names: The hand's six actuators, in the force readings' order.
+        hand_names: The hand's actuators, in the force readings' order (``hand_model.actuators``).
 
     Returns:
         ``{key: {"dtype", "shape", "names"}}`` in column order.
@@ -98,8 +98,9 @@ def frame_features(joint_names: list[str], hand_names: list[str]) -> dict[str, d
         "teleop.latency_ms": {"dtype": "float32", "shape": [1], "names": None},
     }
     for side in SIDES:
-        features[f"observation.force.{side}"] = {"dtype": "float32", "shape": [6], "names": list(hand_names)}
-        features[f"observation.contact.{side}"] = {"dtype": "bool", "shape": [6], "names": list(hand_names)}
+        a = len(hand_names)
+        features[f"observation.force.{side}"] = {"dtype": "float32", "shape": [a], "names": list(hand_names)}
+        features[f"observation.contact.{side}"] = {"dtype": "bool", "shape": [a], "names": list(hand_names)}
         features[f"grasp.engaged.{side}"] = {"dtype": "bool", "shape": [1], "names": None}
         features[f"grasp.target_force_g.{side}"] = {"dtype": "float32", "shape": [1], "names": None}
     features["grasp.events"] = {"dtype": "string", "shape": [1], "names": None}

@@ -4,8 +4,8 @@
 frame it reads from ``packet.data``: ``q_retarget`` [N] and ``q_command`` [N] (the command; the
 retargeted one when no grasp stage changed it), ``q_measured`` [N] (when a simulation ran; else the
 command is the state), ``t`` [s], the grasp readings of both hands, either as ``hands`` =
-``{"left" | "right": {"force": [6] g, "contact": [6] bool, "engaged": bool, "target_force_g": float}}``
-(either side may be absent) or, from a loop with one grasping hand, ``hand_force`` [6] (the right hand's
+``{"left" | "right": {"force": [A] g, "contact": [A] bool, "engaged": bool, "target_force_g": float}}``
+(either side may be absent) or, from a loop with one grasping hand, ``hand_force`` [A] (the right hand's
 force), ``events`` (a list of dicts, on the frame they happen) and ``scene_image`` [H, W, 3] uint8 (the
 scene camera, encoded into the episode's video as the frames arrive, so a long session does not keep its
 frames in memory).
@@ -77,8 +77,6 @@ class EpisodeRecorder:
     """
 
     def __init__(self, root, robot, fps: float, task: str | None = None):
-        from dextele.robot.parts.inspire_hand import ACTUATORS
-
         require("pyarrow", "record")
         self.root = Path(root)
         self.robot_type = robot.name
@@ -88,7 +86,8 @@ class EpisodeRecorder:
             raise DatasetError(f"{self.root}: fps {float(fps):g}: the dataset layout needs whole frames per second "
                                f"(within 1 %)")
         self.task = task or DEFAULT_TASK
-        self.features = L.frame_features(self.joint_names, list(ACTUATORS))
+        self.hand_names = hand_actuator_names(robot)
+        self.features = L.frame_features(self.joint_names, self.hand_names)
         self.columns: dict[str, list] = {key: [] for key in self.features}
         self.image_stats = L.ImageStats()
         self._video = None
@@ -121,8 +120,8 @@ class EpisodeRecorder:
                "grasp.events": json.dumps(list(data.get("events") or []), default=_json_default)}
         for side in L.SIDES:
             hand = hands.get(side) or {}
-            row[f"observation.force.{side}"] = _vector(hand.get("force"), np.nan)
-            row[f"observation.contact.{side}"] = _vector(hand.get("contact"), False).astype(bool)
+            row[f"observation.force.{side}"] = _vector(hand.get("force"), np.nan, len(self.hand_names))
+            row[f"observation.contact.{side}"] = _vector(hand.get("contact"), False, len(self.hand_names)).astype(bool)
             row[f"grasp.engaged.{side}"] = bool(hand.get("engaged", False))
             target = hand.get("target_force_g")
             row[f"grasp.target_force_g.{side}"] = np.nan if target is None else float(target)
@@ -387,13 +386,20 @@ def _locked(root: Path):
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def _vector(value, fill) -> np.ndarray:
-    """A hand's 6 readings, or 6 times ``fill`` when the hand gave none."""
+def hand_actuator_names(robot) -> list[str]:
+    """The names of a hand's force readings: the robot's ``hand_model.actuators``; without a hand model,
+    the right hand's joints (none without hands)."""
+    d = robot.descriptor
+    return list(d.hand_model.actuators) if d.hand_model is not None else d.hand_joints("right")
+
+
+def _vector(value, fill, n: int) -> np.ndarray:
+    """A hand's ``n`` readings, or ``n`` times ``fill`` when the hand gave none."""
     if value is None:
-        return np.full(6, fill)
+        return np.full(n, fill)
     out = np.asarray(value).reshape(-1)
-    if out.shape != (6,):
-        raise DatasetError(f"hand reading of shape {np.shape(value)}; expected 6 values (one per actuator)")
+    if out.shape != (n,):
+        raise DatasetError(f"hand reading of shape {np.shape(value)}; expected {n} values (one per actuator)")
     return out
 
 

@@ -101,6 +101,72 @@ class HandSpec(_Strict):
     fingers: dict[Literal["thumb", "index", "middle", "ring", "pinky"], FingerFrames] = Field(min_length=1)
 
 
+class GraspPose(_Strict):
+    """Where the grasp scene stands the catalog object relative to the hand, in the hand frame of the
+    descriptor (``hand_rotation_rpy``: x wrist -> middle knuckle, y little finger -> index side, the palm
+    facing along -z for the right hand and +z for the left), measured from the hand base link's origin (the
+    link all fingers hang from) [m]. The scene: the palm faces the object, the fingers run parallel to the
+    table top, the index side up.
+
+    Attributes:
+        palm_offset: The palm face's distance from the base origin along the palm normal: the object's
+            near side touches the palm face.
+        reach: The object's centre from the base origin along the fingers.
+        table: The table top's distance below the base origin (towards the little-finger side).
+        rotation_rpy: The right hand's turn away from that pose: roll, pitch, yaw [rad] about the hand
+            frame's own x, y, z (URDF convention), e.g. to keep a hand whose knuckle line is tilted against
+            its mounting face level; the left hand's is the mirror image.
+    """
+
+    palm_offset: float = Field(ge=0.0, le=0.5)
+    reach: float = Field(gt=0.0, le=0.5)
+    table: float = Field(gt=0.0, le=0.5)
+    rotation_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+class HandModelSpec(_Strict):
+    """The hand as the grasp simulation, the force model and the grasp policies see it (both hands).
+
+    Attributes:
+        name: The hand model's name (e.g. ``inspire-rh56``), shown in reports.
+        actuators: One name per actuated joint of ``hands.<side>.joints``, in that order (the order of
+            every joint, force and command vector a grasp policy sees).
+        grip: The actuators that press on the object: force-controlled, and the ones first contact is
+            detected on. The others only place fingers (e.g. a thumb's rotation) and follow the operator.
+        preshape: The open pose the hand approaches an object with [rad] by actuator; actuators not named
+            are at 0 clipped into their limits.
+        force_limit_g: The hand's force limit per actuator [g] (its firmware force stop).
+        force_lever_m: The force reading's scale: reading [g] = joint torque / lever / g x 1000, as the
+            hand's own drivers report it [m].
+        squeeze_at_limit_rad: Servo stiffness in reading units: the reading reaches ``force_limit_g`` at
+            this much command beyond the measured angle [rad].
+        grasp_pose: Where the grasp scene puts objects relative to the hand.
+        force_model: The fitted force model (``dextele grasp fit``), a file relative to the robot folder;
+            None: the robot has none (policies built on one need ``--model``).
+    """
+
+    name: str = Field(min_length=1)
+    actuators: list[str] = Field(min_length=1)
+    grip: list[str] = Field(min_length=1)
+    preshape: dict[str, float] = Field(default_factory=dict)
+    force_limit_g: float = Field(gt=0.0)
+    force_lever_m: float = Field(gt=0.0)
+    squeeze_at_limit_rad: float = Field(gt=0.0)
+    grasp_pose: GraspPose
+    force_model: Optional[str] = None
+
+    @model_validator(mode="after")
+    def _names(self) -> "HandModelSpec":
+        if len(set(self.actuators)) != len(self.actuators):
+            twice = sorted({a for a in self.actuators if self.actuators.count(a) > 1})
+            raise ValueError(f"actuators: {twice[0]!r} is listed twice; expected one name per actuated joint")
+        for field, names in (("grip", self.grip), ("preshape", list(self.preshape))):
+            for name in names:
+                if name not in self.actuators:
+                    raise ValueError(f"{field}: {name!r} is not an actuator; expected one of {', '.join(self.actuators)}")
+        return self
+
+
 class Capsule(_Strict):
     """A collision capsule fixed to a link: segment ``a``-``b`` in the link frame [m] and ``radius`` [m]."""
 
@@ -172,6 +238,7 @@ class RobotDescriptor(_Strict):
     urdf: str
     arms: dict[Literal["left", "right"], ArmSpec]
     hands: Optional[dict[Literal["left", "right"], HandSpec]] = None
+    hand_model: Optional[HandModelSpec] = None
     limits: dict[str, tuple[float, float]] = Field(default_factory=dict)
     neutral: dict[str, float] = Field(default_factory=dict)
     collision: CollisionSpec = Field(default_factory=CollisionSpec)
@@ -184,6 +251,14 @@ class RobotDescriptor(_Strict):
             raise ValueError("arms: expected both 'left' and 'right'")
         if self.hands is not None and set(self.hands) != set(SIDES):
             raise ValueError("hands: expected both 'left' and 'right' (or no hands at all)")
+        if self.hand_model is not None:
+            if self.hands is None:
+                raise ValueError("hand_model: given without hands; expected a hands section it describes")
+            for side in SIDES:
+                n, m = len(self.hands[side].joints), len(self.hand_model.actuators)
+                if n != m:
+                    raise ValueError(f"hand_model.actuators: {m} names for the {n} joints of hands.{side}.joints; "
+                                     f"expected one name per joint, in that order")
         return self
 
     @field_validator("limits")

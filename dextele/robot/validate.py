@@ -151,6 +151,8 @@ def check_against_urdf(file: Path, d: RobotDescriptor, info: UrdfInfo) -> None:
                                            f"a joint of the {side} hand")
                 seen[m.joint] = f"{field}.joint"
         _check_mimic(fail, d, info)
+        if d.hand_model is not None:
+            _check_hand_model(fail, file, d, info)
 
     for joint, (lo, hi) in d.limits.items():
         field = f"limits.{joint}"
@@ -170,6 +172,21 @@ def check_against_urdf(file: Path, d: RobotDescriptor, info: UrdfInfo) -> None:
     for i, cap in enumerate(d.collision.capsules):
         check_link(f"collision.capsules[{i}].link", cap.link)
     _check_rate_limits(fail, d, info)
+
+
+def _check_hand_model(fail, file: Path, d: RobotDescriptor, info: UrdfInfo) -> None:
+    """The hand model's pre-shape lies within both hands' joint limits and its force model file exists."""
+    hm = d.hand_model
+    for name, value in hm.preshape.items():
+        for side in SIDES:
+            joint = d.hands[side].joints[hm.actuators.index(name)]
+            lo, hi = d.limits.get(joint, info.limits[joint])
+            if not lo <= value <= hi:
+                fail(f"hand_model.preshape.{name}", f"{value} is outside the range [{lo}, {hi}] of {joint!r}; "
+                                                    f"expected a value within it")
+    if hm.force_model is not None and not (file.parent / hm.force_model).is_file():
+        fail("hand_model.force_model", f"{hm.force_model!r} does not exist; expected a file written by "
+                                       f"'dextele grasp fit', relative to {file.parent}")
 
 
 #: how far a mimic joint driven over its source's whole range may pass its own URDF limits, as a fraction of

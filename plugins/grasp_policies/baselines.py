@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from dextele import hookimpl
-from dextele.grasp.policy import GRIP, GraspPolicy, HandSpec
+from dextele.grasp.policy import GraspPolicy, HandSpec
 
 
 class PositionPolicy(GraspPolicy):
@@ -26,7 +26,7 @@ class FixedThresholdPolicy(GraspPolicy):
 
     Starting from the measured angles at first contact, every gripping finger's command advances by
     ``speed * dt`` per cycle until that finger's reading is at or above the threshold; from then on the
-    finger's command is frozen. ``thumb_rotate`` follows the operator.
+    finger's command is frozen. The non-gripping actuators (a thumb's rotation) follow the operator.
 
     Args:
         hand: The hand facts.
@@ -45,18 +45,19 @@ class FixedThresholdPolicy(GraspPolicy):
     def reset(self, target_force: np.ndarray) -> None:
         """Set the threshold and start closing."""
         target = np.asarray(target_force, dtype=float)
-        self._threshold = np.full(6, self.threshold_g) if self.threshold_g is not None else target
-        self._done = ~GRIP.copy()
+        self._threshold = np.full(self.hand.n, self.threshold_g) if self.threshold_g is not None else target
+        self._done = ~self.hand.grip
         self._theta = None
 
     def step(self, theta1_prior, theta2, force):
         """Advance unfinished fingers; freeze those at the threshold."""
         if self._theta is None:
             self._theta = np.array(theta2, dtype=float)
-        self._done |= GRIP & (np.asarray(force) >= self._threshold)
-        advance = GRIP & ~self._done
+        grip = self.hand.grip
+        self._done |= grip & (np.asarray(force) >= self._threshold)
+        advance = grip & ~self._done
         self._theta = np.where(advance, self._theta + self.speed * self.hand.dt, self._theta)
-        self._theta = np.where(GRIP, self._theta, theta1_prior)
+        self._theta = np.where(grip, self._theta, theta1_prior)
         return self.hand.clip(self._theta)
 
 

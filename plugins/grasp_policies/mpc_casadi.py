@@ -23,7 +23,7 @@ import numpy as np
 from dextele import hookimpl
 from dextele.errors import require
 from dextele.grasp.forcemodel import SmoothForceModel, load_force_models
-from dextele.grasp.policy import GRIP, GraspPolicy, HandSpec
+from dextele.grasp.policy import GraspPolicy, HandSpec
 
 FORCE_SCALE_G = 100.0
 
@@ -50,9 +50,9 @@ class MPCCasadiPolicy(GraspPolicy):
                  mu: float = 1.0, rate: float = 1.0, bias_gain: float = 0.1):
         super().__init__(hand)
         ca = require("casadi", "grasp")
-        self.model = model if model is not None else load_force_models(model_path).smooth
+        self.model = model if model is not None else load_force_models(model_path, hand).smooth
         self.H, self.bias_gain = horizon, bias_gain
-        idx = np.flatnonzero(GRIP)
+        idx = np.flatnonzero(hand.grip)
         self._idx = idx
         n = len(idx)
         X = ca.SX.sym("x", n, horizon)
@@ -81,12 +81,12 @@ class MPCCasadiPolicy(GraspPolicy):
         self._lbx = np.tile(hand.lower[idx], horizon)
         self._ubx = np.tile(hand.upper[idx], horizon)
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        self.reset(np.where(GRIP, 0.0, np.nan))
+        self.reset(hand.target(0.0))
 
     def reset(self, target_force: np.ndarray) -> None:
         """Set the target; forget the previous solution and the model-error estimate."""
         self.target = np.nan_to_num(np.asarray(target_force, dtype=float))
-        self.bias = np.zeros(6)
+        self.bias = np.zeros(self.hand.n)
         self._last: Optional[np.ndarray] = None
         self._warm: Optional[np.ndarray] = None
         self.failures = 0

@@ -32,7 +32,7 @@ import numpy as np
 
 from dextele import hookimpl
 from dextele.grasp.forcemodel import RFForceModel, load_force_models
-from dextele.grasp.policy import GRIP, GraspPolicy, HandSpec
+from dextele.grasp.policy import GraspPolicy, HandSpec
 
 FORCE_SCALE_G = 100.0
 
@@ -61,19 +61,20 @@ class MPCRFPolicy(GraspPolicy):
                  lam: float = 0.05, lr: float = 0.02, iters: int = 3, fd_step: float = 0.02,
                  eps: float = 10.0, bias_gain: float = 0.1, warm_start: bool = True):
         super().__init__(hand)
-        self.model = model if model is not None else load_force_models(model_path).rf
+        self.model = model if model is not None else load_force_models(model_path, hand).rf
         self.lam, self.lr, self.iters, self.h = lam, lr, iters, fd_step
         self.eps, self.bias_gain, self.warm_start = eps, bias_gain, warm_start
-        self._idx = np.flatnonzero(GRIP)
-        self._offsets = np.zeros((3, 6))
-        self._offsets[1, GRIP] = fd_step
-        self._offsets[2, GRIP] = -fd_step
-        self.reset(np.where(GRIP, 0.0, np.nan))
+        grip = hand.grip
+        self._idx = np.flatnonzero(grip)
+        self._offsets = np.zeros((3, hand.n))
+        self._offsets[1, grip] = fd_step
+        self._offsets[2, grip] = -fd_step
+        self.reset(hand.target(0.0))
 
     def reset(self, target_force: np.ndarray) -> None:
         """Set the target; forget the previous solution and the model-error estimate."""
         self.target = np.nan_to_num(np.asarray(target_force, dtype=float))
-        self.bias = np.zeros(6)
+        self.bias = np.zeros(self.hand.n)
         self._theta: Optional[np.ndarray] = None
         self._last_pred: Optional[np.ndarray] = None
 
@@ -82,19 +83,19 @@ class MPCRFPolicy(GraspPolicy):
         """Loss, its finite-difference gradient and the predicted forces, from one batched predict.
 
         Args:
-            theta1: [6] command [rad].
-            theta1_prior: [6] operator command [rad].
-            theta2: [6] measured angles [rad].
-            target: [6] force the model should predict [g].
+            theta1: [A] command [rad].
+            theta1_prior: [A] operator command [rad].
+            theta2: [A] measured angles [rad].
+            target: [A] force the model should predict [g].
 
         Returns:
-            ``(L, dL/dtheta1 [6] (zero off the gripping fingers), M(theta1, theta2) [6])``.
+            ``(L, dL/dtheta1 [A] (zero off the gripping fingers), M(theta1, theta2) [A])``.
         """
-        batch = theta1 + self._offsets                                      # [3, 6]
+        batch = theta1 + self._offsets                                      # [3, A]
         pred = self.model.predict(batch, theta2)
         # per-finger loss terms: finger i's prediction depends on its own command only
         per_finger = ((pred - target) / FORCE_SCALE_G) ** 2 + self.lam * (batch - theta1_prior) ** 2
-        per_finger[:, ~GRIP] = 0.0
+        per_finger[:, ~self.hand.grip] = 0.0
         grad = (per_finger[1] - per_finger[2]) / (2 * self.h)
         return float(per_finger[0].sum()), grad, pred[0]
 
@@ -107,14 +108,14 @@ class MPCRFPolicy(GraspPolicy):
             self.bias += self.bias_gain * (force - pred_now - self.bias)
         target = self.target - self.bias
         x = self._theta.copy() if (self._theta is not None and self.warm_start) else theta1_prior.copy()
-        m, v = np.zeros(6), np.zeros(6)
+        m, v = np.zeros(self.hand.n), np.zeros(self.hand.n)
         b1, b2 = 0.9, 0.999
         for t in range(1, self.iters + 1):
             _, g, _ = self.loss_and_grad(x, theta1_prior, theta2, target)
             m = b1 * m + (1 - b1) * g
             v = b2 * v + (1 - b2) * g * g
             x = x - self.lr * (m / (1 - b1 ** t)) / (np.sqrt(v / (1 - b2 ** t)) + self.eps)
-            x = self.hand.clip(np.where(GRIP, x, theta1_prior))
+            x = self.hand.clip(np.where(self.hand.grip, x, theta1_prior))
         self._theta = x
         return x.copy()
 

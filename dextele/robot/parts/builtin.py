@@ -156,6 +156,21 @@ def build_yaml(facts: RobotFacts) -> str:
         lines += [f"  {side}:", f"    joints: [{', '.join(ih.actuated_joints(side))}]", "    fingers:"]
         for finger, ff in ih.finger_frames(side).items():
             lines.append(f"      {finger}: {{base: {ff['base']}, middle: {ff['middle']}, tip: {ff['tip']}}}")
+    hm = ih.HAND_MODEL
+    gp = {**hm["grasp_pose"], "rotation_rpy": ih.grasp_rotation_rpy()}
+    lines += ["", "# The hand model the grasp simulation, the force model and the grasp policies use (both hands):",
+              "# actuator names in hands.<side>.joints order, the gripping (force-controlled) ones, the approach",
+              "# pre-shape [rad], the drivers' force limit [g] and lever arm [m] (reading = torque / lever / g),",
+              "# the servo stiffness (limit reached this far [rad] beyond the measured angle), where the grasp",
+              "# scene holds the hand [m, rad] and the fitted force model (dextele grasp collect + fit).",
+              "hand_model:", f"  name: {hm['name']}", f"  actuators: [{', '.join(hm['actuators'])}]",
+              f"  grip: [{', '.join(hm['grip'])}]",
+              "  preshape: {" + ", ".join(f"{k}: {fmt(v)}" for k, v in hm["preshape"].items()) + "}",
+              f"  force_limit_g: {fmt(hm['force_limit_g'])}", f"  force_lever_m: {fmt(hm['force_lever_m'])}",
+              f"  squeeze_at_limit_rad: {fmt(hm['squeeze_at_limit_rad'])}",
+              "  grasp_pose: {" + ", ".join(f"{k}: {_flow(v) if isinstance(v, tuple) else fmt(v)}"
+                                           for k, v in gp.items()) + "}",
+              "  force_model: force_model.pkl"]
     lines += ["", "# The safe pose [rad]: arms hanging relaxed beside the torso, elbows slightly bent, hands open",
               "# (hand joints at 0). Joints not listed are 0."]
     entries = [f"  {joint}: {fmt(value)}" for side in SIDES for joint, value in facts.neutral[side].items()]

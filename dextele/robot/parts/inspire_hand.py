@@ -294,3 +294,29 @@ def _hand_frame_in_base(side: str) -> np.ndarray:
 
 #: Per side, [3, 3] the human-hand-aligned frame in the hand base frame (see :func:`_hand_frame_in_base`).
 R_BASE_HAND = {side: _hand_frame_in_base(side) for side in SIDES}
+
+#: The hand model every robot carrying this hand declares (robot.yaml ``hand_model``): the drivers' force
+#: limit and lever arm, the grasp simulation's servo stiffness, the approach pre-shape (thumb turned to
+#: oppose the fingers) and where the grasp scene holds the hand: the base's mounting face 18 mm behind the
+#: palm face, the object centre 150 mm along the fingers, the table 55 mm below the base origin.
+HAND_MODEL = {
+    "name": "inspire-rh56",
+    "actuators": ACTUATORS,
+    "grip": ACTUATORS[:5],
+    "preshape": {"thumb_rotate": 1.1},
+    "force_limit_g": 1000.0,
+    "force_lever_m": 0.05,
+    "squeeze_at_limit_rad": 0.5,
+    "grasp_pose": {"palm_offset": 0.018, "reach": 0.15, "table": 0.055},
+}
+
+
+def grasp_rotation_rpy() -> tuple[float, float, float]:
+    """``hand_model.grasp_pose.rotation_rpy``: the grasp scene holds the right hand with its base frame's -y
+    (the fingers' mounting direction) level and its palm normal (-x) horizontal, so the knuckle line's 5.4 deg
+    tilt against the base shows as this turn of the hand frame from the upright pose [rad]."""
+    from dextele.geometry import matrix_to_rpy
+
+    R_scene_hand0 = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # upright: see dextele.grasp.hand
+    R_scene_base = np.diag([-1.0, 1.0, -1.0])                                           # pi about y
+    return tuple(float(v) for v in matrix_to_rpy(R_scene_hand0.T @ R_scene_base @ R_BASE_HAND["right"]))

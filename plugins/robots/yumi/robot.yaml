@@ -43,6 +43,22 @@ hands:
       ring: {base: R_ring_proximal, middle: R_ring_intermediate, tip: R_ring_tip}
       pinky: {base: R_pinky_proximal, middle: R_pinky_intermediate, tip: R_pinky_tip}
 
+# The hand model the grasp simulation, the force model and the grasp policies use (both hands):
+# actuator names in hands.<side>.joints order, the gripping (force-controlled) ones, the approach
+# pre-shape [rad], the drivers' force limit [g] and lever arm [m] (reading = torque / lever / g),
+# the servo stiffness (limit reached this far [rad] beyond the measured angle), where the grasp
+# scene holds the hand [m, rad] and the fitted force model (dextele grasp collect + fit).
+hand_model:
+  name: inspire-rh56
+  actuators: [pinky, ring, middle, index, thumb_bend, thumb_rotate]
+  grip: [pinky, ring, middle, index, thumb_bend]
+  preshape: {thumb_rotate: 1.1}
+  force_limit_g: 1000
+  force_lever_m: 0.05
+  squeeze_at_limit_rad: 0.5
+  grasp_pose: {palm_offset: 0.018, reach: 0.15, table: 0.055, rotation_rpy: [-0.00022542901, -0.0020719561, 0.09417718]}
+  force_model: force_model.pkl
+
 # The safe pose [rad]: arms hanging relaxed beside the torso, elbows slightly bent, hands open
 # (hand joints at 0). Joints not listed are 0.
 neutral:
