@@ -34,7 +34,7 @@ hands:
       middle: {base: r_middle_prox, middle: r_middle_dist, tip: r_middle_tip}
 
 # The hand model for grasping: every actuator grips; a force reading is the joint torque over a 6 cm lever
-# (in grams), up to 1500 g; the grasp scene stands the object 4 mm in front of the palm face, 12.5 cm along the
+# (in grams), up to 1500 g; the grasp scene stands the object 4 mm in front of the palm face, 11 cm along the
 # fingers from the wrist, on a table 5 cm below the base origin. force_model.pkl was fitted to this hand with
 # `dextele grasp collect --robot-path examples/robots --robot threefinger` and `dextele grasp fit`.
 hand_model:
@@ -44,7 +44,8 @@ hand_model:
   force_limit_g: 1500
   force_lever_m: 0.06
   squeeze_at_limit_rad: 0.5
-  grasp_pose: {palm_offset: 0.004, reach: 0.125, table: 0.05}
+  grasp_pose: {palm_offset: 0.004, reach: 0.11, table: 0.05}
+  force_model: force_model.pkl
 
 # Arms hanging, elbows a little bent.
 neutral:
