@@ -1,8 +1,9 @@
 """Plugin discovery: built-ins from ``registry.yaml``, entry points, and robot folders on a path.
 
 Three sources, one mechanism. Every source ends up as a pluggy plugin registered with the same
-:mod:`dextele.hookspecs`; the registry then calls each hook implementation once and records what it
-contributed under which origin:
+:mod:`dextele.hookspecs`; the registry checks that every ``@hookimpl`` names a hook (pluggy's
+``check_pending``), then calls each hook once per plugin through pluggy's hook caller (a
+``subset_hook_caller`` holding that plugin alone) and records what it contributed under which origin:
 
 * ``builtin`` -- the modules listed under ``modules:`` in ``registry.yaml``;
 * ``entry point <distribution>`` -- objects in the entry-point group ``dextele``;
@@ -34,7 +35,7 @@ from typing import Any, Iterable
 import pluggy
 import yaml
 
-from dextele import hookspecs
+from dextele import hookimpl, hookspecs
 from dextele.errors import DescriptorError, PluginError, first_line
 
 ENTRY_POINT_GROUP = "dextele"
@@ -120,7 +121,7 @@ class _RobotPathPlugin:
     def __init__(self, dirs: list[Path]):
         self._dirs = dirs
 
-    @pluggy.HookimplMarker("dextele")
+    @hookimpl
     def dextele_robot_dirs(self) -> list[Path]:
         return self._dirs
 
@@ -268,6 +269,15 @@ def _distribution_of(ep: importlib.metadata.EntryPoint) -> str:
     return dist.name if dist is not None else ep.value.split(":")[0]
 
 
+@dataclass(frozen=True)
+class _Source:
+    """A registered plugin, where it came from and the name that switches it off."""
+
+    plugin: Any
+    origin: str
+    switch_name: str
+
+
 def build_registry(robot_paths: Iterable[os.PathLike | str] = (), *, use_env: bool = True) -> Registry:
     """Load every plugin and collect what it contributes.
 
@@ -285,14 +295,15 @@ def build_registry(robot_paths: Iterable[os.PathLike | str] = (), *, use_env: bo
     """
     pm = pluggy.PluginManager("dextele")
     pm.add_hookspecs(hookspecs)
-    origins: dict[int, str] = {}
-    switch_names: dict[int, str] = {}
+    sources: list[_Source] = []
     off = disabled_plugins()
 
     def register(obj: Any, name: str, origin: str, switch_name: str) -> None:
-        pm.register(obj, name=name)
-        origins[id(obj)] = origin
-        switch_names[id(obj)] = switch_name
+        try:
+            pm.register(obj, name=name)
+        except pluggy.PluginValidationError as exc:  # a hook implemented with parameters its spec lacks
+            raise PluginError(f"{origin}: {' '.join(str(exc).split())}; {_switch_off_hint(switch_name)}") from None
+        sources.append(_Source(obj, origin, switch_name))
 
     for module_name in read_registry().get("modules", []):
         if module_name in off:
@@ -315,8 +326,6 @@ def build_registry(robot_paths: Iterable[os.PathLike | str] = (), *, use_env: bo
                               f"{_switch_off_hint(dist)}") from exc
         register(obj, f"ep:{dist}:{ep.name}", f"entry point {dist}", dist)
 
-    _check_hook_names(pm, origins, switch_names)
-
     paths = [Path(p) for p in robot_paths]
     if use_env:
         paths += [Path(p) for p in os.environ.get(ROBOT_PATH_ENV, "").split(os.pathsep) if p]
@@ -324,42 +333,44 @@ def build_registry(robot_paths: Iterable[os.PathLike | str] = (), *, use_env: bo
         dirs = robot_dirs_under(root)
         register(_RobotPathPlugin(dirs), f"path:{root}", f"path {Path(root).expanduser().resolve()}", Path(root).name)
 
+    _check_pending(pm, sources)
+
     registry = Registry()
     for kind, hook_name in _HOOK_OF_KIND.items():
-        hook = getattr(pm.hook, hook_name)
-        for impl in reversed(hook.get_hookimpls()):  # registration order
-            origin = origins[id(impl.plugin)]
+        for source in sources:
+            # one call per plugin through pluggy's hook caller, so each result is attributed to its origin
+            others = [s.plugin for s in sources if s is not source]
             try:
-                result = impl.function() or ()
+                results = pm.subset_hook_caller(hook_name, remove_plugins=others)()
+                result = results[0] if results else ()
                 items = [(None, Path(f)) for f in result] if kind == "robot" else list(dict(result).items())
             except Exception as exc:  # a hook that raises or returns the wrong type
-                raise PluginError(f"{origin}: {hook_name} failed: {first_line(exc)}; "
-                                  f"{_switch_off_hint(switch_names[id(impl.plugin)])}") from exc
+                raise PluginError(f"{source.origin}: {hook_name} failed: {first_line(exc)}; "
+                                  f"{_switch_off_hint(source.switch_name)}") from exc
             for name, value in items:
                 if kind == "robot":
                     name = _robot_name(value, off)
                 if name is not None and name not in off:
-                    registry.add(PluginInfo(kind, name, origin, value))
+                    registry.add(PluginInfo(kind, name, source.origin, value))
     return registry
 
 
-def _check_hook_names(pm: pluggy.PluginManager, origins: dict[int, str], switch_names: dict[int, str]) -> None:
-    """Refuse a plugin whose ``@hookimpl`` names no DexTele hook (a misspelt hook would otherwise be silently
-    ignored: the plugin loads and provides nothing)."""
+def _check_pending(pm: pluggy.PluginManager, sources: list[_Source]) -> None:
+    """Refuse a plugin whose ``@hookimpl`` names no DexTele hook (pluggy's ``check_pending``; a misspelt hook
+    would otherwise be silently ignored: the plugin loads and provides nothing), naming the wrong hook and the
+    closest real one."""
     import difflib
 
-    hooks = sorted(name for name in dir(hookspecs) if name.startswith("dextele_"))
     try:
         pm.check_pending()
     except pluggy.PluginValidationError as exc:
-        plugin = exc.plugin
-        wrong = sorted(name for name in dir(plugin) if name.startswith("dextele_") and name not in hooks
-                       and callable(getattr(plugin, name)))
-        name = wrong[0] if wrong else "?"
-        close = difflib.get_close_matches(name, hooks, n=1)
-        raise PluginError(f"{origins.get(id(plugin), 'a plugin')}: @hookimpl {name!r} is not a DexTele hook; "
+        source = next(s for s in sources if s.plugin is exc.plugin)
+        hooks = sorted(name for name, caller in vars(pm.hook).items() if caller.has_spec())
+        wrong = sorted(caller.name for caller in pm.get_hookcallers(exc.plugin) or () if not caller.has_spec())
+        close = difflib.get_close_matches(wrong[0], hooks, n=1)
+        raise PluginError(f"{source.origin}: @hookimpl {wrong[0]!r} is not a DexTele hook; "
                           f"{f'did you mean {close[0]!r}? ' if close else ''}expected one of {', '.join(hooks)}; "
-                          f"{_switch_off_hint(switch_names.get(id(plugin), '?'))}") from None
+                          f"{_switch_off_hint(source.switch_name)}") from None
 
 
 def _robot_name(folder: Path, off: frozenset[str]) -> str | None:

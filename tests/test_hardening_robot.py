@@ -496,6 +496,23 @@ def test_plugin_hook_that_raises_names_the_switch(plugin_env, monkeypatch):
     assert _cli("plugins")[0] == 0
 
 
+def test_plugin_hook_with_parameters_its_spec_lacks_names_the_switch(plugin_env):
+    """pluggy refuses the implementation when the plugin is registered; the registry says which plugin and how to
+    switch it off, in one line."""
+    _distribution(plugin_env, "argy", '''
+        from dextele import hookimpl
+
+        @hookimpl
+        def dextele_grasp_policies(hand):
+            return {}
+        ''')
+    code, output = _cli("plugins")
+    assert code == 2 and output.count("\n") == 1, output
+    assert output.startswith("Error: entry point dextele-argy: "), output
+    assert "dextele_grasp_policies(hand) Argument(s) {'hand'} are declared in the hookimpl" in output, output
+    assert output.endswith("; to run without it, set DEXTELE_DISABLE_PLUGINS=dextele-argy\n"), output
+
+
 def test_unreadable_robot_folder_and_invalid_robot_can_be_switched_off(plugin_env, tmp_path, monkeypatch):
     from dextele.errors import PluginError
     from dextele.plugins import build_registry
