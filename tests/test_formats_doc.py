@@ -58,9 +58,9 @@ def test_landmark_keys(tmp_path):
 
 def test_checkpoint_keys():
     torch = pytest.importorskip("torch")
-    from dextele.retarget.checkpoint import bundled_checkpoint
+    from dextele.robot import load_robot
 
-    state = torch.load(bundled_checkpoint("yumi.pt"), map_location="cpu", weights_only=True)
+    state = torch.load(load_robot("yumi").checkpoint_path("sag-gcn"), map_location="cpu", weights_only=True)
     assert table_keys("Retargeting checkpoint") == set(state)
 
 

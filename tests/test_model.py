@@ -4,8 +4,6 @@ autograd and finite differences) and to the weights, the bundled checkpoints, th
 kept between calls, graphs with isolated nodes or no edges."""
 
 import math
-from importlib import resources
-from pathlib import Path
 
 import pytest
 import torch
@@ -114,10 +112,6 @@ def _freeze(*mods):
         m.eval()
 
 
-def _bundled(name):
-    return Path(str(resources.files("dextele").joinpath("data", "checkpoints", f"{name}.pt")))
-
-
 # ---- tests --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("frozen", [False, True])
 def test_modules_match_reference_at_batch_1_and_in_batches(tiny, frames, frozen):
@@ -144,7 +138,7 @@ def test_bundled_checkpoints_give_the_reference_outputs(robot, frames):
     what the per-edge reference gives with them, on real frames."""
     r = load_robot(robot)
     kin = kinematics_of(r)
-    state = load_checkpoint(_bundled(robot), kin, "sag-gcn")
+    state = load_checkpoint(r.checkpoint_path("sag-gcn"), kin, "sag-gcn")  # the one its robot.yaml names
     graph = robot_graph(kin)
     enc, dec = _build(graph, torch.as_tensor(r.neutral, dtype=torch.float32), **state["config"])
     for mod, key in ((enc, "encoder"), (dec, "decoder")):

@@ -112,7 +112,9 @@ def test_hand_described_once():
 @pytest.mark.parametrize("name", NAMES)
 def test_folder_has_exactly_the_fixed_file_list(name):
     folder = _repo_robots_dir() / name
-    assert sorted(p.name for p in folder.iterdir()) == sorted(["robot.yaml", URDF_FILE[name], "README.md", "preview.png"])
+    checkpoints = list(builtin.builtin_checkpoints(name).values())
+    assert sorted(p.name for p in folder.iterdir()) == sorted(["robot.yaml", URDF_FILE[name], "README.md", "preview.png",
+                                                                *checkpoints])
     png = (folder / "preview.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     width, height = struct.unpack(">II", png[16:24])

@@ -85,8 +85,8 @@ def robot_files(robot) -> tuple[tuple[str, bytes], ...]:
 
 
 def checkpoint_path(method: str, robot, checkpoint) -> Path | None:
-    """The checkpoint a method will load for ``robot``: ``checkpoint`` if given, else the bundled one of a
-    learned method (None for a method without checkpoints, or a robot without a bundled one)."""
+    """The checkpoint a method will load for ``robot``: ``checkpoint`` if given, else the one the robot ships
+    for a learned method (None for a method without checkpoints, or a robot that ships none for it)."""
     from dextele.retarget.api import trainable_methods
 
     learned = trainable_methods()
@@ -94,7 +94,7 @@ def checkpoint_path(method: str, robot, checkpoint) -> Path | None:
         return None
     if checkpoint is not None and not Path(checkpoint).is_file():
         raise InputError(f"--checkpoint: {checkpoint}: no such file; expected a checkpoint from 'dextele train'")
-    path = learned[method].resolve_checkpoint(robot.name, checkpoint)
+    path = learned[method].resolve_checkpoint(robot, checkpoint)
     return None if path is None else Path(path)
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -45,14 +44,6 @@ def kinematic_hash(kin) -> str:
         "capsules": [c.model_dump() for c in kin.robot.collision_capsules],  # what the loss uses
     }
     return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()
-
-
-def bundled_checkpoint(name: str) -> Path | None:
-    """The checkpoint file ``name`` shipped in ``dextele/data/checkpoints/``, if any (a method names its
-    files: :meth:`~dextele.retarget.latent.LatentRetargeter.checkpoint_file`, e.g. ``yumi.pt`` for sag-gcn,
-    ``yumi-nlo.pt`` for nlo)."""
-    path = Path(str(resources.files("dextele").joinpath("data", "checkpoints", name)))
-    return path if path.is_file() else None
 
 
 def save_checkpoint(path, state: dict) -> None:

@@ -1,7 +1,7 @@
 """Encoder–decoder retargeting (SAG-GCN, NLO) and its inference.
 
 :class:`LatentRetargeter` is shared by SAG-GCN and the NLO baseline; a subclass is one method and owns its
-architecture, loss terms, weights, checkpoint file name and option defaults.
+architecture, loss terms, weights and option defaults.
 
 **SAG-GCN v2 inference** (``refine="gauss-newton"``, the default for sag-gcn): the encoder–decoder maps
 each frame to a pose in one pass (amortised), and :class:`~dextele.retarget.refine.GaussNewtonRefiner`
@@ -23,9 +23,10 @@ terms are masked out; fingers only need the hand points, so a hand whose arm is 
 fingers) and its joints are held at the robot's neutral pose (``robot.neutral``) in the method's output;
 the motion limiter then holds the part's last command instead.
 
-Without a checkpoint (a robot never trained for) the encoder and decoder are initialised with seed 0; the
-decoder starts at the neutral pose, and the refinement (v2) or latent optimisation with more iterations
-(``untrained_iters``, v1) moves the robot.
+A robot ships its trained checkpoints in its own folder, named per method in ``robot.yaml``'s
+``checkpoints:`` (:meth:`LatentRetargeter.resolve_checkpoint`). Without a checkpoint (a robot never trained
+for) the encoder and decoder are initialised with seed 0; the decoder starts at the neutral pose, and the
+refinement (v2) or latent optimisation with more iterations (``untrained_iters``, v1) moves the robot.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from dextele.errors import MotionError, RetargetError
 from dextele.motion.mapping import HumanLengths
 from dextele.progress import advance
 from dextele.retarget.base import Retargeter
-from dextele.retarget.checkpoint import bundled_checkpoint, load_checkpoint
+from dextele.retarget.checkpoint import load_checkpoint
 from dextele.retarget.graphs import human_graphs, robot_graph
 from dextele.retarget.limiter import MotionLimits, velocity_bounds
 from dextele.retarget.losses import NLO_WEIGHTS, SAG_WEIGHTS, RetargetLoss, make_targets, weighted_total
@@ -77,13 +78,13 @@ DEFAULTS = {
 
 class LatentRetargeter(Retargeter):
     """Encoder–decoder retargeting with latent optimisation. A subclass is one method: it owns its
-    architecture, loss terms and weights, checkpoint file name and option defaults; shared code (training,
-    checkpoints, the CLI) asks the class, never its name.
+    architecture, loss terms, weights and option defaults; shared code (training, checkpoints, the CLI) asks
+    the class, never its name.
 
     Args:
         robot: The robot.
-        checkpoint: A checkpoint path; default the bundled one for this robot, else an untrained model
-            (``False``: untrained even when a checkpoint is bundled).
+        checkpoint: A checkpoint path; default the one the robot ships for this method (``robot.yaml``'s
+            ``checkpoints:``), else an untrained model (``False``: untrained even when the robot ships one).
         **options: Any key of :data:`DEFAULTS`.
     """
 
@@ -95,17 +96,13 @@ class LatentRetargeter(Retargeter):
     option_defaults: dict = {}  # this method's values for keys of DEFAULTS
 
     @classmethod
-    def checkpoint_file(cls, robot_name: str) -> str:
-        """File name of this method's checkpoint for a robot (bundled ones in ``dextele/data/checkpoints``)."""
-        return f"{robot_name}-{cls.name}.pt"
-
-    @classmethod
-    def resolve_checkpoint(cls, robot_name: str, checkpoint=None):
+    def resolve_checkpoint(cls, robot, checkpoint=None):
         """The checkpoint a retargeter of this method loads: ``checkpoint`` when given, None for ``False``
-        (explicitly untrained, what a robot without a checkpoint gets), else the bundled one, if any."""
+        (explicitly untrained), else the one the robot ships for this method (``robot.yaml``'s
+        ``checkpoints:``), None when it ships none (an untrained model)."""
         if checkpoint is False:
             return None
-        return checkpoint if checkpoint is not None else bundled_checkpoint(cls.checkpoint_file(robot_name))
+        return checkpoint if checkpoint is not None else robot.checkpoint_path(cls.name)
 
     @classmethod
     def build_networks(cls, robot, config: dict, collision: bool = True):
@@ -129,7 +126,7 @@ class LatentRetargeter(Retargeter):
         super().__init__(robot, checkpoint=checkpoint, **options)
         self.cfg = DEFAULTS | self.option_defaults | options
         self.kin = kinematics_of(robot)
-        path = self.resolve_checkpoint(robot.name, checkpoint)
+        path = self.resolve_checkpoint(robot, checkpoint)
         state = load_checkpoint(path, self.kin, self.name) if path is not None else None
         self.checkpoint_path = path
         self.trained = state is not None
@@ -473,10 +470,6 @@ class SAGGCNRetargeter(LatentRetargeter):
     architecture = (SAGEncoder, SAGDecoder)
     weights = SAG_WEIGHTS
     refine_weights = SAG_WEIGHTS | {"ori": 300.0, "norm": 100.0, "shoulder": 300.0}
-
-    @classmethod
-    def checkpoint_file(cls, robot_name: str) -> str:
-        return f"{robot_name}.pt"  # the project's main method: the robot's checkpoint
 
     @staticmethod
     def loss_terms(loss, q, tg, seq=None, prev=None, state=None) -> dict:

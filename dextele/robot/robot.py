@@ -64,6 +64,15 @@ class Robot:
         """Absolute path of the URDF."""
         return (self.folder / self.descriptor.urdf).resolve()
 
+    def checkpoint_path(self, method: str) -> Path | None:
+        """The checkpoint this robot ships for a retargeting method (``robot.yaml``'s ``checkpoints:``), or None.
+
+        Args:
+            method: A registered retargeting method's name (``"sag-gcn"``).
+        """
+        file = self.descriptor.checkpoints.get(method)
+        return None if file is None else (self.folder / file).resolve()
+
     @cached_property
     def mimic(self) -> list[MimicSpec]:
         """Effective mimic couplings of both hands (descriptor's list, or the URDF's tags)."""
@@ -197,6 +206,12 @@ def load_descriptor(path: Path | str) -> Robot:
     urdf_path = (path.parent / descriptor.urdf).resolve()
     if not urdf_path.is_file():
         raise DescriptorError(f"{path}: urdf: {descriptor.urdf!r} does not exist; expected a path relative to {path.parent}")
+    for method, file in descriptor.checkpoints.items():
+        target = (path.parent / file).resolve()
+        if not target.is_relative_to(path.parent) or not target.is_file():
+            problem = "lies outside the robot folder" if target.is_file() else "does not exist"
+            raise DescriptorError(f"{path}: checkpoints.{method}: {file!r} {problem}; expected a checkpoint file "
+                                  f"inside {path.parent} (written by 'dextele train --method {method} -o FILE')")
     info = UrdfInfo(urdf_path)
     check_against_urdf(path, descriptor, info)
     return Robot(descriptor, path, info)

@@ -177,6 +177,11 @@ class RobotDescriptor(_Strict):
     collision: CollisionSpec = Field(default_factory=CollisionSpec)
     max_velocity: RateLimits = Field(default_factory=RateLimits)
     max_acceleration: RateLimits = Field(default_factory=RateLimits)
+    checkpoints: dict[str, str] = Field(
+        default_factory=dict,
+        description="the robot's own retargeting checkpoints: method name ('sag-gcn', 'nlo') -> a .pt file "
+        "relative to the robot folder, loaded when no --checkpoint is given",
+    )
 
     @model_validator(mode="after")
     def _both_sides(self) -> "RobotDescriptor":

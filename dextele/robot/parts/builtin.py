@@ -169,7 +169,15 @@ def build_yaml(facts: RobotFacts) -> str:
             lines.append(f"    - {{link: {link}, a: {_flow(a)}, b: {_flow(e)}, radius: {fmt(r)}, group: {side}_arm}}")
         for link, a, e, r in ih.collision_capsules(side):
             lines.append(f"    - {{link: {link}, a: {_flow(a)}, b: {_flow(e)}, radius: {fmt(r)}, group: {side}_hand}}")
+    lines += ["", "# Retargeting checkpoints shipped in this folder, per method (trained with the commands in",
+              "# docs/retargeting.md); without an entry a method starts from an untrained model.",
+              "checkpoints:"] + [f"  {method}: {file}" for method, file in builtin_checkpoints(facts.name).items()]
     return "\n".join(lines) + "\n"
+
+
+def builtin_checkpoints(name: str) -> dict[str, str]:
+    """Method name -> checkpoint file (in the robot's folder) of a built-in robot."""
+    return {"sag-gcn": f"{name}.pt", "nlo": f"{name}-nlo.pt"}
 
 
 # --------------------------------------------------------------------------------------------------

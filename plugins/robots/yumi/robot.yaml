@@ -105,3 +105,9 @@ collision:
     - {link: R_ring_intermediate, a: [0, 0, 0], b: [-0.002, 0.04, -0.004], radius: 0.008, group: right_hand}
     - {link: R_pinky_proximal, a: [0, 0, 0], b: [-0.0024229, 0.032041, -0.001], radius: 0.0085, group: right_hand}
     - {link: R_pinky_intermediate, a: [0, 0, 0], b: [-0.002, 0.032, -0.004], radius: 0.008, group: right_hand}
+
+# Retargeting checkpoints shipped in this folder, per method (trained with the commands in
+# docs/retargeting.md); without an entry a method starts from an untrained model.
+checkpoints:
+  sag-gcn: yumi.pt
+  nlo: yumi-nlo.pt
