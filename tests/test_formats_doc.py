@@ -66,7 +66,7 @@ def test_checkpoint_keys():
 
 def test_recorded_dataset_features():
     from dextele.record import layout
-    from dextele.robot.parts.inspire_hand import ACTUATORS
+    from dextele_plugins.robots.inspire_hand import ACTUATORS
 
     expected = set(layout.frame_features(["j"], list(ACTUATORS))) | set(layout.INDEX_FEATURES) | {layout.SCENE_KEY}
     assert table_keys("Recorded demonstrations") == expected

@@ -61,11 +61,21 @@ def test_only_command_modules_import_the_root_cli():
     assert not found, "\n".join(found)
 
 
+def test_core_imports_no_builtin_plugin_module():
+    """No module of ``dextele/`` imports ``dextele_plugins`` (the built-in robots, their generator and hand,
+    policies, backends): the core reaches built-ins through the registry, as it reaches a third party's."""
+    found = [f"{path.relative_to(ROOT)}:{line}: imports {name}" for module, path, tree in _modules()
+             for line, name in _imported(tree, module) if name.split(".")[0] == "dextele_plugins"]
+    assert not found, "\n".join(found)
+
+
 def test_layer_scan_sees_function_level_imports(tmp_path):
     """The scan is not fooled by an import inside a function (how the old demo reached grasp.cli)."""
     tree = ast.parse("def f():\n    from dextele.grasp.cli import simulate_one\n    from ..grasp import cli\n")
     names = [name for _, name in _imported(tree, "dextele.capture.teleop")]
     assert "dextele.grasp.cli" in names and "dextele.grasp.cli.simulate_one" in names
+    lazy = ast.parse("def f():\n    from dextele_plugins.robots import inspire_hand\n")
+    assert "dextele_plugins.robots.inspire_hand" in [name for _, name in _imported(lazy, "dextele.grasp.sim")]
     assert not _defines_command(tree)
     assert _defines_command(ast.parse("@grasp_group.command('sim')\ndef sim():\n    pass\n"))
 

@@ -13,8 +13,8 @@ from click.testing import CliRunner
 
 from dextele.robot import load_descriptor
 from dextele.robot.kinematics import kinematics_of
-from dextele.robot.parts import builtin
-from dextele.robot.parts import inspire_hand as ih
+from dextele_plugins.robots import generate as builtin
+from dextele_plugins.robots import inspire_hand as ih
 from dextele.robot.schema import SIDES
 
 NAMES = ("yumi", "unitree-h1", "rmc-da")
@@ -129,7 +129,7 @@ def test_generated_files_are_up_to_date(name):
     """Regenerating the URDF and robot.yaml from the facts gives the committed bytes."""
     for file, text in builtin.generated_files(name).items():
         assert (_repo_robots_dir() / name / file).read_text() == text, (
-            f"{name}/{file} is stale; run python -m dextele.robot.parts.builtin")
+            f"{name}/{file} is stale; run python -m dextele_plugins.robots.generate")
 
 
 def test_regenerate_check_mode_reports_stale_files(tmp_path):

@@ -1,11 +1,9 @@
-"""Robot parts described once and composed into the built-in robots' URDFs.
+"""Tools for describing a robot, for anyone writing a robot folder.
 
 - :mod:`dextele.robot.parts.urdf`: a small URDF composer (primitive shapes, joints, stable text).
-- :mod:`dextele.robot.parts.inspire_hand`: the Inspire RH56 hand (both sides), shared by every robot.
-- :mod:`dextele.robot.parts.builtin`: the built-in robots (arm chains, torsos, hand mounts) and the
-  command that regenerates their URDFs: ``python -m dextele.robot.parts.builtin [--check]``.
+- :mod:`dextele.robot.parts.preview`: the ``preview.png`` of a robot folder (MuJoCo renders).
+
+The built-in robots' own descriptions (their facts, the Inspire hand and the command that regenerates their
+files) live beside the robot folders, in :mod:`dextele_plugins.robots.generate` and
+:mod:`dextele_plugins.robots.inspire_hand`.
 """
-
-from dextele.robot.parts.inspire_hand import inspire_hand_urdf
-
-__all__ = ["inspire_hand_urdf"]
