@@ -192,26 +192,35 @@ def robots_show(name, robot_paths, as_json) -> None:
                 f"{f} {v['base']}/{v['middle']}/{v['tip']}" for f, v in fingers.items()))
     if summary["mimic"]:
         click.echo(f"  mimic: {len(summary['mimic'])} coupled joints")
+    if summary["checkpoints"]:
+        click.echo("  checkpoints: " + ", ".join(f"{m} {p}" for m, p in summary["checkpoints"].items()))
 
 
 @robots_group.command("validate")
 @click.argument("path", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def robots_validate(path, as_json) -> None:
-    """Validate a robot folder or robot.yaml against its URDF, and that the URDF's meshes resolve
-    (exit 0 'ok: NAME', exit 2 with the error)."""
+    """Validate a robot folder or robot.yaml against its URDF, that the URDF's meshes resolve and that every
+    checkpoint it ships fits its kinematics (exit 0 'ok: NAME', exit 2 with the error)."""
+    from dextele.errors import CheckpointError
+    from dextele.retarget.checkpoint import load_checkpoint
     from dextele.robot import load_descriptor
     from dextele.robot.kinematics import kinematics_of
     from dextele.robot.urdf_file import check_meshes
 
     robot = load_descriptor(path)
     check_meshes(robot.urdf_path, robot.folder)
-    kinematics_of(robot)
+    kin = kinematics_of(robot)
+    for method in robot.descriptor.checkpoints:
+        try:
+            load_checkpoint(robot.checkpoint_path(method), kin, method)
+        except CheckpointError as exc:
+            raise CheckpointError(f"{robot.yaml_path}: checkpoints.{method}: {exc}") from None
     if as_json:
         summary = robot.summary()
         echo_json({"name": robot.name, "valid": True, "folder": summary["folder"], "urdf": summary["urdf"],
                    "dof": summary["dof"], "mimic": len(summary["mimic"]),
-                   "collision_capsules": summary["collision_capsules"]})
+                   "collision_capsules": summary["collision_capsules"], "checkpoints": sorted(summary["checkpoints"])})
         return
     click.echo(f"ok: {robot.name}")
 

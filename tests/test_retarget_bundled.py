@@ -2,6 +2,7 @@
 robot.yaml; the built-in ones load for their robots (same kinematics), and a robot folder a user writes
 ships its own the same way."""
 
+import json
 import shutil
 
 import pytest
@@ -35,12 +36,20 @@ def _with_checkpoints(folder, checkpoints):
     return folder
 
 
-def test_a_robot_folder_ships_its_own_checkpoint(tmp_path, twoarm_dir):
+@pytest.fixture(scope="module")
+def twoarm_checkpoint(tmp_path_factory, twoarm_dir):
+    """A sag-gcn checkpoint trained (one step) for the two-arm fixture robot."""
+    path = tmp_path_factory.mktemp("ckpt") / "model.pt"
+    train(load_descriptor(twoarm_dir), SAGGCNRetargeter, synthetic_corpus(5, 0), path, epochs=1, batch=2, window=4,
+          hidden=8, latent=4, progress=False, max_steps_per_epoch=1)
+    return path
+
+
+def test_a_robot_folder_ships_its_own_checkpoint(tmp_path, twoarm_dir, twoarm_checkpoint):
     """A checkpoint trained for a user's robot and named in its robot.yaml is what make_retargeter loads
     without a path; without the entry the same robot gets the untrained model."""
     folder = shutil.copytree(twoarm_dir, tmp_path / "twoarm")
-    train(load_descriptor(folder), SAGGCNRetargeter, synthetic_corpus(5, 0), folder / "model.pt", epochs=1, batch=2,
-          window=4, hidden=8, latent=4, progress=False, max_steps_per_epoch=1)
+    shutil.copy(twoarm_checkpoint, folder / "model.pt")
     untrained = make_retargeter("sag-gcn", load_descriptor(folder))
     robot = load_descriptor(_with_checkpoints(folder, {"sag-gcn": "model.pt"}))
     assert robot.checkpoint_path("sag-gcn") == folder / "model.pt" and robot.checkpoint_path("nlo") is None
@@ -63,3 +72,22 @@ def test_missing_checkpoint_file_is_one_line(tmp_path, twoarm_dir):
     _with_checkpoints(folder, {"nlo": "../outside.pt"})
     with pytest.raises(DescriptorError, match=r"checkpoints\.nlo: '\.\./outside\.pt' lies outside the robot folder"):
         load_descriptor(folder)
+
+
+def test_robots_validate_loads_every_checkpoint_the_folder_ships(tmp_path, twoarm_dir, twoarm_checkpoint):
+    """``robots validate`` reports the shipped checkpoints, and refuses one that does not fit the robot (here
+    a sag-gcn checkpoint named as the nlo one) in one line naming robot.yaml, the entry and the problem."""
+    from click.testing import CliRunner
+
+    from dextele.cli import cli
+
+    folder = shutil.copytree(twoarm_dir, tmp_path / "twoarm")
+    shutil.copy(twoarm_checkpoint, folder / "model.pt")
+    _with_checkpoints(folder, {"sag-gcn": "model.pt"})
+    ok = CliRunner().invoke(cli, ["robots", "validate", str(folder), "--json"])
+    assert ok.exit_code == 0 and json.loads(ok.output)["checkpoints"] == ["sag-gcn"], ok.output
+    _with_checkpoints(folder, {"nlo": "model.pt"})
+    bad = CliRunner().invoke(cli, ["robots", "validate", str(folder)])
+    assert bad.exit_code == 2 and bad.output.count("\n") == 1, bad.output
+    assert bad.output.startswith(f"Error: {folder / 'robot.yaml'}: checkpoints.nlo: {folder / 'model.pt'}: method: "
+                                 f"checkpoint holds 'sag-gcn'; expected 'nlo'"), bad.output

@@ -155,7 +155,7 @@ class Robot:
         return "torso"
 
     def summary(self) -> dict:
-        """A JSON-ready summary: DOF per part, joints with limits, frames."""
+        """A JSON-ready summary: DOF per part, joints with limits, frames, the checkpoints it ships."""
         d = self.descriptor
         parts = {part: d.actuated_joints[s] for part, s in d.joint_slices().items()}
         lim = dict(zip(d.actuated_joints, self.limits.tolist()))
@@ -178,6 +178,7 @@ class Robot:
                 if d.hands else None,
             },
             "collision_capsules": len(self.collision_capsules),
+            "checkpoints": {method: str(self.checkpoint_path(method)) for method in d.checkpoints},
         }
 
 
