@@ -98,7 +98,8 @@ def retarget_motion(motion: Motion, robot: Robot | str, method: str | None = Non
             ``defaults.retarget_method``).
         stream: Frame by frame with ``step()`` (the live path) instead of the offline ``retarget()``.
         limit: The motion limiter (on by default; off is for research only).
-        checkpoint: Model checkpoint of a learned method (None: the robot's bundled one, if any).
+        checkpoint: Model checkpoint of a learned method (None: the one the robot ships in its ``robot.yaml``
+            ``checkpoints:``, if any).
         options: The method's own options.
 
     Returns:

@@ -24,7 +24,7 @@ class Retargeter(abc.ABC):
     Attributes:
         name: The name users select the method by (``--method``).
         uses_checkpoint: True for a learned method: its constructor takes ``checkpoint`` (a model file;
-            None: the method's bundled one for the robot, if any).
+            None: the one the robot ships for the method in its ``robot.yaml`` ``checkpoints:``, if any).
     """
 
     name: str = ""

@@ -112,7 +112,7 @@ def format_metrics(m: dict) -> str:
 @robot_path_option
 @click.option("--method", default=None, help="Retargeting method (default from registry.yaml: sag-gcn; also ik, nlo).")
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
-              help="Model checkpoint (default: the bundled one for this robot, if any).")
+              help="Model checkpoint (default: the one the robot ships for the method, in its robot.yaml).")
 @click.option("--stream", is_flag=True, help="Retarget frame by frame with step() (as live teleoperation does).")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Trajectory file (.npz).")
 @click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads.")
@@ -172,7 +172,7 @@ def print_table(table: dict) -> None:
 @axes_option
 @click.option("--method", "methods", multiple=True, help="Methods to compare (repeatable; default all registered).")
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
-              help="Checkpoint for a learned method (default: the bundled ones).")
+              help="Checkpoint for a learned method (default: the ones the robot ships, in its robot.yaml).")
 @click.option("--clips", default=4, show_default=True, help="Held-out synthetic clips when --data is omitted.")
 @click.option("--seconds", default=8.0, show_default=True, help="Length of each held-out clip [s].")
 @click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads.")
