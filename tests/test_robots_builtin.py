@@ -13,8 +13,8 @@ from click.testing import CliRunner
 
 from dextele.robot import load_descriptor
 from dextele.robot.kinematics import kinematics_of
-from dextele.robot.parts import builtin
-from dextele.robot.parts import inspire_hand as ih
+from dextele_plugins.robots import generate as builtin
+from dextele_plugins.robots import inspire_hand as ih
 from dextele.robot.schema import SIDES
 
 NAMES = ("yumi", "unitree-h1", "rmc-da")
@@ -112,7 +112,9 @@ def test_hand_described_once():
 @pytest.mark.parametrize("name", NAMES)
 def test_folder_has_exactly_the_fixed_file_list(name):
     folder = _repo_robots_dir() / name
-    assert sorted(p.name for p in folder.iterdir()) == sorted(["robot.yaml", URDF_FILE[name], "README.md", "preview.png", "force_model.pkl"])
+    checkpoints = list(builtin.builtin_checkpoints(name).values())
+    assert sorted(p.name for p in folder.iterdir()) == sorted(["robot.yaml", URDF_FILE[name], "README.md", "preview.png",
+                                                                "force_model.pkl", *checkpoints])
     png = (folder / "preview.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     width, height = struct.unpack(">II", png[16:24])
@@ -127,7 +129,7 @@ def test_generated_files_are_up_to_date(name):
     """Regenerating the URDF and robot.yaml from the facts gives the committed bytes."""
     for file, text in builtin.generated_files(name).items():
         assert (_repo_robots_dir() / name / file).read_text() == text, (
-            f"{name}/{file} is stale; run python -m dextele.robot.parts.builtin")
+            f"{name}/{file} is stale; run python -m dextele_plugins.robots.generate")
 
 
 def test_regenerate_check_mode_reports_stale_files(tmp_path):
