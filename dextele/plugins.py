@@ -205,7 +205,7 @@ class Registry:
         The base passes a plugin only the options it declares, e.g. ``model_path`` only to a policy with
         ``uses_force_model``::
 
-            policy = get_registry().create("grasp_policy", "mpc-rf", hand=hand_spec(0.025), model_path=None)
+            policy = get_registry().create("grasp_policy", "mpc-rf", hand=grasp_hand("yumi").spec(0.025))
 
         Raises:
             PluginError: an unknown name, a class that does not subclass the kind's base, or an option the

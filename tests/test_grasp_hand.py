@@ -126,3 +126,11 @@ def test_a_bad_hand_model_is_one_line(tmp_path, edit, message):
 def test_a_robot_without_a_hand_model_cannot_grasp(tmp_path, twoarm):
     with pytest.raises(HandModelError, match=r"twoarm/robot.yaml: hand_model: missing"):
         GraspHand(twoarm, "right")
+
+
+def test_the_example_urdf_is_what_its_script_writes():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, str(EXAMPLE / "make_urdf.py"), "--check"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr

@@ -143,14 +143,16 @@ def retarget_cmd(motion_path, axes, robot_name, robot_paths, method, checkpoint,
     metrics = trajectory_metrics(motion, robot, q, raw)
     Trajectory(robot=robot.name, method=method, fps=float(motion.fps), joint_names=robot.descriptor.actuated_joints,
                q=q, metrics=metrics).save(output)
+    used = getattr(getattr(rt, "method", rt), "checkpoint_path", None)   # a learned method's file (None: untrained)
     summary = {"output": str(output), "robot": robot.name, "method": method, "frames": int(motion.T),
                "joints": int(q.shape[1]), "seconds": seconds, "mode": "stream" if stream else "offline",
-               "metrics": metrics}
+               "checkpoint": str(used) if used is not None else None, "metrics": metrics}
     if as_json:
         echo_json(summary)
         return
     click.echo(f"{method} -> {robot.name}: {motion.T} frames, {q.shape[1]} joints, {seconds:.2f} s "
-               f"({summary['mode']}); wrote {output}")
+               f"({summary['mode']}{', checkpoint ' + summary['checkpoint'] if used is not None else ''}); "
+               f"wrote {output}")
     click.echo("  " + format_metrics(metrics))
     click.echo("  " + format_safety(metrics["safety"]))
 

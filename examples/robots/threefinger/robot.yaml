@@ -51,3 +51,8 @@ hand_model:
 neutral:
   l_elbow: -0.3
   r_elbow: -0.3
+
+# The SAG-GCN model trained for this robot from synthetic human motion only:
+# dextele train --robot examples/robots/threefinger -o examples/robots/threefinger/threefinger.pt --epochs 12 --steps-per-epoch 60 --hidden 48
+checkpoints:
+  sag-gcn: threefinger.pt
