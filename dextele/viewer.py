@@ -435,8 +435,8 @@ class Viewer:
             q: [N] actuated joint values [rad | m] (``robot.descriptor.actuated_joints`` order).
             human: The human at this frame: a :class:`Skeleton` (already in the robot frame), a one-frame
                 :class:`~dextele.motion.Motion` (mapped here), or None (no skeleton).
-            info: Figures to list, ``{label: value}``; the key ``hand_force`` ([6] grasp force readings [g],
-                Inspire actuator order) is drawn as spheres on the right-hand fingertips instead.
+            info: Figures to list, ``{label: value}``; the key ``hand_force`` ([A] grasp force readings [g],
+                the hand model's actuator order) is drawn as spheres on the right-hand fingertips instead.
         """
         q = np.asarray(q, dtype=float)
         if q.shape != (self.kin.n,):

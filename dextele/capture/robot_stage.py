@@ -32,7 +32,7 @@ class GraspStage(Stage):
     """``q_retarget`` -> ``q_command``: the robot's hands under the grasp policy, in the robot's own scene.
 
     Args:
-        robot: The robot (Inspire hands).
+        robot: The robot (its robot.yaml declares both hands and a ``hand_model``).
         policy_name: Grasp policy (kind ``grasp_policy``).
         vlm_name: VLM backend (kind ``vlm_backend``; None: the registry default).
         object_name: Catalog object in front of each grasping hand (None: the catalog's first).

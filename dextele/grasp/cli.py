@@ -176,7 +176,7 @@ def fit_cmd(data_path, output, trees, max_depth, seed, as_json) -> None:
 
 
 @grasp_group.command("scene")
-@click.option("--robot", required=True, help="Robot name (dextele robots list) or robot folder; Inspire hands.")
+@click.option("--robot", required=True, help="Robot name (dextele robots list) or robot folder whose robot.yaml declares a hand_model.")
 @robot_path_option
 @click.option("--policy", "policy_name", default=None, help="Grasp policy (default: registry.yaml defaults).")
 @click.option("--objects", "object_names", default=None, help="Comma-separated object ids (default: all).")

@@ -3,11 +3,11 @@
 The script is what an operator does, as commands of the robot's joints at the loop's frame rate: from the
 neutral pose each arm reaches a pre-grasp pose beside the object (:attr:`ScriptTiming.approach`, in the
 table frame: behind the palm and towards the wrist), coming down from up to :attr:`ScriptTiming.hover_m`
-above it when the straight way would take a finger into the table. It turns the thumb part of the way into
-opposition, approaches the object, turns the thumb the rest of the way, closes the hand over ``close_s`` to
-the operator's grasp posture (drawn per trial, as in ``dextele grasp sim``: by itself it squeezes too hard
-or too softly), lifts ``lift_m``, holds, puts the object down, opens the hand (the thumb turning back out of
-opposition), waits for the fingers to clear the object and backs away.
+above it when the straight way would take a finger into the table. It turns the hand part of the way into
+its pre-shape (an Inspire's thumb rotating into opposition), approaches the object, turns it the rest of the
+way, closes the hand over ``close_s`` to the operator's grasp posture (drawn per trial, as in ``dextele grasp
+sim``: by itself it squeezes too hard or too softly), lifts ``lift_m``, holds, puts the object down, opens the
+hand back to the neutral pose, waits for the fingers to clear the object and backs away.
 Arm waypoints are solved by damped least squares on the robot's kinematics
 (:class:`dextele.grasp.robot_scene.ArmIK`) and joined by minimum-jerk segments in joint space; every command
 then passes through the robot's motion limiter (:class:`dextele.retarget.limiter.MotionLimiter`), as in the
@@ -37,7 +37,7 @@ from dextele.grasp.trial import TrialConfig, sample_setup
 class ScriptTiming:
     """Durations of the script's phases [s] (``<phase>_s``, in the order of :func:`script`), the lift height
     ``lift_m`` [m], the pre-grasp offset ``approach`` (x, y, z in the right hand's table frame, mirrored for
-    the left) [m], the highest hover ``hover_m`` [m], and ``thumb_early``: the fraction of the thumb's turn
+    the left) [m], the highest hover ``hover_m`` [m], and ``thumb_early``: the fraction of the pre-shape's turn
     done before the approach."""
 
     settle_s: float = 0.3
