@@ -91,3 +91,15 @@ def test_robots_validate_loads_every_checkpoint_the_folder_ships(tmp_path, twoar
     assert bad.exit_code == 2 and bad.output.count("\n") == 1, bad.output
     assert bad.output.startswith(f"Error: {folder / 'robot.yaml'}: checkpoints.nlo: {folder / 'model.pt'}: method: "
                                  f"checkpoint holds 'sag-gcn'; expected 'nlo'"), bad.output
+
+
+def test_batch_setup_resolves_the_robots_checkpoint_given_or_none():
+    """What a batch worker gets: the robot's own file, a given one, or none for ``checkpoint=False`` (untrained)
+    and for a method without checkpoints."""
+    from dextele.batch.context import checkpoint_path
+
+    yumi = load_robot("yumi")
+    assert checkpoint_path("sag-gcn", yumi, None) == yumi.folder / "yumi.pt"
+    assert checkpoint_path("sag-gcn", yumi, False) is None
+    assert checkpoint_path("nlo", yumi, str(yumi.folder / "yumi-nlo.pt")) == yumi.folder / "yumi-nlo.pt"
+    assert checkpoint_path("ik", yumi, None) is None

@@ -86,13 +86,14 @@ def robot_files(robot) -> tuple[tuple[str, bytes], ...]:
 
 def checkpoint_path(method: str, robot, checkpoint) -> Path | None:
     """The checkpoint a method will load for ``robot``: ``checkpoint`` if given, else the one the robot ships
-    for a learned method (None for a method without checkpoints, or a robot that ships none for it)."""
+    for a learned method (None for a method without checkpoints, a robot that ships none for it, or
+    ``checkpoint=False``: explicitly untrained)."""
     from dextele.retarget.api import trainable_methods
 
     learned = trainable_methods()
     if method not in learned:
         return None
-    if checkpoint is not None and not Path(checkpoint).is_file():
+    if checkpoint not in (None, False) and not Path(checkpoint).is_file():
         raise InputError(f"--checkpoint: {checkpoint}: no such file; expected a checkpoint from 'dextele train'")
     path = learned[method].resolve_checkpoint(robot, checkpoint)
     return None if path is None else Path(path)
