@@ -72,7 +72,7 @@ class GraspHand:
         if d.hand_model is None or not d.hands:
             raise HandModelError(
                 f"{self.robot.yaml_path}: hand_model: missing; the grasp tools need a robot whose robot.yaml "
-                f"declares its hands and a hand_model (docs/robots.md, \"The hand model\")")
+                f"declares its hands and a hand_model (docs/adding-a-robot.md, \"Grasp with its hands\")")
         if self.side not in ("left", "right"):
             raise HandModelError(f"side: {self.side!r}; expected 'left' or 'right'")
 
