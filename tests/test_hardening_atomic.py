@@ -36,7 +36,9 @@ WRITE = {  # kind -> code writing VERSION to TARGET (in the child and here)
               "from importlib import resources\n"
               "save_motion(load_motion(resources.files('dextele') / 'data' / 'sample_motion.npz'), TARGET)",
     "forcemodel": "import dataclasses\nfrom dextele.grasp.forcemodel import load_force_models\n"
-                  "dataclasses.replace(load_force_models(), meta={'version': VERSION}).save(TARGET)",
+                  "from dextele.grasp.hand import grasp_hand\n"
+                  "models = load_force_models(None, grasp_hand().spec(0.025))\n"
+                  "dataclasses.replace(models, meta={'version': VERSION}).save(TARGET)",
     "checkpoint": "import torch\nfrom dextele.retarget.checkpoint import save_checkpoint\n"
                   "save_checkpoint(TARGET, {'version': VERSION, 'w': torch.rand(BIG // 4)})",
 }
