@@ -82,3 +82,48 @@ def test_objects_stay_on_their_tables_and_arms_track(yumi, plans, scene):
         assert not scene.contacts(side).any()
     # position servos with gravity compensation: the arms settle on the command
     np.testing.assert_allclose(scene.q()[arms], q[arms], atol=5e-3)
+
+
+def test_a_five_joint_arm_lifts_its_hand_straight_up_without_turning_it():
+    """H1's arm has five joints: the plan chooses a grasp pose from which the script's lift (a straight line in
+    joint space to the plan's lift configuration) raises the hand 5 cm without turning it."""
+    from pinocchio import log3
+
+    from dextele.grasp.robot_scene import ArmIK
+
+    h1 = load_robot("unitree-h1")
+    for side in ("left", "right"):
+        plan = plan_grasp(h1, side, seeds=2)
+        ik = ArmIK(h1, side)
+        assert len(ik.arm) == 5
+        assert plan.up_error_deg < 1.0 and plan.lift_turn_deg < 1.0
+        p0, R0, _ = ik.pose(plan.q_grasp)
+        for s in (0.25, 0.5, 0.75, 1.0):
+            p, R, _ = ik.pose(plan.q_grasp + s * (plan.q_lift - plan.q_grasp))
+            np.testing.assert_allclose(p - p0, [0.0, 0.0, s * plan.lift_m], atol=3e-3)
+            assert np.degrees(np.linalg.norm(log3(R @ R0.T))) < 1.0
+
+
+def test_the_hand_firmware_ramps_a_new_command_in_over_the_frame(yumi, plans, scene, monkeypatch):
+    """The operator closing the fingers in free air at 3 % of their range per 25 ms frame (an operator's
+    closing ramp at its fastest): each command stepped in at once, the servos' readings jump to about
+    90 g (a paper cup's damage force) in the first physics step of every frame; ramped in over the frame
+    (the hand's firmware), they stay near the 35 g it takes to move the fingers that fast."""
+    from dextele.grasp import robot_scene
+
+    hand = GraspHand(yumi, "right")
+    fingers = hand.grip & (np.diff(hand.limits, axis=1)[:, 0] > 1.0)     # the four fingers, not the thumb
+    index = scene.index["right"][fingers]
+    step = 0.03 * np.diff(hand.limits, axis=1)[fingers, 0]
+    peaks = {}
+    for ramp in (False, True):
+        monkeypatch.setattr(robot_scene, "HAND_COMMAND_RAMP", ramp)
+        scene.reset()
+        q = yumi.neutral.copy()
+        forces = []
+        for _ in range(8):
+            q[index] += step
+            forces.append(scene.step(q, 12)["right"][:, fingers])
+        peaks[ramp] = np.concatenate(forces[4:]).max()
+        np.testing.assert_allclose(scene.angles("right")[fingers], q[index], atol=0.03)   # both follow
+    assert peaks[False] > 85.0 and peaks[True] < 50.0

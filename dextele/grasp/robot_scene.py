@@ -40,6 +40,7 @@ SIDES = ("left", "right")
 ARM_KP = 800.0         # [N m/rad] arm joint position servo
 ARM_KV = 40.0          # [N m s/rad]
 ARM_ARMATURE = 0.05    # [kg m^2] reflected rotor inertia of an arm joint (keeps the stiff servo stable)
+HAND_COMMAND_RAMP = True       # the hands' firmware ramps each position command in over the frame
 ROLLING_FRICTION_M = 0.01      # [m] object-table rolling friction: an object stands where it was put
 # Contact bits (type, affinity): hands touch tables and objects, objects touch each other, the floor and the
 # hands; an object and its table touch through an explicit pair that adds rolling friction. The floor
@@ -97,6 +98,10 @@ class HandPlan:
         T_root_base: [4, 4] the hand base at ``q_grasp`` in the robot root frame.
         up_error_deg: Angle between the hand's table-up axis at ``q_grasp`` and the world's z [deg]
             (0 for arms with enough joints; an arm of fewer than six joints may not reach exactly).
+        q_lift: [N] the configuration planned with ``q_grasp`` that lifts the hand ``lift_m`` straight up.
+        lift_m: The planned lift [m].
+        lift_turn_deg: How far the hand turns between ``q_grasp`` and ``q_lift`` [deg] (0 for arms of six
+            joints or more; a five-joint arm's grasp pose is chosen so that it stays small).
     """
 
     side: str
@@ -104,6 +109,9 @@ class HandPlan:
     T_root_table: np.ndarray
     T_root_base: np.ndarray
     up_error_deg: float
+    q_lift: np.ndarray
+    lift_m: float
+    lift_turn_deg: float
 
 
 class ArmIK:
@@ -141,25 +149,13 @@ class ArmIK:
             ``(q [N], cost)``.
         """
         q = np.array(q0, dtype=float)
-        q[self.arm] = np.clip(q[self.arm], self.limits[:, 0], self.limits[:, 1])
-        lam = damping
-        r, Jr = residual(*self.pose(q), q[self.arm])
-        cost = float(r @ r)
-        for _ in range(iterations):
-            H = Jr.T @ Jr
-            step = np.linalg.solve(H + lam * (np.diag(np.diag(H)) + np.eye(len(self.arm))), -Jr.T @ r)
-            trial = q.copy()
-            trial[self.arm] = np.clip(q[self.arm] + step, self.limits[:, 0], self.limits[:, 1])
-            r_t, J_t = residual(*self.pose(trial), trial[self.arm])
-            cost_t = float(r_t @ r_t)
-            if cost_t < cost:
-                q, r, Jr, cost, lam = trial, r_t, J_t, cost_t, max(lam / 3, 1e-7)
-                if np.linalg.norm(step) < 1e-9:
-                    break
-            else:
-                lam *= 4
-                if lam > 1e6:
-                    break
+
+        def stacked(x):
+            q[self.arm] = x
+            return residual(*self.pose(q), x)
+
+        x, cost = levenberg_marquardt(stacked, q[self.arm], self.limits, iterations, damping)
+        q[self.arm] = x
         return q, cost
 
     def reach(self, q0: np.ndarray, p_target: np.ndarray, R_target: np.ndarray, up_in_base: np.ndarray,
@@ -181,6 +177,39 @@ class ArmIK:
         return self.solve(q0, residual)[0]
 
 
+def levenberg_marquardt(residual, x0: np.ndarray, limits: np.ndarray, iterations: int = 200,
+                        damping: float = 1e-3) -> tuple[np.ndarray, float]:
+    """Minimise ``|residual(x)|^2`` from ``x0`` [n] within ``limits`` [n, 2] (damped least squares, steps
+    clipped into the limits).
+
+    Args:
+        residual: ``x [n] -> (r [m], dr/dx [m, n])``.
+
+    Returns:
+        ``(x [n], cost)``.
+    """
+    lo, hi = limits[:, 0], limits[:, 1]
+    x = np.clip(np.array(x0, dtype=float), lo, hi)
+    lam = damping
+    r, Jr = residual(x)
+    cost = float(r @ r)
+    for _ in range(iterations):
+        H = Jr.T @ Jr
+        step = np.linalg.solve(H + lam * (np.diag(np.diag(H)) + np.eye(len(x))), -Jr.T @ r)
+        trial = np.clip(x + step, lo, hi)
+        r_t, J_t = residual(trial)
+        cost_t = float(r_t @ r_t)
+        if cost_t < cost:
+            x, r, Jr, cost, lam = trial, r_t, J_t, cost_t, max(lam / 3, 1e-7)
+            if np.linalg.norm(step) < 1e-9:
+                break
+        else:
+            lam *= 4
+            if lam > 1e6:
+                break
+    return x, cost
+
+
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
@@ -188,27 +217,37 @@ def _skew(v: np.ndarray) -> np.ndarray:
 _PLANS: dict = {}
 
 
-def plan_grasp(robot, side: str, seeds: int = 12, rng_seed: int = 0) -> HandPlan:
-    """Choose where the ``side`` hand grasps, in front of the robot within the arm's reach.
+def plan_grasp(robot, side: str, seeds: int = 12, rng_seed: int = 0, lift_m: float = 0.05) -> HandPlan:
+    """Choose where the ``side`` hand grasps, in front of the robot within the arm's reach, and how it lifts.
 
     The grasp pose keeps the hand's table-up axis vertical (so the object stands upright under the hand as
     in the free-hand scene), the palm facing the robot's midline (fingers forward, thumb up, the way a
     person reaches for a bottle), the hand base near a point ahead of and below the shoulder (55 % and
     35 % of the arm's length, at the shoulder's width), and every arm joint out of the outer 20 % of its
-    range (room to approach and lift from there). Damped least squares from the neutral pose and
-    from ``seeds`` random configurations; the best is kept.
+    range (room to approach and lift from there). It is solved together with the lift: a second
+    configuration with the hand ``lift_m`` higher and turned as little as possible. An arm of six joints
+    or more lifts without turning from any grasp pose; a five-joint arm (H1's) can move the hand straight
+    up without turning it only from some poses, and the joint solve trades a little of the soft goals
+    (the nominal point, the palm's direction) for one of those. Damped least squares on both
+    configurations from the neutral pose and from ``seeds`` random configurations; the best is kept.
 
     Returns:
         The plan; :attr:`HandPlan.T_root_table` is levelled (z up) even when the arm cannot hold the hand
-        exactly level. Plans are kept per robot file, side and seeds (the same in every call).
+        exactly level. Plans are kept per robot file, side, seeds and lift (the same in every call).
     """
-    key = (str(robot.yaml_path), str(robot.urdf_path), side, seeds, rng_seed)
+    key = (str(robot.yaml_path), str(robot.urdf_path), side, seeds, rng_seed, lift_m)
     if key not in _PLANS:
-        _PLANS[key] = _plan_grasp(robot, side, seeds, rng_seed)
+        _PLANS[key] = _plan_grasp(robot, side, seeds, rng_seed, lift_m)
     return _PLANS[key]
 
 
-def _plan_grasp(robot, side: str, seeds: int, rng_seed: int) -> HandPlan:
+LIFT_WEIGHT = 100.0  # plan_grasp: weight of the lift's position [m] and turn [rad] errors
+LIFT_SAMPLES = (0.5, 1.0)   # plan_grasp: fractions of the lift where they are weighed
+
+
+def _plan_grasp(robot, side: str, seeds: int, rng_seed: int, lift_m: float) -> HandPlan:
+    from pinocchio import log3
+
     ik = ArmIK(robot, side)
     q_neutral = robot.neutral.copy()
     d = robot.descriptor
@@ -221,32 +260,55 @@ def _plan_grasp(robot, side: str, seeds: int, rng_seed: int) -> HandPlan:
     up_in_base = T_tb[:3, :3].T @ np.array([0.0, 0.0, 1.0])                  # the table's z in the base frame
     palm_in_base = hand.R_base_hand @ PALM_NORMAL_IN_HAND[side]             # the palm normal in the base frame
     inward = np.array([0.0, 1.0 if side == "right" else -1.0, 0.0])
+    rise = np.array([0.0, 0.0, lift_m])
 
     mid, half = ik.limits.mean(axis=1), np.diff(ik.limits, axis=1)[:, 0] / 2
+    n = len(ik.arm)
+    q = q_neutral.copy()
 
-    def residual(p, R, J, q_arm):
+    def residual(x):
+        """x = [q_grasp arm joints, q_lift arm joints]."""
+        q_arm, q_up = x[:n], x[n:]
+        q[ik.arm] = q_arm
+        p, R, J = ik.pose(q)
         up, palm = R @ up_in_base, R @ palm_in_base
         # keep every joint out of the outer 20 % of its range: room to lift and approach from there
         excess = np.abs(q_arm - mid) - 0.8 * half
         margin = np.where(excess > 0, excess / half, 0.0)
         dmargin = np.where(excess > 0, np.sign(q_arm - mid) / half, 0.0)
-        r = np.concatenate([10.0 * (up - [0.0, 0.0, 1.0]), 1.0 * (palm - inward), 3.0 * (p - p_nominal),
-                            0.02 * (q_arm - q_neutral[ik.arm]), 2.0 * margin])
-        Jr = np.vstack([10.0 * -_skew(up) @ J[3:], 1.0 * -_skew(palm) @ J[3:], 3.0 * J[:3],
-                        0.02 * np.eye(len(q_arm)), 2.0 * np.diag(dmargin)])
+        zero = np.zeros((3, n))
+        rows = [(10.0 * (up - [0.0, 0.0, 1.0]), 10.0 * -_skew(up) @ J[3:], zero),
+                (1.0 * (palm - inward), 1.0 * -_skew(palm) @ J[3:], zero),
+                (3.0 * (p - p_nominal), 3.0 * J[:3], zero),
+                (0.02 * (q_arm - q_neutral[ik.arm]), 0.02 * np.eye(n), np.zeros((n, n))),
+                (2.0 * margin, 2.0 * np.diag(dmargin), np.zeros((n, n)))]
+        # the lift as the script moves it (straight in joint space): at every LIFT_SAMPLES fraction s of the
+        # way the hand is s * lift_m higher and not turned (the turn's Jacobian to first order)
+        w = LIFT_WEIGHT
+        for s in LIFT_SAMPLES:
+            q[ik.arm] = q_arm + s * (q_up - q_arm)
+            p_s, R_s, J_s = ik.pose(q)
+            rows += [(w * (p_s - p - s * rise), w * ((1 - s) * J_s[:3] - J[:3]), w * s * J_s[:3]),
+                     (w * log3(R_s @ R.T), w * ((1 - s) * J_s[3:] - J[3:]), w * s * J_s[3:])]
+        r = np.concatenate([row[0] for row in rows])
+        Jr = np.vstack([np.hstack([row[1], row[2]]) for row in rows])
         return r, Jr
 
     rng = np.random.default_rng(rng_seed)
     best, best_cost = None, np.inf
     lo, hi = ik.limits[:, 0], ik.limits[:, 1]
+    limits = np.vstack([ik.limits, ik.limits])
     for k in range(seeds + 1):
-        q0 = q_neutral.copy()
+        x0 = np.tile(q_neutral[ik.arm], 2)
         if k:
-            q0[ik.arm] = rng.uniform(lo, hi)
-        q, cost = ik.solve(q0, residual)
+            x0[:n] = x0[n:] = rng.uniform(lo, hi)
+        x, cost = levenberg_marquardt(residual, x0, limits)
         if cost < best_cost:
-            best, best_cost = q, cost
-    p, R, _ = ik.pose(best)
+            best, best_cost = x, cost
+    q_grasp, q_lift = q_neutral.copy(), q_neutral.copy()
+    q_grasp[ik.arm], q_lift[ik.arm] = best[:n], best[n:]
+    p, R, _ = ik.pose(q_grasp)
+    R_lift = ik.pose(q_lift)[1]
     T_root_base = np.eye(4)
     T_root_base[:3, :3], T_root_base[:3, 3] = R, p
     T_raw = T_root_base @ np.linalg.inv(T_tb)
@@ -257,7 +319,8 @@ def _plan_grasp(robot, side: str, seeds: int, rng_seed: int) -> HandPlan:
     T_root_table[:3, :3] = np.column_stack([x, np.cross([0.0, 0.0, 1.0], x), [0.0, 0.0, 1.0]])
     T_root_table[:3, 3] = T_raw[:3, 3]
     up_error = float(np.degrees(np.arccos(np.clip((R @ up_in_base)[2], -1.0, 1.0))))
-    return HandPlan(side, best, T_root_table, T_root_base, up_error)
+    turn = float(np.degrees(np.linalg.norm(log3(R_lift @ R.T))))
+    return HandPlan(side, q_grasp, T_root_table, T_root_base, up_error, q_lift, lift_m, turn)
 
 
 # --------------------------------------------------------------------------------------------- the scene
@@ -432,16 +495,25 @@ class RobotGraspScene:
             self.data.ctrl[state.act] = q[state.index]
 
     def step(self, q: np.ndarray, n_steps: int) -> dict[str, np.ndarray]:
-        """Hold command ``q`` [N] (arm servos and hand actuators) for ``n_steps`` physics steps.
+        """Command ``q`` [N] (arm servos and hand actuators) for ``n_steps`` physics steps.
+
+        The hands' servo targets move from the previous command to ``q`` over the ``n_steps`` in equal
+        increments (:data:`HAND_COMMAND_RAMP`), as a hand's firmware, whose servo loop runs many times
+        per command, moves to each new position command; the arm servos take ``q`` at once.
 
         Returns:
             ``{side: [n_steps, A]}`` each hand's true force readings after every physics step [g].
         """
         q = np.asarray(q, dtype=float)
+        previous = self.command
         self.command = q.copy()
         self._set_ctrl(q)
         out = {side: np.empty((n_steps, len(state.act))) for side, state in self.hands.items()}
         for k in range(n_steps):
+            if HAND_COMMAND_RAMP:
+                s = (k + 1) / n_steps
+                for state in self.hands.values():
+                    self.data.ctrl[state.act] = previous[state.index] + s * (q[state.index] - previous[state.index])
             self.mujoco.mj_step(self.model, self.data)
             for side, state in self.hands.items():
                 out[side][k] = self.data.actuator_force[state.act]

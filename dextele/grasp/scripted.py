@@ -66,7 +66,9 @@ def _min_jerk(s: np.ndarray) -> np.ndarray:
 
 def waypoints(robot, plan: HandPlan, timing: ScriptTiming, obj=None) -> dict[str, np.ndarray]:
     """Arm configurations [N] of one hand's script: ``pre`` (beside the grasp, ``approach`` in the table
-    frame), ``grasp``, ``lift``, and ``hover``: when the straight way from the neutral pose to ``pre`` would
+    frame), ``grasp``, ``lift`` (``lift_m`` straight up, solved from the plan's own lift, so a plan made
+    for this lift height (:func:`plan_grasp` ``lift_m``) keeps a five-joint arm's hand from turning),
+    and ``hover``: when the straight way from the neutral pose to ``pre`` would
     take a finger into ``obj``'s table (default: a 20 cm table), the lowest of three heights up to
     ``hover_m`` above ``pre`` from which both legs of the way stay clear of it; else (or when none does,
     as for an arm that cannot keep the hand level that high) ``pre`` itself."""
@@ -78,7 +80,7 @@ def waypoints(robot, plan: HandPlan, timing: ScriptTiming, obj=None) -> dict[str
     up_in_base = ik.hand.T_scene_base[:3, :3].T @ up
     offset = plan.T_root_table[:3, :3] @ (np.asarray(timing.approach) * _MIRROR[plan.side])
     pre = ik.reach(plan.q_grasp, p + offset, R, up_in_base)
-    lift = ik.reach(plan.q_grasp, p + timing.lift_m * up, R, up_in_base)
+    lift = ik.reach(plan.q_lift, p + timing.lift_m * up, R, up_in_base)
     centre, half = table_box(obj) if obj is not None else (np.array([0.1, OBJECT_Y, -0.1]), np.full(3, 0.1))
     hover = pre
     if _sweeps_table(robot, plan, robot.neutral, pre, centre, half):
@@ -227,7 +229,7 @@ def run_scene_trial(robot, catalog: Catalog, objects: dict[str, str], policy_fac
     plans = dict(plans or {})
     for side in objects:
         if side not in plans:
-            plans[side] = plan_grasp(robot, side)
+            plans[side] = plan_grasp(robot, side, lift_m=timing.lift_m)
     grasp = {side: GraspHand(robot, side) for side in objects}
     setups = {side: sample_setup(catalog, objects[side], seed * 2 + (side == "right"), config, hand=grasp[side])
               for side in objects}
