@@ -9,9 +9,12 @@
 * **Hands**: each hand's actuated joints have the servos of the free-floating grasp scene
   (:mod:`dextele.grasp.sim`: the same stiffness, force limit, damping and force reading in grams), the
   couplings follow the URDF's ``<mimic>`` tags (MuJoCo joint equalities), and the hand's links collide
-  with the objects and tables through the URDF's ``<collision>`` geoms. Arm links do not collide.
+  with the objects and tables through the URDF's ``<collision>`` geoms. Arm links do not collide. Unlike
+  the free-hand scene, each new hand command is ramped in over the control frame (the hand's firmware,
+  :data:`HAND_COMMAND_RAMP`).
 * **Objects**: for each hand a table and a catalog object, placed where the hand reaches them
-  (:func:`plan_grasp`): the object stands relative to the hand exactly as it does in ``dextele grasp sim``
+  (:func:`plan_grasp`, solved with a lift that raises the hand without turning it): the object stands
+  relative to the hand exactly as it does in ``dextele grasp sim``
   (the right hand's scene, mirrored for the left hand), so the two simulations test the same grasp, one on
   a free wrist and one at the end of the robot's arm.
 
