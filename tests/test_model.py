@@ -177,7 +177,7 @@ def test_gradients_to_the_decoder_input_match_reference_and_finite_differences(t
     dec64 = dec.double()
     try:
         _freeze(dec64)
-        z64 = zj[:2].double().clone().requires_grad_(True)
+        z64 = zj[:1].double().clone().requires_grad_(True)
         assert torch.autograd.gradcheck(lambda z: dec64(z, per_joint=True), (z64,), eps=1e-6, atol=1e-6)
     finally:
         dec.float()

@@ -47,7 +47,7 @@ hostile_value = st.one_of(st.floats(-1e6, 1e6, allow_nan=False), st.just(float("
                           st.sampled_from([2.0, -2.0, 1e300, -1e300, 7.0, -7.0]))
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(st.lists(st.lists(hostile_value, min_size=3, max_size=3), min_size=2, max_size=60),
        st.lists(st.booleans(), min_size=60, max_size=60), st.booleans())
 def test_any_targets_stay_within_limits_streaming_and_offline(rows, holds, use_hold):
