@@ -127,3 +127,26 @@ def test_the_hand_firmware_ramps_a_new_command_in_over_the_frame(yumi, plans, sc
         peaks[ramp] = np.concatenate(forces[4:]).max()
         np.testing.assert_allclose(scene.angles("right")[fingers], q[index], atol=0.03)   # both follow
     assert peaks[False] > 85.0 and peaks[True] < 50.0
+
+
+def test_the_way_in_backs_away_when_a_finger_would_strike_the_table_edge():
+    """The example robot's thumb stands 8 cm out of the palm: coming up from a hanging arm it would pass the
+    table's edge within a link's radius, whatever the hover height, so the hover backs away from the table."""
+    from pathlib import Path
+
+    from dextele.grasp.robot_scene import table_box
+    from dextele.grasp.scripted import ScriptTiming, _sweeps_table, waypoints
+    from dextele.robot.kinematics import kinematics_of
+
+    robot = load_robot(Path(__file__).resolve().parents[1] / "examples" / "robots" / "threefinger")
+    plan = plan_grasp(robot, "right", seeds=2)
+    box = load_catalog().get("paper-box")
+    centre, half = table_box(box)
+    w = waypoints(robot, plan, ScriptTiming(), box)
+    assert _sweeps_table(robot, plan, robot.neutral, w["pre"], centre, half)        # the straight way is not clear
+    assert not _sweeps_table(robot, plan, robot.neutral, w["hover"], centre, half)  # both legs via the hover are
+    assert not _sweeps_table(robot, plan, w["hover"], w["pre"], centre, half)
+    base = GraspHand(robot, "right").base_link
+    T = np.linalg.inv(plan.T_root_table)
+    at = {k: (T @ np.append(kinematics_of(robot).pin_fk(w[k], [base])[0][0], 1.0))[:3] for k in ("hover", "pre")}
+    assert at["hover"][0] < at["pre"][0] - 0.05 and at["hover"][2] > at["pre"][2]   # behind the palm and above

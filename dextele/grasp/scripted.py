@@ -33,11 +33,17 @@ from dextele.grasp.sim import Placement
 from dextele.grasp.trial import TrialConfig, sample_setup
 
 
+SWEEP_CLEARANCE_M = np.array([0.01, 0.01, 0.005])
+"""[m] how far a finger frame must stay from the table on the way in (x, y: about a finger link's radius; z:
+above its top) for the script to take the straight way."""
+
+
 @dataclass(frozen=True)
 class ScriptTiming:
     """Durations of the script's phases [s] (``<phase>_s``, in the order of :func:`script`), the lift height
     ``lift_m`` [m], the pre-grasp offset ``approach`` (x, y, z in the right hand's table frame, mirrored for
-    the left) [m], the highest hover ``hover_m`` [m], and ``thumb_early``: the fraction of the pre-shape's turn
+    the left) [m], the highest hover ``hover_m`` [m] and how far a hover may back away from the table
+    ``hover_back_m`` [m], and ``thumb_early``: the fraction of the pre-shape's turn
     done before the approach."""
 
     settle_s: float = 0.3
@@ -57,6 +63,7 @@ class ScriptTiming:
     retreat_s: float = 0.8
     approach: tuple[float, float, float] = (-0.05, 0.05, 0.01)
     hover_m: float = 0.15
+    hover_back_m: float = 0.1
     thumb_early: float = 0.5
 
 
@@ -84,9 +91,14 @@ def waypoints(robot, plan: HandPlan, timing: ScriptTiming, obj=None) -> dict[str
     centre, half = table_box(obj) if obj is not None else (np.array([0.1, OBJECT_Y, -0.1]), np.full(3, 0.1))
     hover = pre
     if _sweeps_table(robot, plan, robot.neutral, pre, centre, half):
-        # over the table: the lowest hover (up to hover_m) from which both legs of the way stay clear of it
-        for height in np.linspace(timing.hover_m / 3, timing.hover_m, 3):
-            candidate = ik.reach(pre, p + offset + height * up, R, up_in_base)
+        # over the table: the lowest hover (up to hover_m) from which both legs of the way stay clear of it,
+        # right above pre, else backed away from the table (for a hand whose fingers stick out towards it
+        # when the arm comes up from below the table's edge)
+        away = plan.T_root_table[:3, :3] @ np.array([-1.0, 0.0, 0.0])
+        candidates = [(back, height) for back in (0.0, timing.hover_back_m)
+                      for height in np.linspace(timing.hover_m / 3, timing.hover_m, 3)]
+        for back, height in candidates:
+            candidate = ik.reach(pre, p + offset + height * up + back * away, R, up_in_base)
             if not (_sweeps_table(robot, plan, robot.neutral, candidate, centre, half)
                     or _sweeps_table(robot, plan, candidate, pre, centre, half)):
                 hover = candidate
@@ -98,7 +110,7 @@ def _sweeps_table(robot, plan: HandPlan, q_from: np.ndarray, q_to: np.ndarray, c
                   half: np.ndarray, samples: int = 24) -> bool:
     """Whether the straight joint-space path ``q_from`` -> ``q_to`` [N] takes a finger of the plan's hand
     into the table (``centre`` [3] and ``half`` [3] in the right hand's table frame, mirrored for the left;
-    1 cm of clearance on top): then the reach goes over the table instead."""
+    :data:`SWEEP_CLEARANCE_M` around it): then the reach goes over the table instead."""
     from dextele.grasp.robot_scene import _MIRROR
     from dextele.robot.kinematics import kinematics_of
 
@@ -110,7 +122,7 @@ def _sweeps_table(robot, plan: HandPlan, q_from: np.ndarray, q_to: np.ndarray, c
     for s in np.linspace(0.0, 1.0, samples):
         points, _ = kin.pin_fk(q_from + _min_jerk(np.array(s)) * (q_to - q_from), frames)
         local = points @ T_table_root[:3, :3].T + T_table_root[:3, 3]
-        inside = np.all(np.abs(local - centre) < half + [0.0, 0.0, 0.005], axis=1)
+        inside = np.all(np.abs(local - centre) < half + SWEEP_CLEARANCE_M, axis=1)
         if inside.any():
             return True
     return False
