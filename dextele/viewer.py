@@ -384,9 +384,9 @@ class Viewer:
         without a hand model)."""
         if self.robot.descriptor.hand_model is None:
             return []
-        from dextele.grasp.hand import GraspHand
+        from dextele.grasp.hand import hand_of
 
-        return GraspHand(self.robot, "right").tip_of_actuator()
+        return hand_of(self.robot, "right").tip_of_actuator()
 
     def _build_gui(self, layout: str) -> None:
         gui = self.server.gui

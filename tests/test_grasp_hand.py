@@ -1,16 +1,15 @@
 """Any robot's hand grasps: the hand model in robot.yaml, GraspHand's links and frames, the free-hand scene built
 from the robot's own URDF (the Inspire on the built-ins, three fingers on the example robot), its errors."""
 
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from dextele.errors import DescriptorError
 from dextele.grasp.hand import GraspHand, HandModelError
 from dextele.robot import load_robot
+from test_foundation_descriptor import _variant
 
 pytest.importorskip("mujoco")
 
@@ -95,15 +94,6 @@ def test_free_hand_scene_of_a_three_finger_hand(threefinger):
         sim.close()
 
 
-def _copy(tmp_path, edit) -> Path:
-    folder = tmp_path / "tf"
-    shutil.copytree(EXAMPLE, folder)
-    data = yaml.safe_load((folder / "robot.yaml").read_text())
-    edit(data)
-    (folder / "robot.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
-    return folder
-
-
 @pytest.mark.parametrize("edit, message", [
     (lambda d: d["hand_model"].update(actuators=["thumb", "index"], grip=["thumb"]),
      r"hand_model.actuators: 2 names for the 3 joints of hands.left.joints; expected one name per joint"),
@@ -117,7 +107,7 @@ def _copy(tmp_path, edit) -> Path:
      r"hand_model.grasp_pose.reach: Input should be greater than 0"),
 ])
 def test_a_bad_hand_model_is_one_line(tmp_path, edit, message):
-    folder = _copy(tmp_path, edit)
+    folder = _variant(tmp_path, EXAMPLE, edit)   # the example robot with edit applied to its robot.yaml
     with pytest.raises(DescriptorError, match=message) as info:
         load_robot(folder)
     assert str(info.value).startswith(str(folder / "robot.yaml")) and "\n" not in str(info.value)

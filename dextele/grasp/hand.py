@@ -45,6 +45,9 @@ _R_SCENE_HAND = {
     "right": np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
     "left": np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
 }
+SCENE_MIRROR = {"right": np.array([1.0, 1.0, 1.0]), "left": np.array([1.0, -1.0, 1.0])}
+"""Per side, the reflection of the right hand's scene frame that gives that side's (the left's is mirrored in y):
+multiply a right-hand scene vector by it."""
 _MIRROR_HAND = np.diag([1.0, 1.0, -1.0])    # the same reflection in hand-frame terms (z = x cross y flips)
 PALM_NORMAL_IN_HAND = {"right": np.array([0.0, 0.0, -1.0]), "left": np.array([0.0, 0.0, 1.0])}
 """The direction the palm faces, in each side's hand frame."""
@@ -251,13 +254,8 @@ class GraspHand:
             tilt = _MIRROR_HAND @ tilt @ _MIRROR_HAND
         T = np.eye(4)
         T[:3, :3] = _R_SCENE_HAND[self.side] @ tilt @ self.R_base_hand.T
-        T[:3, 3] = [-gp.palm_offset, (OBJECT_Y + gp.reach) * self.y_sign, gp.table]
+        T[:3, 3] = np.array([-gp.palm_offset, OBJECT_Y + gp.reach, gp.table]) * SCENE_MIRROR[self.side]
         return T
-
-    @property
-    def y_sign(self) -> float:
-        """+1 for the right hand's scene, -1 for the left's (mirrored in y)."""
-        return 1.0 if self.side == "right" else -1.0
 
     def urdf_text(self) -> str:
         """The hand alone as URDF text: the robot's links below (and including) the base link, the joints
@@ -284,11 +282,20 @@ class GraspHand:
         return self._cache["urdf"]
 
 
+def hand_of(robot, side: str) -> GraspHand:
+    """The ``side`` :class:`GraspHand` of a loaded robot, built once and kept in ``robot.derived`` (as
+    :func:`dextele.robot.kinematics.kinematics_of` keeps the kinematics), so every user shares its caches."""
+    hands = robot.derived.setdefault("grasp_hands", {})
+    if side not in hands:
+        hands[side] = GraspHand(robot, side)
+    return hands[side]
+
+
 @functools.lru_cache(maxsize=16)
 def _grasp_hand(robot_key: str, side: str, robot_paths: tuple[str, ...]) -> GraspHand:
     from dextele.robot import load_robot
 
-    return GraspHand(load_robot(robot_key, robot_paths), side)
+    return hand_of(load_robot(robot_key, robot_paths), side)
 
 
 def grasp_hand(robot: Optional[str] = None, side: str = "right", robot_paths: tuple = ()) -> GraspHand:

@@ -33,7 +33,7 @@ import numpy as np
 
 from dextele.errors import InputError, require
 from dextele.geometry import matrix_to_quat
-from dextele.grasp.hand import OBJECT_Y, PALM_NORMAL_IN_HAND, GraspHand
+from dextele.grasp.hand import OBJECT_Y, PALM_NORMAL_IN_HAND, SCENE_MIRROR, GraspHand, hand_of
 from dextele.grasp.objects import GraspObject
 from dextele.grasp.sim import (JOINT_DAMPING, TIMESTEP_S, Placement, add_hand_servos, camera_axes, finger_bodies,
                                finger_contacts, object_pose, sensor_reading)
@@ -52,8 +52,6 @@ _HAND, _TABLE, _OBJECT, _FLOOR = 1, 2, 4, 8
 TABLE_DEPTH_M = 0.2      # [m] each table is deep, so a soft object never sinks through it
 TABLE_MARGIN_M = 0.03    # [m] the table reaches this far beyond the object's footprint
 
-# The left hand's table frame is the right one's mirror image in y.
-_MIRROR = {"right": np.array([1.0, 1.0, 1.0]), "left": np.array([1.0, -1.0, 1.0])}
 
 
 class RobotGraspError(InputError):
@@ -78,7 +76,7 @@ def grasp_hands(robot) -> dict[str, GraspHand]:
         RobotGraspError: the robot's descriptor declares no hands or no hand model.
     """
     try:
-        return {side: GraspHand(robot, side) for side in SIDES}
+        return {side: hand_of(robot, side) for side in SIDES}
     except InputError as exc:
         raise RobotGraspError(str(exc)) from None
 
@@ -129,7 +127,7 @@ class ArmIK:
         from dextele.robot.kinematics import PinocchioFK, kinematics_of
 
         self.robot, self.side = robot, side
-        self.hand = GraspHand(robot, side)
+        self.hand = hand_of(robot, side)
         self.kin = kinematics_of(robot)
         self.base = self.hand.base_link
         self.fk = PinocchioFK(self.kin, frames=[self.base])
@@ -422,7 +420,7 @@ class RobotGraspScene:
         T_root_table = self.plans[side].T_root_table
         wb = spec.worldbody
         centre, half = table_box(obj)
-        table_centre = T_root_table @ np.append(centre * _MIRROR[side], 1.0)
+        table_centre = T_root_table @ np.append(centre * SCENE_MIRROR[side], 1.0)
         quat = _quat_wxyz(T_root_table[:3, :3])
         wb.add_geom(name=f"table:{side}", type=mj.mjtGeom.mjGEOM_BOX, size=list(half),
                     pos=table_centre[:3].tolist(), quat=quat, rgba=[0.62, 0.58, 0.5, 1.0],
@@ -604,7 +602,7 @@ class RobotGraspScene:
         for state in self.hands.values():
             if state.obj is not None:
                 centre, half = table_box(state.obj)
-                corners = np.array([[centre[0] + x, (centre[1] + y) * _MIRROR[state.side][1], z, 1.0]
+                corners = np.array([[centre[0] + x, (centre[1] + y) * SCENE_MIRROR[state.side][1], z, 1.0]
                                     for x in (-half[0], half[0]) for y in (-half[1], half[1])
                                     for z in (0.0, 2 * state.obj.half_height)])
                 points.append((state.T_root_table @ corners.T).T[:, :3])

@@ -27,8 +27,8 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from dextele.grasp.objects import Catalog
-from dextele.grasp.hand import OBJECT_Y, GraspHand
-from dextele.grasp.robot_scene import ArmIK, HandPlan, RobotGraspScene, physics_steps, plan_grasp
+from dextele.grasp.hand import OBJECT_Y, SCENE_MIRROR, hand_of
+from dextele.grasp.robot_scene import ArmIK, HandPlan, RobotGraspScene, grasp_hands, physics_steps, plan_grasp
 from dextele.grasp.sim import Placement
 from dextele.grasp.trial import TrialConfig, sample_setup
 
@@ -79,13 +79,13 @@ def waypoints(robot, plan: HandPlan, timing: ScriptTiming, obj=None) -> dict[str
     take a finger into ``obj``'s table (default: a 20 cm table), the lowest of three heights up to
     ``hover_m`` above ``pre`` from which both legs of the way stay clear of it; else (or when none does,
     as for an arm that cannot keep the hand level that high) ``pre`` itself."""
-    from dextele.grasp.robot_scene import _MIRROR, table_box
+    from dextele.grasp.robot_scene import table_box
 
     ik = ArmIK(robot, plan.side)
     p, R = plan.T_root_base[:3, 3], plan.T_root_base[:3, :3]
     up = np.array([0.0, 0.0, 1.0])
     up_in_base = ik.hand.T_scene_base[:3, :3].T @ up
-    offset = plan.T_root_table[:3, :3] @ (np.asarray(timing.approach) * _MIRROR[plan.side])
+    offset = plan.T_root_table[:3, :3] @ (np.asarray(timing.approach) * SCENE_MIRROR[plan.side])
     pre = ik.reach(plan.q_grasp, p + offset, R, up_in_base)
     lift = ik.reach(plan.q_lift, p + timing.lift_m * up, R, up_in_base)
     centre, half = table_box(obj) if obj is not None else (np.array([0.1, OBJECT_Y, -0.1]), np.full(3, 0.1))
@@ -111,14 +111,13 @@ def _sweeps_table(robot, plan: HandPlan, q_from: np.ndarray, q_to: np.ndarray, c
     """Whether the straight joint-space path ``q_from`` -> ``q_to`` [N] takes a finger of the plan's hand
     into the table (``centre`` [3] and ``half`` [3] in the right hand's table frame, mirrored for the left;
     :data:`SWEEP_CLEARANCE_M` around it): then the reach goes over the table instead."""
-    from dextele.grasp.robot_scene import _MIRROR
     from dextele.robot.kinematics import kinematics_of
 
     kin = kinematics_of(robot)
     fingers = robot.descriptor.hands[plan.side].fingers.values()
     frames = [name for f in fingers for name in (f.base, f.middle, f.tip)]
     T_table_root = np.linalg.inv(plan.T_root_table)
-    centre = centre * _MIRROR[plan.side]
+    centre = centre * SCENE_MIRROR[plan.side]
     for s in np.linspace(0.0, 1.0, samples):
         points, _ = kin.pin_fk(q_from + _min_jerk(np.array(s)) * (q_to - q_from), frames)
         local = points @ T_table_root[:3, :3].T + T_table_root[:3, 3]
@@ -160,7 +159,7 @@ def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], f
     q = np.tile(robot.neutral, (T, 1))
     for side, plan in plans.items():
         arm = np.array([names.index(j) for j in robot.descriptor.arm_joints(side)])
-        grasp = GraspHand(robot, side)
+        grasp = hand_of(robot, side)
         hand = hand_actuator_indices(grasp)
         w = (arm_waypoints or {}).get(side) or waypoints(robot, plan, timing)
         # arm: waypoint at the end of each phase
@@ -242,7 +241,7 @@ def run_scene_trial(robot, catalog: Catalog, objects: dict[str, str], policy_fac
     for side in objects:
         if side not in plans:
             plans[side] = plan_grasp(robot, side, lift_m=timing.lift_m)
-    grasp = {side: GraspHand(robot, side) for side in objects}
+    grasp = {side: hand_of(robot, side) for side in objects}
     setups = {side: sample_setup(catalog, objects[side], seed * 2 + (side == "right"), config, hand=grasp[side])
               for side in objects}
     placements = {side: s.placement if randomise else Placement() for side, s in setups.items()}
@@ -335,9 +334,7 @@ def scene_bench(robot: str, robot_paths, policy_name: str | None, objects: Seque
     from dextele.progress import advance, progress_bar
     from dextele.robot import load_robot
 
-    loaded = load_robot(robot, robot_paths)  # a bad robot, or one without a hand model, fails here in one line
-    for side in sides:
-        GraspHand(loaded, side)
+    grasp_hands(load_robot(robot, robot_paths))  # a bad robot, or one without a hand model, fails here in one line
     policy_name = policy_name or default("grasp_policy")
     get_registry(robot_paths).plugin_class("grasp_policy", policy_name)
     tasks = [(robot, tuple(robot_paths), policy_name, o, tuple(sides), trials, catalog_path, model_path, vlm_name)

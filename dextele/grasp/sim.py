@@ -24,7 +24,7 @@ import numpy as np
 
 from dextele.errors import require
 from dextele.geometry import matrix_to_quat
-from dextele.grasp.hand import OBJECT_Y, GraspHand, grasp_hand
+from dextele.grasp.hand import OBJECT_Y, SCENE_MIRROR, GraspHand, grasp_hand
 from dextele.grasp.objects import GraspObject
 
 TIMESTEP_S = 0.002
@@ -79,7 +79,7 @@ def sensor_reading(rng, theta: np.ndarray, force: np.ndarray, angle_noise_rad: f
 
 def object_pose(obj: GraspObject, side: str, placement: "Placement") -> np.ndarray:
     """[4, 4] the object's pose in the ``side`` hand's scene frame: on the table, in front of the palm."""
-    m = 1.0 if side == "right" else -1.0
+    m = SCENE_MIRROR[side][1]
     yaw = placement.yaw * m
     T = np.eye(4)
     T[:3, :3] = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
@@ -90,7 +90,7 @@ def object_pose(obj: GraspObject, side: str, placement: "Placement") -> np.ndarr
 def camera_axes(side: str, T_world_scene: np.ndarray = np.eye(4)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The grasp camera of the ``side`` hand's scene placed by ``T_world_scene`` [4, 4]: position [3], image
     x and y axes [3] (the left one mirrored, its image x turned back so the camera still looks at the grasp)."""
-    m = np.array([1.0, 1.0 if side == "right" else -1.0, 1.0])
+    m = SCENE_MIRROR[side]
     pos = T_world_scene @ np.append(np.array(CAMERA["pos"]) * m, 1.0)
     xaxis = T_world_scene[:3, :3] @ (np.array(CAMERA["x"]) * m)
     yaxis = T_world_scene[:3, :3] @ (np.array(CAMERA["y"]) * m)
@@ -163,7 +163,9 @@ class HandSim:
         wb.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0.4, 0.4, 0.01],
                     rgba=[0.62, 0.58, 0.5, 1.0], friction=[0.8, 0.005, 0.0001], condim=4,
                     contype=2, conaffinity=1)
-        wb.add_light(pos=[0.3, -0.3 * hand.y_sign, 0.8], dir=[-0.3, 0.3 * hand.y_sign, -0.8], diffuse=[0.8, 0.8, 0.8])
+        m = SCENE_MIRROR[hand.side]
+        wb.add_light(pos=(np.array([0.3, -0.3, 0.8]) * m).tolist(), dir=(np.array([-0.3, 0.3, -0.8]) * m).tolist(),
+                     diffuse=[0.8, 0.8, 0.8])
         pos, xaxis, yaxis = camera_axes(hand.side)
         wb.add_camera(name="scene", pos=pos.tolist(), xyaxes=[*xaxis, *yaxis])
         self.placement = placement
