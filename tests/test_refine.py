@@ -49,7 +49,7 @@ def test_cost_equals_the_paper_loss(setup):
 def test_gradient_matches_finite_differences(setup):
     """``2 Jᵀr`` is the gradient of the data cost (central differences), collisions included."""
     robot, kin, loss, clip, tg = setup
-    weights = SAG_WEIGHTS | {"shoulder": 300.0, "elbow": 100.0}
+    weights = SAG_WEIGHTS | {"shoulder": 300.0, "elbow": 100.0, "elbow_pos": 1000.0}
     ref = GaussNewtonRefiner(loss, kin, weights, prior=0.0)
     params = ref.pack(tg[7:8])
     rng = np.random.default_rng(1)
@@ -74,6 +74,22 @@ def test_gradient_matches_finite_differences(setup):
         assert checked_collision, "no random pose with touching capsules to check the collision gradient"
 
 
+def test_elbow_position_term_is_the_weighted_squared_elbow_distance(setup):
+    """``elbow_pos`` alone: the cost is ``w Σ_sides ‖p_elbow − p̂_elbow‖²`` with the elbow from Pinocchio's FK
+    and the target the mapped human elbow (the point MPJPE scores)."""
+    robot, kin, loss, clip, tg = setup
+    w = 1000.0
+    ref = GaussNewtonRefiner(loss, kin, {"elbow_pos": w}, prior=0.0)
+    rng = np.random.default_rng(4)
+    q = _random_q(robot, rng)
+    _, _, cost, _ = ref.evaluate(q[None], ref.pack(tg[3:4]))
+    elbows = [robot.descriptor.arms[s].frames.elbow for s in ("left", "right")]
+    points, _ = kin.pin_fk(q, elbows)
+    target = tg.arm[3, :, 1].double().numpy()  # [2 sides, 3]: the elbow targets
+    expected = w * float(((np.asarray(points) - target) ** 2).sum())
+    assert cost[0] == pytest.approx(expected, rel=1e-6)
+
+
 def test_refine_descends_and_stays_within_limits(setup):
     robot, kin, loss, clip, tg = setup
     ref = GaussNewtonRefiner(loss, kin, SAG_WEIGHTS, prior=0.1)
@@ -90,6 +106,30 @@ def test_refine_descends_and_stays_within_limits(setup):
     costs = np.array(costs)
     assert np.all(np.diff(costs, axis=0) <= 1e-9 * costs[:-1])  # never worse with more steps
     assert np.all(costs[-1] < 0.75 * costs[0]) and costs[-1].sum() < 0.4 * costs[0].sum()  # a real descent
+
+
+def test_adaptive_steps_go_on_while_a_step_gains_more_than_tol(setup):
+    """``max_iters``/``tol``: after ``iters`` steps the refinement goes on while the last step removed more
+    than ``tol`` of some row's cost, and stops at the first step that did not (the same poses as that many
+    fixed steps)."""
+    robot, kin, loss, clip, tg = setup
+    ref = GaussNewtonRefiner(loss, kin, SAG_WEIGHTS, prior=0.1)
+    rng = np.random.default_rng(5)
+    q0 = np.stack([_random_q(robot, rng, 0.0) for _ in range(3)])
+    params = ref.pack(tg[:3])
+    ref.refine(q0, params, 1, max_iters=8, tol=1.0)  # no step removes more than the whole cost
+    assert ref.last_iters == 1
+    costs = [ref.state(q0, q0, params)["cost"]] + [ref.refine(q0, params, k)[1] for k in range(1, 9)]
+    q, cost = ref.refine(q0, params, 2, max_iters=8, tol=0.2)
+    k = ref.last_iters
+    assert 2 <= k <= 8
+    np.testing.assert_allclose(cost, costs[k])
+    np.testing.assert_allclose(q, ref.refine(q0, params, k)[0])
+    gain = lambda j: costs[j - 1] - costs[j]  # noqa: E731: what step j removed, per row
+    for j in range(2, k):  # every step that led on gained more than tol somewhere
+        assert np.any(gain(j) > 0.2 * costs[j - 1])
+    if k < 8:  # and the last one did not, in any row
+        assert np.all(gain(k) <= 0.2 * costs[k - 1])
 
 
 def test_segment_closest_against_brute_force():

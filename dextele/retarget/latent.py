@@ -7,7 +7,8 @@ architecture, loss terms, weights and option defaults.
 each frame to a pose in one pass (amortised), and :class:`~dextele.retarget.refine.GaussNewtonRefiner`
 minimises the loss from there in joint coordinates, frame by frame and in order, offline and streaming
 alike (:meth:`LatentRetargeter._track_frame`): two starts, the previous frame's solution and the decoded
-pose, two damped Gauss–Newton steps each, a prior towards the decoded pose, the dynamics term against the
+pose, two damped Gauss–Newton steps each (up to six while a step still removes a fifth of the cost: a target
+that jumped), a prior towards the decoded pose, the dynamics term against the
 previous frame, and the arm joints kept within what the robot can reach in one frame (its velocity,
 acceleration and braking bounds). Offline differs from streaming only in that the encoder runs on the
 whole clip at once and the motion limiter that follows is zero-phase.
@@ -49,7 +50,9 @@ from dextele.robot.kinematics import kinematics_of
 
 DEFAULTS = {
     "refine": "gauss-newton",  # after decoding: Gauss-Newton in joint space (v2), or "latent-adam" (v1, the paper's)
-    "gn_iters": 2,          # gauss-newton: steps per frame
+    "gn_iters": 2,          # gauss-newton: steps per frame (at least)
+    "gn_max_iters": 6,      # gauss-newton: go on after gn_iters steps, up to this many, while a step gains > gn_tol
+    "gn_tol": 0.2,          # gauss-newton: the relative cost gain that counts as progress
     "gn_cold_iters": 10,    # gauss-newton: steps on a frame without a previous solution (first frame, after reset)
     "prior": 1.0,           # gauss-newton: pull towards the decoded pose [1/rad^2]
     "gn_weights": {},       # gauss-newton: loss-term weights overriding the method's
@@ -313,7 +316,8 @@ class LatentRetargeter(Retargeter):
             keep = [int(np.argmin(first["cost"][:2]))] + rows[2:]
             first, q0, pp, lo, hi = {k: v[keep] for k, v in first.items()}, q0[keep], pp[:, keep], lo[keep], hi[keep]
             mu = mu[keep]
-        q, cost = ref.refine(q0, pp, self.cfg["gn_iters"], start=first, lo=lo, hi=hi, prior=mu)
+        q, cost = ref.refine(q0, pp, self.cfg["gn_iters"], start=first, lo=lo, hi=hi, prior=mu,
+                             max_iters=self.cfg["gn_max_iters"], tol=self.cfg["gn_tol"])
         n_box = len(q) - (1 if escape > 0 else 0)
         k = int(np.argmin(cost[:n_box]))
         goal = None
@@ -462,14 +466,15 @@ class SAGGCNRetargeter(LatentRetargeter):
     optimisation).
 
     The refinement weights depart from the paper's loss where it traded the wrist orientation away on 5–6-DOF
-    arms (docs/retargeting.md, "SAG-GCN v2"): orientation 300 instead of 100, arm-plane normal 100 instead
-    of 1000, and a shoulder-position term (300) for robots whose shoulder frame moves with the first joints.
+    arms (docs/retargeting.md, "SAG-GCN v2"): orientation 300 instead of 100, arm-plane normal 30 instead
+    of 1000, a shoulder-position term (300) for robots whose shoulder frame moves with the first joints, and
+    an elbow-position term (1000): the arm-plane normal alone placed the elbow worse and cost the wrist more.
     """
 
     name = "sag-gcn"
     architecture = (SAGEncoder, SAGDecoder)
     weights = SAG_WEIGHTS
-    refine_weights = SAG_WEIGHTS | {"ori": 300.0, "norm": 100.0, "shoulder": 300.0}
+    refine_weights = SAG_WEIGHTS | {"ori": 300.0, "norm": 30.0, "shoulder": 300.0, "elbow_pos": 1000.0}
 
     @staticmethod
     def loss_terms(loss, q, tg, seq=None, prev=None, state=None) -> dict:

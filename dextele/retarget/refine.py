@@ -14,8 +14,9 @@ equal loss, the one next to the network's. Residuals (a missing arm or hand drop
 terms need the hand points only):
 
 * ``ee``: ``p_wrist − p̂_wrist``; ``ori``: the nine entries of ``R_hand − R̂_hand``;
-* ``norm``: the arm-plane normal ``n(s, e, w) − n̂``; ``shoulder``: ``p_shoulder − p̂_shoulder``; ``elbow``:
-  the upper-arm direction ``(e − s)/‖e − s‖`` against the human's (zero weight unless given);
+* ``norm``: the arm-plane normal ``n(s, e, w) − n̂``; ``shoulder``: ``p_shoulder − p̂_shoulder``; ``elbow_pos``:
+  ``p_elbow − p̂_elbow`` (the metric's third point; not a training-loss term); ``elbow``: the upper-arm
+  direction ``(e − s)/‖e − s‖`` against the human's (zero weight unless given);
 * ``d``: ``(x_t − x_{t−1}) − (x̂_t − x̂_{t−1})`` for the elbow and the wrist against the previous frame
   (weight halved: the loss averages the two points);
 * ``fin1``: middle→tip unit direction in the hand frame; ``fin2``: the base–middle–tip angle (weights
@@ -43,7 +44,7 @@ import numpy as np
 from dextele.retarget.codegen import BackgroundCompiler
 from dextele.retarget.losses import COLLISION_MARGIN, segment_parameters
 
-TERMS = ("ee", "ori", "norm", "elbow", "shoulder", "d", "fin1", "fin2", "col")
+TERMS = ("ee", "ori", "norm", "elbow", "elbow_pos", "shoulder", "d", "fin1", "fin2", "col")
 
 
 def _casadi():
@@ -169,6 +170,8 @@ class GaussNewtonRefiner:
                 res.append(sq["norm"] * av * (_plane_normal(ca, sh, el, wr) - _plane_normal(ca, *tgt)))
             if sq["shoulder"]:
                 res.append(sq["shoulder"] * av * (sh - tgt[0]))
+            if sq["elbow_pos"]:
+                res.append(sq["elbow_pos"] * av * (el - tgt[1]))
             if sq["elbow"]:
                 u, uh = el - sh, tgt[1] - tgt[0]
                 res.append(sq["elbow"] * av * (u / _norm(ca, u) - uh / _norm(ca, uh)))
@@ -321,13 +324,16 @@ class GaussNewtonRefiner:
     # ---- the solve -------------------------------------------------------------------------------
     def refine(self, q0: np.ndarray, params: np.ndarray, iters: int, q_start: np.ndarray | None = None,
                start: dict | None = None, lo: np.ndarray | None = None, hi: np.ndarray | None = None,
-               prior: np.ndarray | None = None):
+               prior: np.ndarray | None = None, max_iters: int | None = None, tol: float = 0.0):
         """Refined poses [B, N] and their costs [B] from decoded poses ``q0`` [B, N] (the prior's anchor).
 
         Args:
             q0: Decoded poses.
             params: :meth:`pack` of the B frames.
-            iters: Gauss–Newton steps.
+            iters: Gauss–Newton steps (at least, with ``max_iters``).
+            max_iters: Go on after ``iters`` steps, up to this many, while a step still lowers some row's cost
+                by more than ``tol`` × its cost (a target that jumped needs more steps than a smooth one).
+            tol: The relative gain that counts as progress (with ``max_iters``).
             q_start: Starting poses (default ``q0``).
             start: :meth:`state` of the starting poses when already evaluated (then ``q_start`` is ignored;
                 they must lie within ``lo``/``hi``).
@@ -347,7 +353,10 @@ class GaussNewtonRefiner:
         eye = np.eye(N)
         lam = np.full(B, self.damping)
         best = {k: v.copy() for k, v in start.items()}
-        for _ in range(iters):
+        self.last_iters, progress = 0, True
+        for it in range(max(iters, max_iters or 0)):
+            if it >= iters and not progress:
+                break
             qb = best["q"]
             H = best["H"] + (mu + lam)[:, None, None] * eye
             g = best["g"] + mu[:, None] * (qb - q0)
@@ -359,6 +368,8 @@ class GaussNewtonRefiner:
             step = np.clip(-np.linalg.solve(H, g[..., None])[..., 0], -self.max_step, self.max_step)
             new = self.state(np.clip(qb + step, lo, hi), q0, params, mu)
             better = new["cost"] <= best["cost"]
+            progress = bool(np.any(best["cost"] - new["cost"] > tol * best["cost"]))
+            self.last_iters = it + 1
             lam = np.where(better, lam / 3.0, lam * 4.0)
             for k in best:
                 best[k][better] = new[k][better]
