@@ -80,6 +80,7 @@ def test_objects_stay_on_their_tables_and_arms_track(yumi, plans, scene):
         assert scene.object_offset_on_table(side) < 1e-3, side
         assert scene.object_tilt_deg(side) < 1.0, side
         assert not scene.contacts(side).any()
+        assert scene.object_on_table(side), side
     # position servos with gravity compensation: the arms settle on the command
     np.testing.assert_allclose(scene.q()[arms], q[arms], atol=5e-3)
 
@@ -150,3 +151,48 @@ def test_the_way_in_backs_away_when_a_finger_would_strike_the_table_edge():
     T = np.linalg.inv(plan.T_root_table)
     at = {k: (T @ np.append(kinematics_of(robot).pin_fk(w[k], [base])[0][0], 1.0))[:3] for k in ("hover", "pre")}
     assert at["hover"][0] < at["pre"][0] - 0.05 and at["hover"][2] > at["pre"][2]   # behind the palm and above
+
+
+def test_object_on_table_is_the_contact_between_them(yumi, plans, scene):
+    scene.reset()
+    for _ in range(10):
+        scene.step(yumi.neutral, 20)
+    assert scene.object_on_table("left") and scene.object_on_table("right")
+    adr = scene.model.jnt_qposadr[scene.model.joint("object:left").id]
+    scene.data.qpos[adr + 2] += 0.05  # lifted 5 cm off its table
+    scene.mujoco.mj_forward(scene.model, scene.data)
+    assert not scene.object_on_table("left") and scene.object_on_table("right")
+    scene.reset()
+
+
+def test_the_put_down_stops_where_the_object_touches_the_table(yumi):
+    """The scripted operator lowers until the object touches its table, holds the arm there through the
+    release and the clearing, and backs away from there to the script's retreat pose; the other arm and
+    both hands follow the script."""
+    from dextele.grasp.scripted import TouchDown
+
+    phases = {"lift": (0, 10), "lower": (10, 20), "release": (20, 25), "clear": (25, 30), "retreat": (30, 40)}
+    names = yumi.descriptor.actuated_joints
+    left = [names.index(j) for j in yumi.descriptor.arm_joints("left")]
+    rng = np.random.default_rng(0)
+    targets = yumi.neutral + np.cumsum(rng.normal(0, 0.01, (40, len(names))), axis=0)
+
+    class Seen:  # the left object touches down in frame 14; the right one rests only before the lift ends
+        k = 0
+
+        def object_on_table(self, side):
+            return self.k >= 14 if side == "left" else self.k < 10
+
+    seen, touch, sent = Seen(), TouchDown(yumi, phases, ("left", "right")), []
+    for k in range(40):
+        seen.k = k
+        sent.append(touch.target(k, targets[k], seen, sent[-1] if sent else None))
+    sent = np.array(sent)
+    others = [i for i in range(len(names)) if i not in left]
+    np.testing.assert_array_equal(sent[:, others], targets[:, others])
+    np.testing.assert_array_equal(sent[:14, left], targets[:14, left])
+    np.testing.assert_array_equal(sent[14:30, left], np.repeat(targets[13:14, left], 16, axis=0))
+    offset = targets[13, left] - targets[29, left]
+    for k in range(30, 40):
+        np.testing.assert_allclose(sent[k, left], targets[k, left] + (1 - (k - 29) / 10) * offset)
+    np.testing.assert_array_equal(sent[-1, left], targets[-1, left])

@@ -338,6 +338,7 @@ class HandState:
     finger_of_body: dict[int, int]    # body id -> actuator index
     obj: Optional[GraspObject] = None
     obj_body: int = -1
+    touch_geoms: tuple[int, int] = (-1, -1)  # the table's and the object's geom ids
     rest_z: float = 0.0               # object centre height at rest on its table [m]
     T_root_table: np.ndarray = field(default_factory=lambda: np.eye(4))
     camera: str = ""
@@ -461,6 +462,7 @@ class RobotGraspScene:
             if side in self.objects:
                 state.obj = self.objects[side]
                 state.obj_body = m.body(f"object:{side}").id
+                state.touch_geoms = (m.geom(f"table:{side}").id, m.geom(f"object:{side}").id)
                 state.T_root_table = self.plans[side].T_root_table
                 state.rest_z = float(state.T_root_table[2, 3] + state.obj.half_height)
                 state.camera = f"grasp:{side}"
@@ -561,6 +563,12 @@ class RobotGraspScene:
         """Height of the hand's object centre above its resting height [m]."""
         state = self.hands[side]
         return float(self.data.xpos[state.obj_body][2] - state.rest_z)
+
+    def object_on_table(self, side: str) -> bool:
+        """Whether the hand's object touches its table now (a contact between the two)."""
+        pair = set(self.hands[side].touch_geoms)
+        con = self.data.contact[:self.data.ncon]
+        return any({int(a), int(b)} == pair for a, b in zip(con.geom1, con.geom2))
 
     def object_tilt_deg(self, side: str) -> float:
         """Angle of the hand's object's axis from vertical [deg]."""

@@ -196,6 +196,45 @@ def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], f
     return q, phases
 
 
+class TouchDown:
+    """The operator's put-down, closed on what they see: each arm lowers its held object until the object
+    touches its table, then stays there while the hand opens and the fingers clear, and backs away from
+    there. (The script alone lowers to the grasp height; an object that slid a few millimetres down in the
+    grip during the lift was then pressed into the table, and a paper cup crushed.)
+
+    Args:
+        robot: The robot.
+        phases: :func:`script`'s phases.
+        sides: The hands that grasp.
+    """
+
+    def __init__(self, robot, phases: dict[str, tuple[int, int]], sides):
+        names = robot.descriptor.actuated_joints
+        self.arm = {side: np.array([names.index(j) for j in robot.descriptor.arm_joints(side)]) for side in sides}
+        self.lower, self.clear, self.retreat = phases["lower"], phases["clear"], phases["retreat"]
+        self.at: dict[str, np.ndarray] = {}     # side -> the arm command when its object touched the table
+        self.offset: dict[str, np.ndarray] = {}  # side -> that command minus the script's put-down pose
+
+    def target(self, k: int, target: np.ndarray, scene, last: np.ndarray | None) -> np.ndarray:
+        """Frame ``k``'s joint target [N]: the script's ``target``, with each arm that has put its object
+        down held where it touched (``last``: the command sent in frame ``k − 1``)."""
+        out = target
+        for side, idx in self.arm.items():
+            if (side not in self.at and last is not None and self.lower[0] < k < self.clear[1]
+                    and scene.object_on_table(side)):
+                self.at[side] = last[idx].copy()
+            if side not in self.at:
+                continue
+            out = out.copy() if out is target else out
+            if k < self.clear[1]:
+                self.offset[side] = self.at[side] - target[idx]  # last set at the script's put-down pose
+                out[idx] = self.at[side]
+            elif k < self.retreat[1]:  # backing away: from where it stopped to the script's retreat pose
+                a, b = self.retreat
+                out[idx] = target[idx] + (1.0 - (k - a + 1) / (b - a)) * self.offset[side]
+        return out
+
+
 @dataclass
 class SceneTrial:
     """One scripted session: the per-hand verdicts and what the loop commanded."""
@@ -265,8 +304,9 @@ def run_scene_trial(robot, catalog: Catalog, objects: dict[str, str], policy_fac
                                  object_id=catalog.id_of(objects[side])) for side in objects}
         n_sub = physics_steps(fps)
         commands = np.empty_like(targets)
+        touch = TouchDown(robot, phases, objects)
         for k, target in enumerate(targets):
-            q = limiter.step(target)
+            q = limiter.step(touch.target(k, target, scene, commands[k - 1] if k else None))
             for side, hg in hands.items():
                 q[scene.index[side]] = hg.command(q[scene.index[side]], k)
             forces = scene.step(q, n_sub)
