@@ -166,9 +166,9 @@ def test_object_on_table_is_the_contact_between_them(yumi, plans, scene):
 
 
 def test_the_put_down_stops_where_the_object_touches_the_table(yumi):
-    """The scripted operator lowers until the object touches its table, holds the arm there through the
-    release and the clearing, and backs away from there to the script's retreat pose; the other arm and
-    both hands follow the script."""
+    """The scripted operator lowers until the object in the hand touches its table, holds the arm there
+    through the release and the clearing, and backs away from there to the script's retreat pose; the other
+    arm (its object dropped) and both hands follow the script."""
     from dextele.grasp.scripted import TouchDown
 
     phases = {"lift": (0, 10), "lower": (10, 20), "release": (20, 25), "clear": (25, 30), "retreat": (30, 40)}
@@ -177,11 +177,18 @@ def test_the_put_down_stops_where_the_object_touches_the_table(yumi):
     rng = np.random.default_rng(0)
     targets = yumi.neutral + np.cumsum(rng.normal(0, 0.01, (40, len(names))), axis=0)
 
-    class Seen:  # the left object touches down in frame 14; the right one rests only before the lift ends
+    class Seen:  # the left object touches down in frame 14; the right one rests on its table before the lift
+        # and after it was dropped (frame 16, landing in 17), never while in the hand
         k = 0
 
         def object_on_table(self, side):
-            return self.k >= 14 if side == "left" else self.k < 10
+            return self.k >= 14 if side == "left" else (self.k < 10 or self.k >= 17)
+
+        def object_height(self, side):  # above its resting height: both carried as the put-down begins
+            return 0.04 if 0 < self.k < 16 or side == "left" and self.k < 14 else 0.0
+
+        def contacts(self, side):  # the right object was dropped at frame 16: no finger touches it any more
+            return np.array([True, False]) if side == "left" or self.k < 16 else np.zeros(2, dtype=bool)
 
     seen, touch, sent = Seen(), TouchDown(yumi, phases, ("left", "right")), []
     for k in range(40):

@@ -196,10 +196,16 @@ def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], f
     return q, phases
 
 
+CARRIED_M = 0.01
+"""[m] an object at least this far above where it rests on its table is carried (the lift is 5 cm)."""
+
+
 class TouchDown:
     """The operator's put-down, closed on what they see: each arm lowers its held object until the object
-    touches its table, then stays there while the hand opens and the fingers clear, and backs away from
-    there. (The script alone lowers to the grasp height; an object that slid a few millimetres down in the
+    touches its table while still in the hand, then stays there while the hand opens and the fingers clear,
+    and backs away from there. An object that is not carried when the put-down begins (it slipped out and
+    stands or lies on its table, more than :data:`CARRIED_M` lower than lifted) changes nothing: the arm
+    goes down as scripted. (The script alone lowers to the grasp height; an object that slid a few millimetres down in the
     grip during the lift was then pressed into the table, and a paper cup crushed.)
 
     Args:
@@ -212,16 +218,20 @@ class TouchDown:
         names = robot.descriptor.actuated_joints
         self.arm = {side: np.array([names.index(j) for j in robot.descriptor.arm_joints(side)]) for side in sides}
         self.lower, self.clear, self.retreat = phases["lower"], phases["clear"], phases["retreat"]
+        self.carried: dict[str, bool] = {}     # side -> its object is in the hand as the put-down begins
         self.at: dict[str, np.ndarray] = {}     # side -> the arm command when its object touched the table
         self.offset: dict[str, np.ndarray] = {}  # side -> that command minus the script's put-down pose
 
     def target(self, k: int, target: np.ndarray, scene, last: np.ndarray | None) -> np.ndarray:
         """Frame ``k``'s joint target [N]: the script's ``target``, with each arm that has put its object
-        down held where it touched (``last``: the command sent in frame ``k − 1``)."""
+        down held where it touched (``last``: the command sent in frame ``k − 1``; ``scene``: a
+        :class:`~dextele.grasp.robot_scene.RobotGraspScene`)."""
         out = target
         for side, idx in self.arm.items():
-            if (side not in self.at and last is not None and self.lower[0] < k < self.clear[1]
-                    and scene.object_on_table(side)):
+            if k == self.lower[0]:  # carried: still well above its table when the put-down begins
+                self.carried[side] = scene.object_height(side) > CARRIED_M
+            if (side not in self.at and self.carried.get(side) and self.lower[0] < k < self.clear[1]
+                    and scene.object_on_table(side) and scene.contacts(side).any()):
                 self.at[side] = last[idx].copy()
             if side not in self.at:
                 continue
