@@ -205,8 +205,8 @@ class TouchDown:
     touches its table while still in the hand, then stays there while the hand opens and the fingers clear,
     and backs away from there. An object that is not carried when the put-down begins (it slipped out and
     stands or lies on its table, more than :data:`CARRIED_M` lower than lifted) changes nothing: the arm
-    goes down as scripted. (The script alone lowers to the grasp height; an object that slid a few millimetres down in the
-    grip during the lift was then pressed into the table, and a paper cup crushed.)
+    goes down as scripted. (The script alone lowers to the grasp height; an object that slid a few
+    millimetres down in the grip during the lift was then pressed into the table, and a paper cup crushed.)
 
     Args:
         robot: The robot.

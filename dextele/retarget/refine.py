@@ -128,6 +128,7 @@ class GaussNewtonRefiner:
         self.lo, self.hi = lim[:, 0].astype(float), lim[:, 1].astype(float)
         self.w = {k: float(weights.get(k, 0.0)) for k in TERMS}
         self.prior, self.damping, self.max_step = float(prior), float(damping), float(max_step)
+        self.last_iters = 0  # steps the last :meth:`refine` took
         self.n_fingers = len(loss.fingers)
         self._build(loss, kin)
         self._mapped: dict[int, object] = {}
