@@ -6,8 +6,9 @@ table frame: behind the palm and towards the wrist), coming down from up to :att
 above it when the straight way would take a finger into the table. It turns the hand part of the way into
 its pre-shape (an Inspire's thumb rotating into opposition), approaches the object, turns it the rest of the
 way, closes the hand over ``close_s`` to the operator's grasp posture (drawn per trial, as in ``dextele grasp
-sim``: by itself it squeezes too hard or too softly), lifts ``lift_m``, holds, puts the object down, opens the
-hand back to the neutral pose, waits for the fingers to clear the object and backs away.
+sim``: by itself it squeezes too hard or too softly), lifts ``lift_m``, holds, lowers the object until it
+touches its table (:class:`TouchDown`), opens the hand back to the neutral pose, waits for the fingers to clear
+the object and backs away.
 Arm waypoints are solved by damped least squares on the robot's kinematics
 (:class:`dextele.grasp.robot_scene.ArmIK`) and joined by minimum-jerk segments in joint space; every command
 then passes through the robot's motion limiter (:class:`dextele.retarget.limiter.MotionLimiter`), as in the
