@@ -119,17 +119,16 @@ def test_adaptive_steps_go_on_while_a_step_gains_more_than_tol(setup):
     params = ref.pack(tg[:3])
     ref.refine(q0, params, 1, max_iters=8, tol=1.0)  # no step removes more than the whole cost
     assert ref.last_iters == 1
-    costs = [ref.state(q0, q0, params)["cost"]] + [ref.refine(q0, params, k)[1] for k in range(1, 9)]
-    q, cost = ref.refine(q0, params, 2, max_iters=8, tol=0.2)
+    q, cost = ref.refine(q0, params, 2, max_iters=20, tol=0.2)
     k = ref.last_iters
-    assert 2 <= k <= 8
+    assert 2 < k < 20  # from random poses: it went on, and stopped by the rule, not at the cap
+    costs = [ref.state(q0, q0, params)["cost"]] + [ref.refine(q0, params, j)[1] for j in range(1, k + 1)]
     np.testing.assert_allclose(cost, costs[k])
     np.testing.assert_allclose(q, ref.refine(q0, params, k)[0])
     gain = lambda j: costs[j - 1] - costs[j]  # noqa: E731: what step j removed, per row
     for j in range(2, k):  # every step that led on gained more than tol somewhere
         assert np.any(gain(j) > 0.2 * costs[j - 1])
-    if k < 8:  # and the last one did not, in any row
-        assert np.all(gain(k) <= 0.2 * costs[k - 1])
+    assert np.all(gain(k) <= 0.2 * costs[k - 1])  # and the last one did not, in any row
 
 
 def test_segment_closest_against_brute_force():
