@@ -233,8 +233,11 @@ def test_usable_replies_still_work(hostile, protocol, behaviour):
     ("html", "body is not JSON"),
 ])
 def test_each_failure_says_what_happened(hostile, behaviour, message):
+    # the deadline is what the drip cases test; the others get one they cannot reach on a loaded machine (a
+    # gzip bomb's 4 MiB took longer than 0.5 s to read once in CI, and the timeout was reported instead)
+    timeout = TIMEOUT_S if behaviour.startswith("drip") else 10 * TIMEOUT_S
     with pytest.raises(VLMError) as info:
-        backend(hostile, "openai", behaviour).ask(IMAGE, CTX)
+        backend(hostile, "openai", behaviour, timeout_s=timeout).ask(IMAGE, CTX)
     assert message in str(info.value)
 
 
