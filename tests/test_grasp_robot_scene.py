@@ -190,7 +190,7 @@ def test_the_put_down_stops_where_the_object_touches_the_table(yumi):
         def contacts(self, side):  # the right object was dropped at frame 16: no finger touches it any more
             return np.array([True, False]) if side == "left" or self.k < 16 else np.zeros(2, dtype=bool)
 
-    seen, touch, sent = Seen(), TouchDown(yumi, phases, ("left", "right")), []
+    seen, touch, sent = Seen(), TouchDown(yumi, phases, ("left", "right"), targets[29]), []
     for k in range(40):
         seen.k = k
         sent.append(touch.target(k, targets[k], seen, sent[-1] if sent else None))

@@ -213,15 +213,16 @@ class TouchDown:
         robot: The robot.
         phases: :func:`script`'s phases.
         sides: The hands that grasp.
+        put_down: [N] the script's target through the release and the clearing (its put-down pose).
     """
 
-    def __init__(self, robot, phases: dict[str, tuple[int, int]], sides):
-        names = robot.descriptor.actuated_joints
-        self.arm = {side: np.array([names.index(j) for j in robot.descriptor.arm_joints(side)]) for side in sides}
+    def __init__(self, robot, phases: dict[str, tuple[int, int]], sides, put_down: np.ndarray):
+        slices = robot.descriptor.joint_slices()
+        self.arm = {side: slices[f"{side}_arm"] for side in sides}
         self.lower, self.clear, self.retreat = phases["lower"], phases["clear"], phases["retreat"]
+        self.put_down = np.asarray(put_down, dtype=float)
         self.carried: dict[str, bool] = {}     # side -> its object is in the hand as the put-down begins
         self.at: dict[str, np.ndarray] = {}     # side -> the arm command when its object touched the table
-        self.offset: dict[str, np.ndarray] = {}  # side -> that command minus the script's put-down pose
 
     def target(self, k: int, target: np.ndarray, scene, last: np.ndarray | None) -> np.ndarray:
         """Frame ``k``'s joint target [N]: the script's ``target``, with each arm that has put its object
@@ -238,11 +239,10 @@ class TouchDown:
                 continue
             out = out.copy() if out is target else out
             if k < self.clear[1]:
-                self.offset[side] = self.at[side] - target[idx]  # last set at the script's put-down pose
                 out[idx] = self.at[side]
             elif k < self.retreat[1]:  # backing away: from where it stopped to the script's retreat pose
                 a, b = self.retreat
-                out[idx] = target[idx] + (1.0 - (k - a + 1) / (b - a)) * self.offset[side]
+                out[idx] = target[idx] + (1.0 - (k - a + 1) / (b - a)) * (self.at[side] - self.put_down[idx])
         return out
 
 
@@ -315,7 +315,7 @@ def run_scene_trial(robot, catalog: Catalog, objects: dict[str, str], policy_fac
                                  object_id=catalog.id_of(objects[side])) for side in objects}
         n_sub = physics_steps(fps)
         commands = np.empty_like(targets)
-        touch = TouchDown(robot, phases, objects)
+        touch = TouchDown(robot, phases, objects, targets[phases["clear"][1] - 1])
         for k, target in enumerate(targets):
             q = limiter.step(touch.target(k, target, scene, commands[k - 1] if k else None))
             for side, hg in hands.items():
