@@ -152,6 +152,87 @@ def test_model_policies_drive_force_to_target(synthetic_models, name, start):
     assert abs(forces[0].mean() - 150.0) > abs(final.mean() - 150.0)
 
 
+def test_slip_reflex_boosts_on_a_loss_of_grip_and_decays_back():
+    from dextele.grasp.policy import SlipReflex
+
+    def grip(g):
+        return np.where(GRIP, g, 0.0)
+
+    hand = _hand(dt=0.025)
+    rx = SlipReflex(hand, drop=0.1, min_drop_g=6.0, boost=1.5, tau=0.5, settle=0.9, steady_s=0.05, smooth=0.5)
+    rx.reset(target_vector(100.0))
+    np.testing.assert_array_equal(rx.update(grip(50.0)), target_vector(100.0))   # closing: no boost
+    rx.update(grip(130.0))                      # signal 50 + 0.5 * 80 = 90: at 0.9 x target, one cycle
+    assert not rx.settled
+    rx.update(grip(90.0))                       # 90 again: the second cycle (steady_s = 2 cycles)
+    assert rx.settled
+    rx.update(grip(92.0))                       # signal 91: 9 g short, less than 10 % of 100 g
+    assert rx.fired == 0
+    target = rx.update(grip(84.0))              # signal 87.5: 12.5 g short, a loss of grip
+    assert rx.fired == 1
+    np.testing.assert_allclose(target[GRIP], 150.0)
+    assert np.isnan(target[~GRIP]).all()
+    rx.update(grip(10.0))                       # not settled again: no second boost; the boost decays
+    assert rx.fired == 1
+    decay = np.exp(-0.025 / 0.5)
+    np.testing.assert_allclose(rx.target[GRIP], 100.0 + 50.0 * decay)
+    for _ in range(200):
+        rx.update(grip(150.0))
+    np.testing.assert_allclose(rx.target[GRIP], 100.0 + 50.0 * decay ** 201)
+    assert rx.settled and rx.fired == 1
+
+    # the smallest shortfall that counts: 6 g at a 30 g target (10 % would be 3 g, inside the noise)
+    raw = SlipReflex(hand, steady_s=0.025, smooth=1.0)
+    raw.reset(target_vector(30.0))
+    raw.update(grip(30.0))
+    raw.update(grip(25.0))
+    assert raw.settled and raw.fired == 0
+    raw.update(grip(23.5))
+    assert raw.fired == 1
+    # the low-pass: one reading 10 g short moves the signal 5 g (no boost), a second one 7.5 g (a boost)
+    rx = SlipReflex(hand, smooth=0.5)
+    rx.reset(target_vector(30.0))
+    for _ in range(rx.steady_cycles):
+        rx.update(grip(30.0))
+    rx.update(grip(20.0))
+    assert rx.settled and rx.fired == 0
+    rx.update(grip(20.0))
+    assert rx.fired == 1
+    # a dropped (NaN) reading is left out of the mean, an all-NaN one changes nothing; the force limit caps
+    rx = SlipReflex(hand, boost=3.0, steady_s=0.025, smooth=1.0)
+    rx.reset(target_vector(400.0))
+    rx.update(grip(400.0))
+    np.testing.assert_allclose(rx.update(np.full(6, np.nan))[GRIP], 400.0)
+    reading = grip(300.0)
+    reading[0] = np.nan
+    np.testing.assert_allclose(rx.update(reading)[GRIP], hand.force_limit_g)
+
+
+def test_mpc_rf_grips_harder_when_the_object_moves_then_returns_to_the_target(synthetic_models):
+    from dextele_plugins.grasp_policies.mpc_rf import MPCRFPolicy
+
+    hand = _hand()
+    on = MPCRFPolicy(hand, model=synthetic_models.rf)
+    off = MPCRFPolicy(hand, model=synthetic_models.rf, slip_reflex=False)
+    out = {}
+    for name, pol in (("on", on), ("off", off)):
+        theta2 = np.array([0.6, 0.6, 0.6, 0.6, 0.3, 0.6])
+        prior = theta2 + 0.05
+        pol.reset(target_vector(100.0))
+        theta, forces = prior, []
+        for k in range(200):
+            if k == 40:
+                theta2 = theta2 + np.where(GRIP, 0.02, 0.0)   # the object gives way by 0.02 rad (40 g)
+            force = _fake_force(theta, theta2)[0]
+            forces.append(force[GRIP].mean())
+            theta = pol.step(prior, theta2, force)
+        out[name] = np.array(forces)
+    assert on.reflex.fired == 1 and off.reflex is None
+    assert out["on"][45:60].max() > 130.0 > out["off"][45:60].max()      # it squeezed harder after the slip
+    assert abs(out["on"][-10:].mean() - 100.0) < 5.0                     # and relaxed back to the target
+    assert abs(out["on"][30:40].mean() - 100.0) < 5.0                    # no boost before the slip
+
+
 def test_windowed_peak_is_the_largest_sliding_mean():
     from dextele.grasp.trial import windowed_peak
 

@@ -14,6 +14,7 @@ sensor dropped it; a policy that returns ``NaN`` is held at the last safe comman
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Optional
@@ -137,3 +138,93 @@ class GraspPolicy(abc.ABC):
         Returns:
             [A] the command to send [rad].
         """
+
+
+class SlipReflex:
+    """Grip harder when the grip gives way: the target force a policy tracks, raised on a loss of grip.
+
+    A person who feels an object start to slip squeezes harder within a tenth of a second, then relaxes
+    towards the grip they meant once it holds. This is the same reflex on the readings a policy has. Its
+    signal is the mean reading of the gripping fingers (dropped readings left out); it can be low-passed
+    (gain ``smooth`` per cycle), but is not by default: the reflex must act within a cycle or two, and
+    ``min_drop_g`` keeps the readings' noise from counting.
+
+    * The grip is *settled* once that signal has stayed at ``settle`` x the mean target or above for
+      ``steady_s``.
+    * Once settled, a signal below the target by ``drop`` x the target, and by ``min_drop_g`` at least, is a
+      loss of grip: the load has grown (the object is lifted off its support or accelerated) or the object
+      moves in the fingers.
+    * The target is then raised to ``boost`` x the target given to :meth:`reset` (at most
+      ``hand.force_limit_g``) and decays back towards it with the time constant ``tau``; the grip must
+      settle again before the next boost.
+
+    Args:
+        hand: The hand facts (which actuators grip, the force limit, the control period).
+        drop: Relative shortfall that counts as a loss of grip.
+        min_drop_g: Smallest shortfall that counts [g].
+        boost: Factor on the target right after a loss of grip.
+        tau: Time constant of the return to the target [s] (``inf``: the raised target is kept).
+        settle: Fraction of the target the signal must hold before a loss of grip can count.
+        steady_s: How long it must hold it [s].
+        smooth: Low-pass gain per cycle of the signal (1: the raw mean reading).
+    """
+
+    def __init__(self, hand: HandSpec, drop: float = 0.1, min_drop_g: float = 6.0, boost: float = 1.5,
+                 tau: float = 0.3, settle: float = 0.9, steady_s: float = 0.1, smooth: float = 1.0):
+        self.hand, self.drop, self.min_drop_g = hand, drop, min_drop_g
+        self.boost, self.tau, self.settle, self.smooth = boost, tau, settle, smooth
+        self.steady_cycles = max(1, int(round(steady_s / hand.dt)))
+        self.reset(hand.target(0.0))
+
+    def reset(self, target_force: np.ndarray) -> None:
+        """Start a grasp at ``target_force`` [A] [g] (NaN off the gripping actuators)."""
+        self.base = np.asarray(target_force, dtype=float)
+        self._idx = np.flatnonzero(self.hand.grip & np.isfinite(self.base) & (self.base > 0))
+        self._target = self.base.copy()
+        self._wanted = float(self.base[self._idx].mean()) if len(self._idx) else 0.0
+        self.factor = 1.0
+        self.signal = float("nan")
+        self.steady = 0
+        self.fired = 0
+
+    @property
+    def settled(self) -> bool:
+        """Whether a loss of grip would count now."""
+        return self.steady >= self.steady_cycles
+
+    @property
+    def target(self) -> np.ndarray:
+        """[A] the target [g] now."""
+        return self._target
+
+    def update(self, force: np.ndarray) -> np.ndarray:
+        """The target [A] [g] for this cycle, given the readings ``force`` [A] [g] (NaN: dropped)."""
+        idx = self._idx
+        if not len(idx):
+            return self._target
+        values = np.asarray(force, dtype=float)[idx]
+        values = values[values == values]          # dropped (NaN) readings left out
+        if not len(values):
+            return self._target
+        if self.factor != 1.0:
+            self.factor = 1.0 + (self.factor - 1.0) * math.exp(-self.hand.dt / self.tau)
+            if self.factor - 1.0 < 1e-6:
+                self.factor = 1.0
+            self._set_target()
+        reading = float(values.mean())
+        self.signal = reading if self.signal != self.signal else self.signal + self.smooth * (reading - self.signal)
+        wanted = self._wanted
+        if self.steady >= self.steady_cycles and wanted - self.signal > max(self.drop * wanted, self.min_drop_g):
+            self.factor = self.boost
+            self._set_target()
+            self.steady = 0
+            self.fired += 1
+        elif self.steady < self.steady_cycles:
+            self.steady = self.steady + 1 if self.signal >= self.settle * wanted else 0
+        return self._target
+
+    def _set_target(self) -> None:
+        idx = self._idx
+        self._target = self.base.copy()
+        self._target[idx] = np.minimum(self.base[idx] * self.factor, self.hand.force_limit_g)
+        self._wanted = float(self._target[idx].mean())

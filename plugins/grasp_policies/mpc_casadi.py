@@ -11,7 +11,9 @@ Problem solved every cycle::
          |x_k - x_{k-1}| <= rate * dt               (slew bound; x_{-1} = the last command)
 
 The first step ``x_0`` is sent. As in ``mpc-rf``, ``F*`` is the target minus a low-passed model error
-(offset-free tracking), and the solver is warm-started from the previous solution shifted by one step.
+(offset-free tracking), and the solver is warm-started from the previous solution shifted by one step. The
+target is raised for a while when the grip gives way (:class:`dextele.grasp.policy.SlipReflex`, as in
+``mpc-rf``).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 from dextele import hookimpl
 from dextele.errors import require
 from dextele.grasp.forcemodel import SmoothForceModel, load_force_models
-from dextele.grasp.policy import GraspPolicy, HandSpec
+from dextele.grasp.policy import GraspPolicy, HandSpec, SlipReflex
 
 FORCE_SCALE_G = 100.0
 
@@ -40,6 +42,8 @@ class MPCCasadiPolicy(GraspPolicy):
         mu: Smoothness weight [1/rad^2].
         rate: Largest command change [rad/s].
         bias_gain: Low-pass gain of the model-error estimate per cycle (0: off).
+        slip_reflex: Raise the target for a while when the grip gives way
+            (:class:`~dextele.grasp.policy.SlipReflex`).
     """
 
     name = "mpc-casadi"
@@ -47,8 +51,9 @@ class MPCCasadiPolicy(GraspPolicy):
 
     def __init__(self, hand: HandSpec, model_path: Optional[str] = None,
                  model: Optional[SmoothForceModel] = None, horizon: int = 4, lam: float = 0.05,
-                 mu: float = 1.0, rate: float = 1.0, bias_gain: float = 0.1):
+                 mu: float = 1.0, rate: float = 1.0, bias_gain: float = 0.1, slip_reflex: bool = True):
         super().__init__(hand)
+        self.reflex = SlipReflex(hand) if slip_reflex else None
         ca = require("casadi", "grasp")
         self.model = model if model is not None else load_force_models(model_path, hand).smooth
         self.H, self.bias_gain = horizon, bias_gain
@@ -86,6 +91,9 @@ class MPCCasadiPolicy(GraspPolicy):
     def reset(self, target_force: np.ndarray) -> None:
         """Set the target; forget the previous solution and the model-error estimate."""
         self.target = np.nan_to_num(np.asarray(target_force, dtype=float))
+        if self.reflex is not None:
+            self.reflex.reset(target_force)
+        self._raised = None
         self.bias = np.zeros(self.hand.n)
         self._last: Optional[np.ndarray] = None
         self._warm: Optional[np.ndarray] = None
@@ -99,6 +107,10 @@ class MPCCasadiPolicy(GraspPolicy):
         if self._last is not None and self.bias_gain > 0:
             pred = self.model.predict(self._last[None], theta2)[0]
             self.bias += self.bias_gain * (force - pred - self.bias)
+        if self.reflex is not None:
+            raised = self.reflex.update(force)
+            if raised is not self._raised:              # a new array only when the target changed
+                self._raised, self.target = raised, np.nan_to_num(raised)
         target = self.target - self.bias
         p = np.concatenate([theta2[idx], theta1_prior[idx], target[idx], last[idx]])
         x0 = self._warm if self._warm is not None else np.tile(last[idx], self.H)

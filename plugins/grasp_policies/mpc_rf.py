@@ -17,11 +17,14 @@ Adam's settings: 3 iterations of step ``lr`` = 0.02 rad per cycle; ``eps`` = 10 
 the small-error gain of one iteration below one (with Adam's usual tiny eps every step has size ``lr``
 whatever the error, and the command limit-cycles by about ``lr * stiffness`` = 40 g around the target).
 
-Two additions to the paper, both standard for receding-horizon control and both switchable:
+Three additions to the paper, all switchable:
 
 * warm start: each cycle's Adam starts at the previous cycle's solution (the first at ``theta1_prior``);
 * offset-free tracking: ``F*`` is the target minus a low-passed model error ``F_measured - M(theta1, theta2)``,
-  which removes the forest's bias on the object at hand.
+  which removes the forest's bias on the object at hand (these two are standard for receding-horizon control);
+* a slip reflex (:class:`dextele.grasp.policy.SlipReflex`): once the grip has settled, a mean reading of the
+  gripping fingers that falls away from the target (the object lifted off its support, or moving in the
+  fingers) raises the target to 1.5 x, which then decays back with a 0.3 s time constant.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ import numpy as np
 
 from dextele import hookimpl
 from dextele.grasp.forcemodel import RFForceModel, load_force_models
-from dextele.grasp.policy import GraspPolicy, HandSpec
+from dextele.grasp.policy import GraspPolicy, HandSpec, SlipReflex
 
 FORCE_SCALE_G = 100.0
 
@@ -52,6 +55,8 @@ class MPCRFPolicy(GraspPolicy):
             proportional to the gradient, so the command settles instead of chattering by ``lr``.
         bias_gain: Low-pass gain of the model-error estimate per cycle (0 turns offset-free tracking off).
         warm_start: Start each cycle from the previous solution.
+        slip_reflex: Raise the target for a while when the grip gives way
+            (:class:`~dextele.grasp.policy.SlipReflex`).
     """
 
     name = "mpc-rf"
@@ -59,11 +64,13 @@ class MPCRFPolicy(GraspPolicy):
 
     def __init__(self, hand: HandSpec, model_path: Optional[str] = None, model: Optional[RFForceModel] = None,
                  lam: float = 0.05, lr: float = 0.02, iters: int = 3, fd_step: float = 0.02,
-                 eps: float = 10.0, bias_gain: float = 0.1, warm_start: bool = True):
+                 eps: float = 10.0, bias_gain: float = 0.1, warm_start: bool = True,
+                 slip_reflex: bool = True):
         super().__init__(hand)
         self.model = model if model is not None else load_force_models(model_path, hand).rf
         self.lam, self.lr, self.iters, self.h = lam, lr, iters, fd_step
         self.eps, self.bias_gain, self.warm_start = eps, bias_gain, warm_start
+        self.reflex = SlipReflex(hand) if slip_reflex else None
         grip = hand.grip
         self._idx = np.flatnonzero(grip)
         self._offsets = np.zeros((3, hand.n))
@@ -74,6 +81,9 @@ class MPCRFPolicy(GraspPolicy):
     def reset(self, target_force: np.ndarray) -> None:
         """Set the target; forget the previous solution and the model-error estimate."""
         self.target = np.nan_to_num(np.asarray(target_force, dtype=float))
+        if self.reflex is not None:
+            self.reflex.reset(target_force)
+        self._raised = None
         self.bias = np.zeros(self.hand.n)
         self._theta: Optional[np.ndarray] = None
         self._last_pred: Optional[np.ndarray] = None
@@ -106,6 +116,10 @@ class MPCRFPolicy(GraspPolicy):
             # the model's prediction for the command now acting, at the angles measured now
             pred_now = self.model.predict(self._theta[None], theta2)[0]
             self.bias += self.bias_gain * (force - pred_now - self.bias)
+        if self.reflex is not None:
+            raised = self.reflex.update(force)
+            if raised is not self._raised:              # a new array only when the target changed
+                self._raised, self.target = raised, np.nan_to_num(raised)
         target = self.target - self.bias
         x = self._theta.copy() if (self._theta is not None and self.warm_start) else theta1_prior.copy()
         m, v = np.zeros(self.hand.n), np.zeros(self.hand.n)
