@@ -208,12 +208,18 @@ def test_slip_reflex_boosts_on_a_loss_of_grip_and_decays_back():
     np.testing.assert_allclose(rx.update(reading)[GRIP], hand.force_limit_g)
 
 
-def test_mpc_rf_grips_harder_when_the_object_moves_then_returns_to_the_target(synthetic_models):
+@pytest.mark.parametrize("name", ["mpc-rf", "mpc-casadi"])
+def test_model_policies_grip_harder_when_the_object_moves_then_return_to_the_target(synthetic_models, name):
+    from dextele_plugins.grasp_policies.mpc_casadi import MPCCasadiPolicy
     from dextele_plugins.grasp_policies.mpc_rf import MPCRFPolicy
 
     hand = _hand()
-    on = MPCRFPolicy(hand, model=synthetic_models.rf)
-    off = MPCRFPolicy(hand, model=synthetic_models.rf, slip_reflex=False)
+    if name == "mpc-rf":
+        on = MPCRFPolicy(hand, model=synthetic_models.rf)
+        off = MPCRFPolicy(hand, model=synthetic_models.rf, slip_reflex=False)
+    else:
+        on = MPCCasadiPolicy(hand, model=synthetic_models.smooth)
+        off = MPCCasadiPolicy(hand, model=synthetic_models.smooth, slip_reflex=False)
     out = {}
     for name, pol in (("on", on), ("off", off)):
         theta2 = np.array([0.6, 0.6, 0.6, 0.6, 0.3, 0.6])
