@@ -221,7 +221,7 @@ def test_model_policies_grip_harder_when_the_object_moves_then_return_to_the_tar
         on = MPCCasadiPolicy(hand, model=synthetic_models.smooth)
         off = MPCCasadiPolicy(hand, model=synthetic_models.smooth, slip_reflex=False)
     out = {}
-    for name, pol in (("on", on), ("off", off)):
+    for label, pol in (("on", on), ("off", off)):
         theta2 = np.array([0.6, 0.6, 0.6, 0.6, 0.3, 0.6])
         prior = theta2 + 0.05
         pol.reset(target_vector(100.0))
@@ -232,7 +232,7 @@ def test_model_policies_grip_harder_when_the_object_moves_then_return_to_the_tar
             force = _fake_force(theta, theta2)[0]
             forces.append(force[GRIP].mean())
             theta = pol.step(prior, theta2, force)
-        out[name] = np.array(forces)
+        out[label] = np.array(forces)
     assert on.reflex.fired == 1 and off.reflex is None
     assert out["on"][45:60].max() > 130.0 > out["off"][45:60].max()      # it squeezed harder after the slip
     assert abs(out["on"][-10:].mean() - 100.0) < 5.0                     # and relaxed back to the target

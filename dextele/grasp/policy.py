@@ -212,7 +212,10 @@ class SlipReflex:
                 self.factor = 1.0
             self._set_target()
         reading = float(values.mean())
-        self.signal = reading if self.signal != self.signal else self.signal + self.smooth * (reading - self.signal)
+        if math.isnan(self.signal):
+            self.signal = reading
+        else:
+            self.signal += self.smooth * (reading - self.signal)
         wanted = self._wanted
         if self.steady >= self.steady_cycles and wanted - self.signal > max(self.drop * wanted, self.min_drop_g):
             self.factor = self.boost
