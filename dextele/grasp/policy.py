@@ -167,6 +167,10 @@ class SlipReflex:
         settle: Fraction of the target the signal must hold before a loss of grip can count.
         steady_s: How long it must hold it [s].
         smooth: Low-pass gain per cycle of the signal (1: the raw mean reading).
+
+    Attributes:
+        filled: [A] the target now with 0 in place of NaN (what a policy's loss compares the readings with);
+            a new array only when the target changes.
     """
 
     def __init__(self, hand: HandSpec, drop: float = 0.1, min_drop_g: float = 6.0, boost: float = 1.5,
@@ -181,6 +185,7 @@ class SlipReflex:
         self.base = np.asarray(target_force, dtype=float)
         self._idx = np.flatnonzero(self.hand.grip & np.isfinite(self.base) & (self.base > 0))
         self._target = self.base.copy()
+        self.filled = np.nan_to_num(self._target)
         self._wanted = float(self.base[self._idx].mean()) if len(self._idx) else 0.0
         self.factor = 1.0
         self.signal = float("nan")
@@ -217,12 +222,13 @@ class SlipReflex:
         else:
             self.signal += self.smooth * (reading - self.signal)
         wanted = self._wanted
-        if self.steady >= self.steady_cycles and wanted - self.signal > max(self.drop * wanted, self.min_drop_g):
+        settled = self.settled
+        if settled and wanted - self.signal > max(self.drop * wanted, self.min_drop_g):
             self.factor = self.boost
             self._set_target()
             self.steady = 0
             self.fired += 1
-        elif self.steady < self.steady_cycles:
+        elif not settled:
             self.steady = self.steady + 1 if self.signal >= self.settle * wanted else 0
         return self._target
 
@@ -230,4 +236,5 @@ class SlipReflex:
         idx = self._idx
         self._target = self.base.copy()
         self._target[idx] = np.minimum(self.base[idx] * self.factor, self.hand.force_limit_g)
+        self.filled = np.nan_to_num(self._target)
         self._wanted = float(self._target[idx].mean())

@@ -93,7 +93,6 @@ class MPCCasadiPolicy(GraspPolicy):
         self.target = np.nan_to_num(np.asarray(target_force, dtype=float))
         if self.reflex is not None:
             self.reflex.reset(target_force)
-        self._raised = None
         self.bias = np.zeros(self.hand.n)
         self._last: Optional[np.ndarray] = None
         self._warm: Optional[np.ndarray] = None
@@ -108,9 +107,8 @@ class MPCCasadiPolicy(GraspPolicy):
             pred = self.model.predict(self._last[None], theta2)[0]
             self.bias += self.bias_gain * (force - pred - self.bias)
         if self.reflex is not None:
-            raised = self.reflex.update(force)
-            if raised is not self._raised:              # a new array only when the target changed
-                self._raised, self.target = raised, np.nan_to_num(raised)
+            self.reflex.update(force)
+            self.target = self.reflex.filled
         target = self.target - self.bias
         p = np.concatenate([theta2[idx], theta1_prior[idx], target[idx], last[idx]])
         x0 = self._warm if self._warm is not None else np.tile(last[idx], self.H)

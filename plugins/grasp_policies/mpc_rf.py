@@ -83,7 +83,6 @@ class MPCRFPolicy(GraspPolicy):
         self.target = np.nan_to_num(np.asarray(target_force, dtype=float))
         if self.reflex is not None:
             self.reflex.reset(target_force)
-        self._raised = None
         self.bias = np.zeros(self.hand.n)
         self._theta: Optional[np.ndarray] = None
         self._last_pred: Optional[np.ndarray] = None
@@ -117,9 +116,8 @@ class MPCRFPolicy(GraspPolicy):
             pred_now = self.model.predict(self._theta[None], theta2)[0]
             self.bias += self.bias_gain * (force - pred_now - self.bias)
         if self.reflex is not None:
-            raised = self.reflex.update(force)
-            if raised is not self._raised:              # a new array only when the target changed
-                self._raised, self.target = raised, np.nan_to_num(raised)
+            self.reflex.update(force)
+            self.target = self.reflex.filled
         target = self.target - self.bias
         x = self._theta.copy() if (self._theta is not None and self.warm_start) else theta1_prior.copy()
         m, v = np.zeros(self.hand.n), np.zeros(self.hand.n)
