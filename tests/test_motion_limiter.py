@@ -14,6 +14,7 @@ from dextele.retarget.limiter import (
     MotionLimits,
     angle_difference,
     braking_speed,
+    least_deviation,
     nearest_equivalent,
     rate_violations,
     safety_report,
@@ -297,6 +298,53 @@ def test_offline_is_the_least_squares_trajectory_within_the_bounds():
     causal = MotionLimiter(lim, FPS).run(targets)
     assert np.sum((offline - targets) ** 2) < 0.7 * np.sum((causal - targets) ** 2)
     assert safety_report(offline, targets, lim, FPS)["lag_frames"] == 0
+
+
+def test_a_constant_diagonal_metric_gives_the_joint_by_joint_solution():
+    """Joints are independent under a diagonal metric, so weighing each alike over time changes nothing."""
+    lim = toy_limits()
+    T = 40
+    targets = np.zeros((T, 3))
+    targets[T // 2:] = [0.8, 3.0, 0.4]
+    plain = least_deviation(targets, lim, FPS)
+    weighted = least_deviation(targets, lim, FPS, metric=np.broadcast_to(np.diag([3.0, 0.2, 40.0]), (T, 3, 3)))
+    np.testing.assert_allclose(weighted, plain, atol=2e-3)
+
+
+def test_the_metric_solution_is_the_constrained_optimum():
+    """A coupled metric and a linear term on a small problem: the ADMM result is feasible and matches a
+    general-purpose constrained solver (SLSQP) on the same cost, and its cost is below the joint-by-joint
+    solution's; the linear term moves the optimum as the cost says."""
+    from scipy.optimize import minimize
+
+    lim = MotionLimits(joint_names=("a", "b"), lower=np.array([-1.0, -1.0]), upper=np.array([1.0, 1.0]),
+                       max_velocity=np.array([1.5, 1.5]), max_acceleration=np.array([30.0, 30.0]),
+                       wraps=np.array([False, False]), neutral=np.zeros(2), parts={"left_arm": slice(0, 2)})
+    T, fps = 10, 10.0
+    rng = np.random.default_rng(3)
+    targets = np.zeros((T, 2))
+    targets[T // 2:] = [0.9, -0.6]  # a jump far beyond one frame's velocity
+    # what matters is mostly the sum a + b (a chain's end angle), a little each joint
+    A = rng.normal(size=(T, 2, 2)) * 0.1
+    M = np.einsum("tij,tkj->tik", A, A) + np.array([[1.0, 1.0], [1.0, 1.0]]) * 10.0 + 0.1 * np.eye(2)
+    g = rng.normal(size=(T, 2))
+
+    def cost(x, g=g):
+        d = x.reshape(T, 2) - targets
+        return 0.5 * np.einsum("ti,tij,tj->", d, M, d) + (g * d).sum()
+
+    dt = 1 / fps
+    cons = [{"type": "ineq", "fun": lambda x: (lim.max_velocity * dt - np.abs(np.diff(x.reshape(T, 2), axis=0))).ravel()},
+            {"type": "ineq", "fun": lambda x: (lim.max_acceleration * dt * dt
+                                               - np.abs(np.diff(x.reshape(T, 2), n=2, axis=0))).ravel()}]
+    ref = minimize(cost, np.clip(targets, -0.1, 0.1).ravel() * 0, constraints=cons, bounds=[(-1, 1)] * (2 * T),
+                   method="SLSQP", options={"maxiter": 500, "ftol": 1e-12}).x.reshape(T, 2)
+    x = least_deviation(targets, lim, fps, metric=M, gradient=g, max_iters=20000, tol=1e-6)
+    assert np.all(np.abs(np.diff(x, axis=0)) <= lim.max_velocity * dt * (1 + 1e-5))
+    np.testing.assert_allclose(x, ref, atol=5e-3)
+    assert cost(x.ravel()) < cost(least_deviation(targets, lim, fps).ravel())
+    without = least_deviation(targets, lim, fps, metric=M, max_iters=20000, tol=1e-6)
+    assert cost(without.ravel(), g * 0) < cost(x.ravel(), g * 0)  # the linear term moved it off the plain optimum
 
 
 def test_hold_filled_keeps_the_last_tracked_value():

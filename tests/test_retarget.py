@@ -260,14 +260,15 @@ def test_latent_optimisation_improves_on_the_encoder(twoarm, tiny_ckpt, clip):
     assert after < 0.9 * before
 
 
-def test_streaming_is_the_offline_path(twoarm, tiny_ckpt, clip):
-    """v2: offline runs the same per-frame tracker as streaming (only the encoder batches); what differs is
-    the human's scale, estimated per frame in streaming and over the clip offline. The two agree closely."""
+def test_streaming_is_the_offline_tracking_path(twoarm, tiny_ckpt, clip):
+    """v2, offline="track": offline runs the same per-frame tracker as streaming (only the encoder batches);
+    what differs is the human's scale, estimated per frame in streaming and over the clip offline. The two
+    agree closely."""
     from dextele.metrics import evaluate
 
     path, _ = tiny_ckpt
     kin = kinematics_of(twoarm)
-    offline = SAGGCNRetargeter(twoarm, checkpoint=path).retarget(clip)
+    offline = SAGGCNRetargeter(twoarm, checkpoint=path, offline="track").retarget(clip)
     rt = SAGGCNRetargeter(twoarm, checkpoint=path)
     stream = np.stack([rt.step(clip.frame(t)) for t in range(clip.T)])
     m_off, m_str = evaluate(clip, kin, offline), evaluate(clip, kin, stream)
@@ -278,6 +279,37 @@ def test_streaming_is_the_offline_path(twoarm, tiny_ckpt, clip):
     rt.reset()
     assert rt._track is None
     np.testing.assert_allclose(rt.step(clip.frame(0)), stream[0])  # a reset starts cold again
+
+
+def test_offline_plan_is_feasible_and_costs_less_than_tracking(twoarm, tiny_ckpt):
+    """offline="plan" (the default): the clip planned within the motion limits in the loss's metric is within
+    every bound (the limiter passes it unchanged) and its total cost (loss + prior, every frame) is below the
+    per-frame tracker's, which spends each frame's rate budget greedily, on a clip faster than the robot."""
+    from dextele.retarget.limiter import MotionLimits, rate_violations
+    from dextele.retarget.losses import make_targets
+
+    path, _ = tiny_ckpt
+    clip = synthesize(6.0, 10.0, seed=9, noise=0.002).replace(fps=30.0)  # the motion of 6 s played in 2 s
+    planner = SAGGCNRetargeter(twoarm, checkpoint=path)
+    assert planner.cfg["offline"] == "plan"
+    plan = planner.retarget(clip)
+    track = SAGGCNRetargeter(twoarm, checkpoint=path, offline="track").retarget(clip)
+    limits = MotionLimits.from_robot(twoarm)
+    v = rate_violations(plan, limits, clip.fps)
+    assert v["velocity"] == 0 and v["acceleration"] == 0, v
+    from dextele.retarget.api import make_retargeter
+
+    np.testing.assert_allclose(make_retargeter("sag-gcn", twoarm, checkpoint=path).retarget(clip), plan, atol=1e-9)
+    ref = planner.refiner
+    graphs = human_graphs(clip)
+    with torch.no_grad():
+        q_dec = planner.decoder(planner.encoder(graphs.arm, graphs.hand)).double().numpy()
+    params = ref.pack(make_targets(clip, planner.kin))
+
+    def total(q):
+        return float(ref.state(q, q_dec, params, np.full(len(q), planner.cfg["prior"]))["cost"].sum())
+
+    assert total(plan) < 0.8 * total(track), (total(plan), total(track))  # measured: 0.49
 
 
 def test_latent_adam_streaming_matches_offline(twoarm, tiny_ckpt, clip):
@@ -304,26 +336,27 @@ def test_latent_adam_streaming_matches_offline(twoarm, tiny_ckpt, clip):
 def test_refined_arms_stay_within_one_frames_reach(twoarm, tiny_ckpt, rate_box, escape):
     """The method's own output (before the motion limiter) moves the boxed joints within their velocity and
     acceleration limits from frame to frame, even on a clip faster than the robot: with no escape from the
-    box, and with the default escape towards a better pose as a goal inside the box."""
+    box, and with the default escape towards a better pose as a goal inside the box (offline tracked frame by
+    frame, as streaming is)."""
     from dextele.retarget.limiter import MotionLimits
 
     path, _ = tiny_ckpt
     fast = synthesize(6.0, 10.0, seed=9, noise=0.002).replace(fps=30.0)  # the motion of 6 s played in 2 s
     lim = MotionLimits.from_robot(twoarm)
-    rt = SAGGCNRetargeter(twoarm, checkpoint=path, rate_box=rate_box, **escape)
+    rt = SAGGCNRetargeter(twoarm, checkpoint=path, rate_box=rate_box, offline="track", **escape)
     q = rt.retarget(fast)
     v = np.diff(q, axis=0) * fast.fps
     a = np.diff(v, axis=0) * fast.fps
     boxed = rt._arm_mask if rate_box == "arms" else np.ones(q.shape[1], dtype=bool)
     assert (np.abs(v[:, boxed]) <= lim.max_velocity[boxed] * (1 + 1e-6) + 1e-9).all()
     assert (np.abs(a[1:, boxed]) <= lim.max_acceleration[boxed] * (1 + 1e-6) + 1e-6).all()
-    unboxed = SAGGCNRetargeter(twoarm, checkpoint=path, rate_box="none").retarget(fast)
+    unboxed = SAGGCNRetargeter(twoarm, checkpoint=path, rate_box="none", offline="track").retarget(fast)
     assert (np.abs(np.diff(unboxed, axis=0)[:, boxed]) * fast.fps > lim.max_velocity[boxed] * 1.01).any()
 
 
 def test_gauss_newton_options_are_checked(twoarm):
     for bad in ({"rate_box": "legs"}, {"gn_starts": "all"}, {"refine": "lbfgs"}, {"rate_box_scale": 0},
-                {"escape_mode": "teleport"}, {"goal_prior": 0}):
+                {"escape_mode": "teleport"}, {"goal_prior": 0}, {"offline": "smooth"}, {"plan_iters": 0}):
         with pytest.raises(RetargetError, match=list(bad)[0]):
             SAGGCNRetargeter(twoarm, checkpoint=False, **bad)
     with pytest.raises(RetargetError, match="refine_weights"):  # NLO's terms are not the refiner's

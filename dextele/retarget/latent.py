@@ -43,7 +43,7 @@ from dextele.progress import advance
 from dextele.retarget.base import Retargeter
 from dextele.retarget.checkpoint import load_checkpoint
 from dextele.retarget.graphs import human_graphs, robot_graph
-from dextele.retarget.limiter import MotionLimits, velocity_bounds
+from dextele.retarget.limiter import MotionLimits, hold_mask, smooth_trajectory, velocity_bounds
 from dextele.retarget.losses import NLO_WEIGHTS, SAG_WEIGHTS, RetargetLoss, make_targets, weighted_total
 from dextele.retarget.model import GCNDecoder, GCNEncoder, SAGDecoder, SAGEncoder
 from dextele.robot.kinematics import kinematics_of
@@ -63,6 +63,9 @@ DEFAULTS = {
                             # weight goal_prior) while it is better; "jump": take it (the limiter smooths the jump)
     "goal_prior": 10.0,     # gauss-newton, escape_mode "goal": the pull towards that pose [1/rad^2]
     "rate_box": "arms",     # gauss-newton: joints kept within one frame's velocity/acceleration reach ("all", "none")
+    "offline": "plan",      # gauss-newton, offline: "plan" the clip within the motion limits in the loss's metric,
+                            # or "track" it frame by frame in the rate box, as streaming does
+    "plan_iters": 2,        # gauss-newton, offline "plan": Gauss-Newton steps of the whole clip's cost
     # latent-adam (v1) and training-time options
     "iters": 300,           # offline latent iterations
     "lr": 0.1,              # Adam step on the latent (offline)
@@ -146,6 +149,10 @@ class LatentRetargeter(Retargeter):
         self.decoder.eval()
         if self.cfg["rate_box"] not in ("arms", "all", "none"):
             raise RetargetError(f"{self.name}: rate_box: got {self.cfg['rate_box']!r}; expected 'arms', 'all' or 'none'")
+        if self.cfg["offline"] not in ("plan", "track"):
+            raise RetargetError(f"{self.name}: offline: got {self.cfg['offline']!r}; expected 'plan' or 'track'")
+        if not (isinstance(self.cfg["plan_iters"], int) and self.cfg["plan_iters"] >= 1):
+            raise RetargetError(f"{self.name}: plan_iters: got {self.cfg['plan_iters']!r}; expected an integer >= 1")
         if self.cfg["gn_starts"] not in ("both", "best"):
             raise RetargetError(f"{self.name}: gn_starts: got {self.cfg['gn_starts']!r}; expected 'both' or 'best'")
         if self.cfg["refine"] not in ("gauss-newton", "latent-adam"):
@@ -238,19 +245,50 @@ class LatentRetargeter(Retargeter):
                 q_dec.append(self.decoder(self.encoder(g.arm, g.hand)))
         q_dec = torch.cat(q_dec).double().numpy()
         params = self.refiner.pack(tg)
-        return self._held(self._track_clip(q_dec, params, motion.fps), self.refiner.part_valid(params))
+        plan = self.cfg["offline"] == "plan"
+        q = self._held(self._track_clip(q_dec, params, motion.fps, rate_box="none" if plan else None),
+                       self.refiner.part_valid(params))
+        return self._plan(q, q_dec, params, motion) if plan else q
 
-    def _track_clip(self, q_dec: np.ndarray, params: np.ndarray, fps: float) -> np.ndarray:
-        """[T, N]: :meth:`_track_frame` over the frames of a clip, in order."""
+    def _plan(self, q: np.ndarray, q_dec: np.ndarray, params: np.ndarray, motion) -> np.ndarray:
+        """Offline ``"plan"``: the trajectory within the motion limits that costs least, from the frames tracked
+        without the rate box (each near its own optimum) ``q`` [T, N].
+
+        A causal box can only spend each frame's rate budget greedily, and the joint-by-joint limiter gives up
+        whichever joint is too fast, whatever it costs the hand. Planning the whole clip instead takes
+        ``plan_iters`` Gauss–Newton steps of the clip's cost (the loss and the prior towards the decoded
+        poses, per frame) subject to the position, velocity and acceleration bounds: each step is the bounded
+        least-squares problem of :func:`~dextele.retarget.limiter.smooth_trajectory` with each arm's deviation
+        weighed by the cost's Gauss–Newton Hessian and gradient at the current trajectory, so the arm gives
+        up what the loss values least (on a redundant arm, its null space) and anticipates a fast move. The
+        hands' joints are independent; their deviation is weighed joint by joint. The result is within every
+        bound, so the motion limiter passes it unchanged. Streaming cannot look ahead and keeps the box."""
+        limits = self.motion_limits
+        hold = hold_mask(motion, limits)
+        mu = float(self.cfg["prior"])
+        arms = [part for part in limits.parts if part.endswith("_arm")]
+        eye = np.eye(q.shape[1])
+        for _ in range(int(self.cfg["plan_iters"])):
+            st = self.refiner.state(np.clip(q, self.refiner.lo, self.refiner.hi), q_dec, params,
+                                    np.full(len(q), mu))
+            H, g = st["H"] + mu * eye, st["g"] + mu * (st["q"] - q_dec)
+            q = smooth_trajectory(q, limits, motion.fps, hold,
+                                  {part: (H[:, limits.parts[part], limits.parts[part]], g[:, limits.parts[part]])
+                                   for part in arms})
+        return q
+
+    def _track_clip(self, q_dec: np.ndarray, params: np.ndarray, fps: float, rate_box: str | None = None) -> np.ndarray:
+        """[T, N]: :meth:`_track_frame` over the frames of a clip, in order (``rate_box``: instead of the
+        option's)."""
         out = np.empty_like(q_dec)
         track = None
         for t in range(len(q_dec)):
-            out[t], track = self._track_frame(q_dec[t], params[:, t], track, fps)
+            out[t], track = self._track_frame(q_dec[t], params[:, t], track, fps, rate_box)
             if t % 64 == 63 or t == len(q_dec) - 1:
                 advance(t % 64 + 1)
         return out
 
-    def _track_frame(self, q_dec: np.ndarray, params: np.ndarray, track, fps: float):
+    def _track_frame(self, q_dec: np.ndarray, params: np.ndarray, track, fps: float, rate_box: str | None = None):
         """One frame of the Gauss–Newton tracker: ``(q [N], state for the next frame)``.
 
         ``params`` [P] is the frame's :meth:`~dextele.retarget.refine.GaussNewtonRefiner.pack` column without
@@ -289,10 +327,11 @@ class LatentRetargeter(Retargeter):
         lo, hi = ref.lo, ref.hi
         tracked = self._tracked_joints(params)
         boxed = np.zeros(self.kin.n, dtype=bool)
-        if self.cfg["rate_box"] != "none":
+        rate_box = self.cfg["rate_box"] if rate_box is None else rate_box
+        if rate_box != "none":
             # a part tracked now and in the previous frame; one that (re)appears starts free, like a cold start
             boxed = tracked & track["tracked"]
-            if self.cfg["rate_box"] == "arms":  # the hands free: the limiter alone bounds them
+            if rate_box == "arms":  # the hands free: the limiter alone bounds them
                 boxed &= self._arm_mask
             dt, q_prev = 1.0 / float(fps), track["q"]
             v_lo, v_hi = velocity_bounds(q_prev, track["v"], self._box_limits, dt)

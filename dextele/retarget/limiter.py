@@ -216,7 +216,7 @@ class MotionLimiter:
 
 
 def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
-                      hold: np.ndarray | None = None) -> np.ndarray:
+                      hold: np.ndarray | None = None, metric: dict | None = None) -> np.ndarray:
     """Offline limiting: the trajectory nearest the method's (least squares) that respects every bound.
 
     Wrapping joints are unwrapped first; a held joint (its part missing, or a non-finite command) keeps its
@@ -229,6 +229,9 @@ def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
         limits: The bounds.
         fps: Frame rate [1/s].
         hold: bool [T, N] joints whose part is not tracked, or None.
+        metric: ``{part: (M [T, n, n], g [T, n] or None)}``: the deviation of that part's joints (a key of
+            ``limits.parts``) weighed by ``M`` with the linear term ``g`` (:func:`least_deviation`) instead
+            of joint by joint; a held frame's gradient is ignored.
 
     Returns:
         [T, N] finite, within every bound.
@@ -238,7 +241,19 @@ def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
         return targets
     held = ~np.isfinite(targets) if hold is None else (~np.isfinite(targets) | hold)
     filled = hold_filled(targets, held, limits.neutral)
-    x = least_deviation(filled, limits, fps)
+    metric = metric or {}
+    x = np.empty_like(filled)
+    free = np.ones(filled.shape[1], dtype=bool)
+    for part, (M, g) in metric.items():
+        sl = limits.parts[part]
+        free[sl] = False
+        if g is not None:
+            g = np.where(held[:, sl], 0.0, g)
+        x[:, sl] = least_deviation(filled[:, sl], limits, fps, metric=M, gradient=g, joints=sl)
+    if free.all():
+        x = least_deviation(filled, limits, fps)
+    elif free.any():
+        x[:, free] = least_deviation(filled[:, free], limits, fps, joints=free)
     limiter = MotionLimiter(limits, fps)
     # at the solution's first pose, moving as it does, so that a feasible solution passes unchanged
     limiter.set_state(x[0], (x[1] - x[0]) * fps if len(x) > 1 else None, last_target=x[0])
@@ -266,15 +281,19 @@ def hold_filled(targets: np.ndarray, held: np.ndarray, neutral: np.ndarray) -> n
 
 
 def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_iters: int = 3000,
-                    tol: float = 1e-4) -> np.ndarray:
-    """``argmin_q Σ (q − targets)²`` subject to the position, velocity and acceleration bounds, per joint.
+                    tol: float = 1e-4, metric: np.ndarray | None = None, gradient: np.ndarray | None = None,
+                    joints: slice | np.ndarray = slice(None), settle: float = 1e-2) -> np.ndarray:
+    """``argmin_q Σ (q − targets)²`` subject to the position, velocity and acceleration bounds, per joint;
+    with ``metric``, ``argmin_q Σ_t ½ (q_t − targets_t)ᵀ M_t (q_t − targets_t) + g_tᵀ (q_t − targets_t)``.
 
     ADMM (penalty ρ = 10, over-relaxation 1.6; a few hundred iterations on typical clips) on the splitting
     ``z = (Δq, Δ²q, q)`` with box constraints on ``z``. Each joint is scaled by its
-    acceleration step ``a_max dt²`` so that every joint shares one pentadiagonal system
-    ``(I + ρ (D1ᵀD1 + D2ᵀD2 + I)) x = ...``, factored once (banded Cholesky). Stops when no constraint is
-    violated by more than ``tol`` of its bound, or after ``max_iters`` (the caller's causal pass then makes
-    the bounds exact).
+    acceleration step ``a_max dt²``. Without a metric every joint shares one pentadiagonal system
+    ``(I + ρ (D1ᵀD1 + D2ᵀD2 + I)) x = ...``, factored once (banded Cholesky); with one the joints of a frame
+    are coupled and the system is block-pentadiagonal (bandwidth 2N), factored once too. Stops when no
+    constraint is violated by more than ``tol`` of its bound (with a metric: and no joint moved by more than
+    ``tol`` of its acceleration step in the last iteration), or after ``max_iters`` (the caller's causal
+    pass then makes the bounds exact).
 
     Args:
         targets: [T, N] finite joint values.
@@ -282,6 +301,12 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         fps: Frame rate [1/s].
         max_iters: Iteration cap.
         tol: Relative constraint tolerance.
+        metric: [T, N, N] symmetric positive semi-definite weights of the deviation per frame (e.g. the
+            Gauss–Newton Hessian of a retargeting loss at ``targets``: the solution then gives up what the
+            loss values least), or None for the identity. Scaled internally; only its shape matters.
+        gradient: [T, N] the cost's gradient at ``targets`` in the units of ``metric`` (with ``metric``
+            only): a linearised cost ``½ δᵀ M δ + gᵀ δ``, so that repeated calls take Gauss–Newton steps.
+        joints: The joints of ``limits`` the N columns are (a slice or a boolean mask).
 
     Returns:
         [T, N].
@@ -289,15 +314,15 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
     import scipy.linalg
 
     T, N = targets.shape
+    lower, upper = limits.lower[joints], limits.upper[joints]
     if T < 3:
-        return np.clip(targets, limits.lower, limits.upper)
+        return np.clip(targets, lower, upper)
     dt = 1.0 / fps
-    scale = limits.max_acceleration * dt * dt  # per joint: |Δ²x| <= 1 after scaling
-    v_bound = limits.max_velocity * dt / scale
-    lo, hi = limits.lower / scale, limits.upper / scale
+    scale = limits.max_acceleration[joints] * dt * dt  # per joint: |Δ²x| <= 1 after scaling
+    v_bound = limits.max_velocity[joints] * dt / scale
+    lo, hi = lower / scale, upper / scale
     x_ref = targets / scale
     rho, relax = 10.0, 1.6
-    bands = np.zeros((3, T))  # upper banded form of I + rho (D1'D1 + D2'D2 + I)
     d1 = np.full(T, 2.0)
     d1[[0, -1]] = 1.0
     d2 = np.full(T, 6.0)
@@ -305,10 +330,40 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
     d2[[1, -2]] = 5.0
     off1 = np.full(T - 1, -4.0)
     off1[[0, -1]] = -2.0
-    bands[2] = 1.0 + rho * (1.0 + d1 + d2)
-    bands[1, 1:] = rho * (-1.0 + off1)
-    bands[0, 2:] = rho * 1.0
-    chol = scipy.linalg.cholesky_banded(bands)
+    if metric is None:
+        bands = np.zeros((3, T))  # upper banded form of I + rho (D1'D1 + D2'D2 + I)
+        bands[2] = 1.0 + rho * (1.0 + d1 + d2)
+        bands[1, 1:] = rho * (-1.0 + off1)
+        bands[0, 2:] = rho * 1.0
+        chol = scipy.linalg.cholesky_banded(bands)
+        base = x_ref
+
+        def solve(rhs):
+            return scipy.linalg.cho_solve_banded((chol, False), rhs)
+    else:
+        # the metric in the scaled joints, normalised to a mean diagonal of 1 (so rho keeps its meaning)
+        M = np.asarray(metric, dtype=float) * scale[None, :, None] * scale[None, None, :]
+        c = float(np.mean(np.trace(M, axis1=1, axis2=2))) / N
+        c = c if c > 0 else 1.0
+        M = M / c
+        base = np.einsum("tij,tj->ti", M, x_ref)
+        if gradient is not None:
+            base = base - np.asarray(gradient, dtype=float) * scale / c
+        # upper banded form of blockdiag(M_t) + rho (D1'D1 + D2'D2 + I) ⊗ I_N, unknowns ordered frame-major
+        u = 2 * N
+        bands = np.zeros((u + 1, T * N))
+        rows, cols = np.triu_indices(N)
+        for t in range(T):
+            bands[u + rows - cols, t * N + cols] = M[t, rows, cols]
+        bands[u] += np.repeat(rho * (1.0 + d1 + d2), N)
+        bands[u - N, N:] += np.repeat(rho * (-1.0 + off1), N)
+        bands[0, 2 * N:] += rho
+        chol = scipy.linalg.cholesky_banded(bands)
+        from scipy.linalg.lapack import dpbtrs  # cho_solve_banded without its checks: ~20x less per call
+
+        def solve(rhs):
+            x, info = dpbtrs(chol, rhs.reshape(-1, 1))
+            return x.reshape(T, N)
 
     def d1t(y):
         out = np.zeros((T, N))
@@ -326,17 +381,22 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
     x = x_ref.copy()
     z1, z2, z3 = np.diff(x, axis=0), np.diff(x, n=2, axis=0), x.copy()
     u1, u2, u3 = np.zeros_like(z1), np.zeros_like(z2), np.zeros_like(z3)
+    settled = True
     for _ in range(max_iters):
-        x = scipy.linalg.cho_solve_banded((chol, False), x_ref + rho * (d1t(z1 - u1) + d2t(z2 - u2) + z3 - u3))
+        x_before = x
+        x = solve(base + rho * (d1t(z1 - u1) + d2t(z2 - u2) + z3 - u3))
+        if metric is not None and np.abs(x - x_before).max() > settle:
+            settled = False  # with a metric, feasible is not enough: the cost must have settled too
         dx, ddx = np.diff(x, axis=0), np.diff(x, n=2, axis=0)
         h1, h2, h3 = relax * dx + (1 - relax) * z1, relax * ddx + (1 - relax) * z2, relax * x + (1 - relax) * z3
         z1, z2, z3 = np.clip(h1 + u1, -v_bound, v_bound), np.clip(h2 + u2, -1.0, 1.0), np.clip(h3 + u3, lo, hi)
         u1 += h1 - z1
         u2 += h2 - z2
         u3 += h3 - z3
-        if (np.abs(dx) <= v_bound * (1 + tol)).all() and (np.abs(ddx) <= 1.0 + tol).all() \
+        if settled and (np.abs(dx) <= v_bound * (1 + tol)).all() and (np.abs(ddx) <= 1.0 + tol).all() \
                 and (x >= lo - tol).all() and (x <= hi + tol).all():
             break
+        settled = True
     return x * scale
 
 
