@@ -5,13 +5,15 @@ architecture, loss terms, weights and option defaults.
 
 **SAG-GCN v2 inference** (``refine="gauss-newton"``, the default for sag-gcn): the encoder–decoder maps
 each frame to a pose in one pass (amortised), and :class:`~dextele.retarget.refine.GaussNewtonRefiner`
-minimises the loss from there in joint coordinates, frame by frame and in order, offline and streaming
-alike (:meth:`LatentRetargeter._track_frame`): two starts, the previous frame's solution and the decoded
+minimises the loss from there in joint coordinates, frame by frame and in order
+(:meth:`LatentRetargeter._track_frame`): two starts, the previous frame's solution and the decoded
 pose, two damped Gauss–Newton steps each (up to six while a step still removes a fifth of the cost: a target
-that jumped), a prior towards the decoded pose, the dynamics term against the
-previous frame, and the arm joints kept within what the robot can reach in one frame (its velocity,
-acceleration and braking bounds). Offline differs from streaming only in that the encoder runs on the
-whole clip at once and the motion limiter that follows is zero-phase.
+that jumped), a prior towards the decoded pose, the dynamics term against the previous frame. Streaming
+keeps the arm joints within what the robot can reach in one frame (its velocity, acceleration and braking
+bounds: the rate box). Offline (``offline="plan"``, the default) tracks without the box, then plans the
+whole clip within the motion limits in the loss's metric (:meth:`LatentRetargeter._plan`), which a causal
+box cannot: it looks ahead. ``offline="track"`` runs the streaming tracker offline instead (the encoder on
+the whole clip at once, the zero-phase motion limiter after it).
 
 **v1 inference** (``refine="latent-adam"``, the paper's latent optimisation; NLO's default): encode → Adam
 on the latent → decode. Offline optimises the latent codes of a whole clip at once (in chunks of ``chunk``
@@ -235,8 +237,9 @@ class LatentRetargeter(Retargeter):
         return self._held(torch.cat(out), self._target_valid(tg))
 
     def _retarget_gauss_newton(self, motion) -> np.ndarray:
-        """Offline v2: decode every frame in batches, then track the clip frame by frame with the
-        Gauss–Newton refiner (the same per-frame solve as :meth:`step`, so offline and streaming agree)."""
+        """Offline v2: decode every frame in batches, track the clip frame by frame with the Gauss–Newton
+        refiner (the per-frame solve of :meth:`step`), then, with ``offline="plan"``, plan it within the
+        motion limits (:meth:`_plan`; the tracking then runs without the rate box)."""
         graphs, tg = human_graphs(motion), make_targets(motion, self.kin)
         q_dec = []
         with torch.no_grad():
@@ -506,14 +509,16 @@ class SAGGCNRetargeter(LatentRetargeter):
 
     The refinement weights depart from the paper's loss where it traded the wrist orientation away on 5–6-DOF
     arms (docs/retargeting.md, "SAG-GCN v2"): orientation 300 instead of 100, arm-plane normal 30 instead
-    of 1000, a shoulder-position term (300) for robots whose shoulder frame moves with the first joints, and
-    an elbow-position term (1000): the arm-plane normal alone placed the elbow worse and cost the wrist more.
+    of 1000, a shoulder-position term (300) for robots whose shoulder frame moves with the first joints, an
+    elbow-position term (1000): the arm-plane normal alone placed the elbow worse and cost the wrist more,
+    and the wrist position 3000 instead of 1000 (once offline planning no longer traded the orientation
+    away at the motion limits, the wrist was the cheaper term to buy back).
     """
 
     name = "sag-gcn"
     architecture = (SAGEncoder, SAGDecoder)
     weights = SAG_WEIGHTS
-    refine_weights = SAG_WEIGHTS | {"ori": 300.0, "norm": 30.0, "shoulder": 300.0, "elbow_pos": 1000.0}
+    refine_weights = SAG_WEIGHTS | {"ee": 3000.0, "ori": 300.0, "norm": 30.0, "shoulder": 300.0, "elbow_pos": 1000.0}
 
     @staticmethod
     def loss_terms(loss, q, tg, seq=None, prev=None, state=None) -> dict:
