@@ -307,7 +307,8 @@ def test_a_constant_diagonal_metric_gives_the_joint_by_joint_solution():
     targets = np.zeros((T, 3))
     targets[T // 2:] = [0.8, 3.0, 0.4]
     plain = least_deviation(targets, lim, FPS)
-    weighted = least_deviation(targets, lim, FPS, metric=np.broadcast_to(np.diag([3.0, 0.2, 40.0]), (T, 3, 3)))
+    weighted = least_deviation(targets, lim, FPS, metric=np.broadcast_to(np.diag([3.0, 0.2, 40.0]), (T, 3, 3)),
+                               settle=1e-5)
     np.testing.assert_allclose(weighted, plain, atol=2e-3)
 
 
@@ -339,11 +340,11 @@ def test_the_metric_solution_is_the_constrained_optimum():
                                                - np.abs(np.diff(x.reshape(T, 2), n=2, axis=0))).ravel()}]
     ref = minimize(cost, np.clip(targets, -0.1, 0.1).ravel() * 0, constraints=cons, bounds=[(-1, 1)] * (2 * T),
                    method="SLSQP", options={"maxiter": 500, "ftol": 1e-12}).x.reshape(T, 2)
-    x = least_deviation(targets, lim, fps, metric=M, gradient=g, max_iters=20000, tol=1e-6)
+    x = least_deviation(targets, lim, fps, metric=M, gradient=g, max_iters=20000, tol=1e-6, settle=1e-6)
     assert np.all(np.abs(np.diff(x, axis=0)) <= lim.max_velocity * dt * (1 + 1e-5))
     np.testing.assert_allclose(x, ref, atol=5e-3)
     assert cost(x.ravel()) < cost(least_deviation(targets, lim, fps).ravel())
-    without = least_deviation(targets, lim, fps, metric=M, max_iters=20000, tol=1e-6)
+    without = least_deviation(targets, lim, fps, metric=M, max_iters=20000, tol=1e-6, settle=1e-6)
     assert cost(without.ravel(), g * 0) < cost(x.ravel(), g * 0)  # the linear term moved it off the plain optimum
 
 

@@ -292,8 +292,8 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
     ``(I + ρ (D1ᵀD1 + D2ᵀD2 + I)) x = ...``, factored once (banded Cholesky); with one the joints of a frame
     are coupled and the system is block-pentadiagonal (bandwidth 2N), factored once too. Stops when no
     constraint is violated by more than ``tol`` of its bound (with a metric: and no joint moved by more than
-    ``tol`` of its acceleration step in the last iteration), or after ``max_iters`` (the caller's causal
-    pass then makes the bounds exact).
+    ``settle`` of its acceleration step in the last iteration, as feasible is not yet optimal), or after
+    ``max_iters`` (the caller's causal pass then makes the bounds exact).
 
     Args:
         targets: [T, N] finite joint values.
@@ -303,10 +303,13 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         tol: Relative constraint tolerance.
         metric: [T, N, N] symmetric positive semi-definite weights of the deviation per frame (e.g. the
             Gauss–Newton Hessian of a retargeting loss at ``targets``: the solution then gives up what the
-            loss values least), or None for the identity. Scaled internally; only its shape matters.
+            loss values least), or None for the identity. Scaled internally together with ``gradient``: only
+            the relative weights matter.
         gradient: [T, N] the cost's gradient at ``targets`` in the units of ``metric`` (with ``metric``
             only): a linearised cost ``½ δᵀ M δ + gᵀ δ``, so that repeated calls take Gauss–Newton steps.
         joints: The joints of ``limits`` the N columns are (a slice or a boolean mask).
+        settle: With ``metric``: the largest change of a joint in the last iteration, in acceleration steps,
+            that counts as converged.
 
     Returns:
         [T, N].
@@ -353,8 +356,7 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         u = 2 * N
         bands = np.zeros((u + 1, T * N))
         rows, cols = np.triu_indices(N)
-        for t in range(T):
-            bands[u + rows - cols, t * N + cols] = M[t, rows, cols]
+        bands[(u + rows - cols)[None, :], np.arange(T)[:, None] * N + cols[None, :]] = M[:, rows, cols]
         bands[u] += np.repeat(rho * (1.0 + d1 + d2), N)
         bands[u - N, N:] += np.repeat(rho * (-1.0 + off1), N)
         bands[0, 2 * N:] += rho
@@ -362,7 +364,7 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         from scipy.linalg.lapack import dpbtrs  # cho_solve_banded without its checks: ~20x less per call
 
         def solve(rhs):
-            x, info = dpbtrs(chol, rhs.reshape(-1, 1))
+            x, _ = dpbtrs(chol, rhs.reshape(-1, 1))  # the factor exists: its info is 0
             return x.reshape(T, N)
 
     def d1t(y):
