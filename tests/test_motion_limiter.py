@@ -190,7 +190,10 @@ def test_every_method_output_obeys_the_limits_on_hostile_motion(yumi, method):
     assert q.shape == (clip.T, lim.n)
     assert_within(q, lim, clip.fps)
     raw = rate_violations(rt.last_unlimited, lim, clip.fps)
-    assert raw["velocity"] + raw["acceleration"] > 0  # the method's own output did need limiting
+    if method == "sag-gcn":  # its offline output is planned within the limits
+        assert raw["velocity"] + raw["acceleration"] == 0
+    else:
+        assert raw["velocity"] + raw["acceleration"] > 0  # the method's own output did need limiting
     rt.reset()
     stream = np.stack([rt.step(clip.frame(t)) for t in range(clip.T)])
     assert_within(stream, lim, clip.fps)

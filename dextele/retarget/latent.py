@@ -265,7 +265,9 @@ class LatentRetargeter(Retargeter):
         weighed by the cost's Gauss–Newton Hessian and gradient at the current trajectory, so the arm gives
         up what the loss values least (on a redundant arm, its null space) and anticipates a fast move. The
         hands' joints are independent; their deviation is weighed joint by joint. The result is within every
-        bound, so the motion limiter passes it unchanged. Streaming cannot look ahead and keeps the box."""
+        bound, so the motion limiter passes it unchanged, except around frames where a part is missing: it
+        holds those at the part's last command and solves again around them. Streaming cannot look ahead and
+        keeps the box."""
         limits = self.motion_limits
         hold = hold_mask(motion, limits)
         mu = float(self.cfg["prior"])
