@@ -338,11 +338,14 @@ def test_the_metric_solution_is_the_constrained_optimum():
         return 0.5 * np.einsum("ti,tij,tj->", d, M, d) + (g * d).sum()
 
     dt = 1 / fps
-    cons = [{"type": "ineq", "fun": lambda x: (lim.max_velocity * dt - np.abs(np.diff(x.reshape(T, 2), axis=0))).ravel()},
-            {"type": "ineq", "fun": lambda x: (lim.max_acceleration * dt * dt
-                                               - np.abs(np.diff(x.reshape(T, 2), n=2, axis=0))).ravel()}]
-    ref = minimize(cost, np.clip(targets, -0.1, 0.1).ravel() * 0, constraints=cons, bounds=[(-1, 1)] * (2 * T),
-                   method="SLSQP", options={"maxiter": 500, "ftol": 1e-12}).x.reshape(T, 2)
+
+    def slack(x, n, bound):  # >= 0 where the n-th difference is within its bound
+        return (bound - np.abs(np.diff(x.reshape(T, 2), n=n, axis=0))).ravel()
+
+    cons = [{"type": "ineq", "fun": slack, "args": (1, lim.max_velocity * dt)},
+            {"type": "ineq", "fun": slack, "args": (2, lim.max_acceleration * dt * dt)}]
+    ref = minimize(cost, np.zeros(2 * T), constraints=cons, bounds=[(-1, 1)] * (2 * T), method="SLSQP",
+                   options={"maxiter": 500, "ftol": 1e-12}).x.reshape(T, 2)
     x = least_deviation(targets, lim, fps, metric=M, gradient=g, max_iters=20000, tol=1e-6, settle=1e-6)
     assert np.all(np.abs(np.diff(x, axis=0)) <= lim.max_velocity * dt * (1 + 1e-5))
     np.testing.assert_allclose(x, ref, atol=5e-3)

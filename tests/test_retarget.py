@@ -285,6 +285,7 @@ def test_offline_plan_is_feasible_and_costs_less_than_tracking(twoarm, tiny_ckpt
     """offline="plan" (the default): the clip planned within the motion limits in the loss's metric is within
     every bound (the limiter passes it unchanged) and its total cost (loss + prior, every frame) is below the
     per-frame tracker's, which spends each frame's rate budget greedily, on a clip faster than the robot."""
+    from dextele.retarget.api import make_retargeter
     from dextele.retarget.limiter import MotionLimits, rate_violations
     from dextele.retarget.losses import make_targets
 
@@ -297,8 +298,6 @@ def test_offline_plan_is_feasible_and_costs_less_than_tracking(twoarm, tiny_ckpt
     limits = MotionLimits.from_robot(twoarm)
     v = rate_violations(plan, limits, clip.fps)
     assert v["velocity"] == 0 and v["acceleration"] == 0, v
-    from dextele.retarget.api import make_retargeter
-
     np.testing.assert_allclose(make_retargeter("sag-gcn", twoarm, checkpoint=path).retarget(clip), plan, atol=1e-9)
     ref = planner.refiner
     graphs = human_graphs(clip)
