@@ -259,8 +259,9 @@ class LatentRetargeter(Retargeter):
 
         A causal box can only spend each frame's rate budget greedily, and the joint-by-joint limiter gives up
         whichever joint is too fast, whatever it costs the hand. Planning the whole clip instead takes
-        ``plan_iters`` Gauss–Newton steps of the clip's cost (the loss and the prior towards the decoded
-        poses, per frame) subject to the position, velocity and acceleration bounds: each step is the bounded
+        ``plan_iters`` Gauss–Newton steps of the clip's cost (each frame's loss terms and the prior towards
+        its decoded pose; the dynamics term against the previous frame is left out, the bounds couple the
+        frames instead) subject to the position, velocity and acceleration bounds: each step is the bounded
         least-squares problem of :func:`~dextele.retarget.limiter.smooth_trajectory` with each arm's deviation
         weighed by the cost's Gauss–Newton Hessian and gradient at the current trajectory, so the arm gives
         up what the loss values least (on a redundant arm, its null space) and anticipates a fast move. The
