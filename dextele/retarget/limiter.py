@@ -250,9 +250,7 @@ def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
         if g is not None:
             g = np.where(held[:, sl], 0.0, g)
         x[:, sl] = least_deviation(filled[:, sl], limits, fps, metric=M, gradient=g, joints=sl)
-    if free.all():
-        x = least_deviation(filled, limits, fps)
-    elif free.any():
+    if free.any():
         x[:, free] = least_deviation(filled[:, free], limits, fps, joints=free)
     limiter = MotionLimiter(limits, fps)
     # at the solution's first pose, moving as it does, so that a feasible solution passes unchanged
@@ -315,6 +313,7 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         [T, N].
     """
     import scipy.linalg
+    from scipy.linalg.lapack import dpbtrs  # cho_solve_banded without its checks: ~20x less per call
 
     T, N = targets.shape
     lower, upper = limits.lower[joints], limits.upper[joints]
@@ -338,11 +337,8 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         bands[2] = 1.0 + rho * (1.0 + d1 + d2)
         bands[1, 1:] = rho * (-1.0 + off1)
         bands[0, 2:] = rho * 1.0
-        chol = scipy.linalg.cholesky_banded(bands)
         base = x_ref
-
-        def solve(rhs):
-            return scipy.linalg.cho_solve_banded((chol, False), rhs)
+        columns = (T, N)  # every joint a right-hand side of the same system
     else:
         # the metric in the scaled joints, normalised to a mean diagonal of 1 (so rho keeps its meaning)
         M = np.asarray(metric, dtype=float) * scale[None, :, None] * scale[None, None, :]
@@ -360,12 +356,12 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         bands[u] += np.repeat(rho * (1.0 + d1 + d2), N)
         bands[u - N, N:] += np.repeat(rho * (-1.0 + off1), N)
         bands[0, 2 * N:] += rho
-        chol = scipy.linalg.cholesky_banded(bands)
-        from scipy.linalg.lapack import dpbtrs  # cho_solve_banded without its checks: ~20x less per call
+        columns = (T * N, 1)  # one right-hand side, the frames' joints in turn
+    chol = scipy.linalg.cholesky_banded(bands)
 
-        def solve(rhs):
-            x, _ = dpbtrs(chol, rhs.reshape(-1, 1))  # the factor exists: its info is 0
-            return x.reshape(T, N)
+    def solve(rhs):
+        x, _ = dpbtrs(chol, rhs.reshape(columns))  # the factor exists: its info is 0
+        return x.reshape(T, N)
 
     def d1t(y):
         out = np.zeros((T, N))
@@ -383,12 +379,11 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
     x = x_ref.copy()
     z1, z2, z3 = np.diff(x, axis=0), np.diff(x, n=2, axis=0), x.copy()
     u1, u2, u3 = np.zeros_like(z1), np.zeros_like(z2), np.zeros_like(z3)
-    settled = True
     for _ in range(max_iters):
         x_before = x
         x = solve(base + rho * (d1t(z1 - u1) + d2t(z2 - u2) + z3 - u3))
-        if metric is not None and np.abs(x - x_before).max() > settle:
-            settled = False  # with a metric, feasible is not enough: the cost must have settled too
+        # with a metric, feasible is not enough: the cost must have settled too
+        settled = metric is None or np.abs(x - x_before).max() <= settle
         dx, ddx = np.diff(x, axis=0), np.diff(x, n=2, axis=0)
         h1, h2, h3 = relax * dx + (1 - relax) * z1, relax * ddx + (1 - relax) * z2, relax * x + (1 - relax) * z3
         z1, z2, z3 = np.clip(h1 + u1, -v_bound, v_bound), np.clip(h2 + u2, -1.0, 1.0), np.clip(h3 + u3, lo, hi)
@@ -398,7 +393,6 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         if settled and (np.abs(dx) <= v_bound * (1 + tol)).all() and (np.abs(ddx) <= 1.0 + tol).all() \
                 and (x >= lo - tol).all() and (x <= hi + tol).all():
             break
-        settled = True
     return x * scale
 
 
