@@ -48,6 +48,8 @@ SETTINGS = {
     "roi": CaptureSettings(hand_roi=True, parallel=True),
     "lite-roi-640": CaptureSettings(hand_complexity=0, max_side=640, hand_roi=True, parallel=True),
     "roi-pose2": CaptureSettings(hand_roi=True, parallel=True, pose_every=2),
+    "roi-lite-pose": CaptureSettings(hand_roi=True, parallel=True, pose_complexity=0),
+    "roi-lite-pose-hands": CaptureSettings(hand_roi=True, parallel=True, pose_complexity=0, hand_complexity=0),
 }
 WRISTS = (15, 16)
 
@@ -61,7 +63,8 @@ def reference(video: str, max_frames) -> list:
     return frames
 
 
-def live_run(video: str, settings: CaptureSettings, loops: int, robot, max_frames) -> tuple[dict, list]:
+def live_run(video: str, settings: CaptureSettings, loops: int, robot, max_frames,
+             queue_size: int = 2) -> tuple[dict, list]:
     """One paced run: the summary of :meth:`RunResult.summary` (plus ``cpu_ms``: CPU time per command of
     the loop's process and the MediaPipe workers [ms]) and the ``(video frame, LandmarkFrame)`` used."""
     source = FrameSource(video=video, realtime=True, loops=loops, max_frames=max_frames)
@@ -73,7 +76,7 @@ def live_run(video: str, settings: CaptureSettings, loops: int, robot, max_frame
               RetargetStage(retargeter, len(robot.descriptor.actuated_joints))]
     indices = []
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
-    result = Pipeline(stages, pipelined=True, live=True).run(
+    result = Pipeline(stages, queue_size=queue_size, pipelined=True, live=True).run(
         source, sink=lambda p: indices.append(p.index), source_name="read")
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu_s = cpu1.ru_utime - cpu0.ru_utime + cpu1.ru_stime - cpu0.ru_stime
@@ -115,6 +118,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--seconds", type=float, default=10.0, help="loop a shorter video to at least this [s]")
     parser.add_argument("--max-frames", type=int, default=None, help="use the first N frames of each video")
+    parser.add_argument("--queue-size", type=int, default=2, help="the most frames in flight (teleop --queue-size)")
     args = parser.parse_args()
     names = args.settings.split(",")
     unknown = [n for n in names if n not in SETTINGS]
@@ -136,7 +140,7 @@ def main() -> None:
             print(header)
             for repeat in range(args.repeats):
                 for name in names:
-                    summary, used = live_run(video, SETTINGS[name], loops, robot, played)
+                    summary, used = live_run(video, SETTINGS[name], loops, robot, played, args.queue_size)
                     agree = agreement(used, ref, probe.image_wh)
                     row = {"video": Path(video).name, "setting": name, "repeat": repeat, **agree,
                            "fps": summary["fps"], "p50": summary["latency_ms"]["p50"],

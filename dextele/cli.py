@@ -31,6 +31,7 @@ LAZY_COMMANDS = {
     "capture": "dextele.capture.cli:capture_cmd",
     "render": "dextele.capture.cli:render_cmd",
     "teleop": "dextele.capture.cli:teleop_cmd",
+    "fetch-models": "dextele.capture.models:fetch_models_cmd",
     "demo": "dextele.demo:demo_cmd",
     "view": "dextele.viewer:view_cmd",
     "replay": "dextele.record.commands:replay_cmd",

@@ -19,6 +19,7 @@ import numpy as np
 
 from dextele.capture.landmarks import (SIDES, Box, HandDetection, LandmarkFilter, LandmarkFrame, assign_hands,
                                        hand_box_from_landmarks, hand_box_from_pose)
+from dextele.capture.models import require_pose_model
 from dextele.capture.pipeline import Packet, Stage
 from dextele.errors import InputError, MissingExtraError, require
 
@@ -122,9 +123,10 @@ class CaptureSettings:
     """How MediaPipe runs on each frame: the trade between landmark quality and time per frame.
 
     Attributes:
-        hand_complexity: MediaPipe Hands' landmark model: 1 full, 0 lite. (The pose always runs its full
-            model, ``model_complexity=1``: the lite and heavy pose models are not bundled with mediapipe
-            0.10.21, which would download them.)
+        hand_complexity: MediaPipe Hands' landmark model: 1 full, 0 lite.
+        pose_complexity: MediaPipe Pose's landmark model: 1 full (bundled with mediapipe), 0 lite (not
+            bundled: ``dextele fetch-models`` installs it, :mod:`dextele.capture.models`; measured in
+            docs/capture-and-teleop.md, not part of ``fast``).
         max_side: Shrink the image so that its longer side is at most this [px] before the pose and the
             whole-image hand search (None: full resolution). Hand crops are cut from the full image.
         hand_roi: Run Hands on a crop around each hand (the hand of the previous frame, else the newest
@@ -138,6 +140,7 @@ class CaptureSettings:
     """
 
     hand_complexity: int = 1
+    pose_complexity: int = 1
     max_side: int | None = None
     hand_roi: bool = False
     pose_every: int = 1
@@ -188,13 +191,16 @@ class PoseEstimator:
     """MediaPipe Pose on one image after another (tracking mode): ``image [H, W, 3] RGB -> PoseResult``.
 
     Args:
-        settings: :attr:`CaptureSettings.max_side` and :attr:`CaptureSettings.pose_every` apply.
+        settings: :attr:`CaptureSettings.pose_complexity`, :attr:`CaptureSettings.max_side` and
+            :attr:`CaptureSettings.pose_every` apply.
     """
 
     def __init__(self, settings: CaptureSettings = CaptureSettings()):
         mp = _mediapipe()
         self.settings = settings
-        self._pose = mp.solutions.pose.Pose(static_image_mode=False, model_complexity=1, smooth_landmarks=False,
+        require_pose_model(settings.pose_complexity)
+        self._pose = mp.solutions.pose.Pose(static_image_mode=False, model_complexity=settings.pose_complexity,
+                                            smooth_landmarks=False,
                                             enable_segmentation=False, min_detection_confidence=0.5,
                                             min_tracking_confidence=0.5)
         self._pose.process(WARM_UP_IMAGE)
