@@ -281,6 +281,21 @@ def test_streaming_is_the_offline_tracking_path(twoarm, tiny_ckpt, clip):
     np.testing.assert_allclose(rt.step(clip.frame(0)), stream[0])  # a reset starts cold again
 
 
+def test_warm_up_traces_the_network_and_leaves_no_streaming_state(twoarm, tiny_ckpt, clip):
+    """warm_up (what the live loop calls before its source starts) does the first step's one-time set-up, the
+    network's trace, and the stream that follows is the one without it, to the bit; through the limiter too."""
+    from dextele.retarget.limiter import LimitedRetargeter
+
+    path, _ = tiny_ckpt
+    cold = LimitedRetargeter(SAGGCNRetargeter(twoarm, checkpoint=path), start=twoarm.neutral)
+    warm = LimitedRetargeter(SAGGCNRetargeter(twoarm, checkpoint=path), start=twoarm.neutral)
+    warm.warm_up()
+    assert getattr(warm.method, "_traced", None) is not None and getattr(cold.method, "_traced", None) is None
+    assert warm.method._track is None and warm.stream_limiter is None
+    frames = [clip.frame(t) for t in range(20)]
+    np.testing.assert_array_equal(np.stack([warm.step(f) for f in frames]), np.stack([cold.step(f) for f in frames]))
+
+
 def test_offline_plan_is_feasible_and_costs_less_than_tracking(twoarm, tiny_ckpt):
     """offline="plan" (the default): the clip planned within the motion limits in the loss's metric is within
     every bound (the limiter passes it unchanged) and its total cost (loss + prior, every frame) is below the

@@ -9,7 +9,7 @@ from dextele.capture.pipeline import Pipeline
 from dextele.progress import advance, progress_bar
 
 
-def landmarks_to_motion(arrays: dict, source: str):
+def landmarks_to_motion(arrays: dict, source: str, condition: bool = True):
     """Landmark arrays (layout of :mod:`dextele.capture.landmarks`) -> a :class:`dextele.motion.Motion`.
 
     The motion package's MediaPipe conversion (:func:`dextele.motion.readers.mediapipe_to_motion`) does the
@@ -18,10 +18,11 @@ def landmarks_to_motion(arrays: dict, source: str):
     Args:
         arrays: The landmark arrays [T, ...].
         source: Where they came from (recorded in the motion's ``meta["file"]``).
+        condition: Condition the clip as a whole (False: one live frame, conditioned by the caller).
     """
     from dextele.motion.readers import mediapipe_to_motion
 
-    return mediapipe_to_motion(arrays, str(source))
+    return mediapipe_to_motion(arrays, str(source), condition=condition)
 
 
 def run_capture(video=None, camera=None, output=None, landmarks_out=None, filter_params: dict | None = None,

@@ -125,6 +125,8 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
                    "and drops (counts) the ones it cannot keep up with.")
 @click.option("--loops", type=click.IntRange(min=1), default=1, show_default=True,
               help="Play --motion/--video this many times.")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="torch CPU threads (one frame at a time gains nothing from more; the capture needs the cores).")
 @_filter_options
 @_pipeline_options
 @no_limit_option
@@ -137,9 +139,9 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @quiet_option
 @verbose_option
 def teleop_cmd(video, camera, motion_path, scripted, robot, robot_paths, method, checkpoint, grasp_policy, vlm,
-               object_name, hands, seed, no_sim, output, video_out, record_dir, task, realtime, loops, no_filter,
-               min_cutoff, beta, capture_quality, split_mediapipe, max_frames, sequential, queue_size, no_limit, view,
-               view_port, as_json) -> None:
+               object_name, hands, seed, no_sim, output, video_out, record_dir, task, realtime, loops, threads,
+               no_filter, min_cutoff, beta, capture_quality, split_mediapipe, max_frames, sequential, queue_size,
+               no_limit, view, view_port, as_json) -> None:
     """Run the live loop: capture -> streaming retarget -> grasp policy -> simulated robot.
 
     Prints per-stage latency and overall frames/s; records the session (-o) and optionally a video.
@@ -157,6 +159,12 @@ def teleop_cmd(video, camera, motion_path, scripted, robot, robot_paths, method,
         raise CaptureOptionError("teleop: --capture-quality sets MediaPipe for --video/--camera; "
                                  f"{'--motion' if motion_path is not None else '--scripted'} has none")
     _check_quality("teleop", capture_quality, split_mediapipe)
+    import torch
+
+    # A streaming method runs at batch 1, where torch's intra-op threads only spin against the MediaPipe
+    # workers for the same cores (2026-12-24, sag-gcn on a live 30 fps video: 27-49 of 348 frames dropped
+    # with two threads, 16-20 with one; docs/capture-and-teleop.md).
+    torch.set_num_threads(threads)
     viewer = None
     if view:
         from dextele.robot import load_robot

@@ -146,6 +146,9 @@ class RetargetStage(Stage):
 
     def open(self) -> None:
         self.retargeter.reset()
+        warm = getattr(self.retargeter, "warm_up", None)  # before the source starts (Retargeter.warm_up)
+        if warm is not None:
+            warm()
 
     def process(self, packet: Packet) -> Packet:
         q = np.asarray(self.retargeter.step(packet.data["motion"]), dtype=float).reshape(-1)
@@ -312,7 +315,9 @@ class LandmarksToMotionStage(Stage):
 
         one = self._sequence_type(self.fps, self.image_wh)
         one.append(packet.data.pop("landmarks"))
-        packet.data["motion"] = self.conditioner.step(landmarks_to_motion(one.arrays(), source=self.source))
+        # conditioned here, causally: the whole-clip conditioning of a one-frame clip would only cost time
+        packet.data["motion"] = self.conditioner.step(landmarks_to_motion(one.arrays(), source=self.source,
+                                                                          condition=False))
         return packet
 
 

@@ -43,10 +43,10 @@ def _to_torso(points: np.ndarray, origin: np.ndarray, R_src_torso: np.ndarray) -
 
 
 def _assemble(fps: float, meta: dict, arm: dict, hand: dict, R_hand: dict | None = None,
-              view_axis: np.ndarray | None = None) -> Motion:
+              view_axis: np.ndarray | None = None, condition: bool = True) -> Motion:
     """Build a Motion: quats from points, whole-frame NaN where anything of a part is missing, then conditioned
     (:func:`~dextele.motion.conditioning.condition_motion`; ``view_axis`` [T, 3]: the camera's in the torso
-    frame, where known)."""
+    frame, where known; ``condition=False``: not, for a caller that conditions frame by frame itself)."""
     fields = {}
     for side in SIDES:
         a = np.asarray(arm[side], dtype=float).copy()
@@ -62,7 +62,8 @@ def _assemble(fps: float, meta: dict, arm: dict, hand: dict, R_hand: dict | None
         a[lost] = np.nan
         q[lost] = np.nan
         fields[f"{side}_arm_pos"], fields[f"{side}_arm_quat"], fields[f"{side}_hand_pos"] = a, q, h
-    return condition_motion(Motion(fps=float(fps), meta=meta, **fields), view_axis=view_axis)
+    motion = Motion(fps=float(fps), meta=meta, **fields)
+    return condition_motion(motion, view_axis=view_axis) if condition else motion
 
 
 # --------------------------------------------------------------------------------------------------
@@ -227,7 +228,7 @@ def read_mediapipe(path: os.PathLike | str, max_gap: int = 5, min_visibility: fl
 
 
 def mediapipe_to_motion(d: Mapping[str, np.ndarray], source: str, max_gap: int = 5,
-                        min_visibility: float = 0.5) -> Motion:
+                        min_visibility: float = 0.5, condition: bool = True) -> Motion:
     """MediaPipe landmark arrays (the keys of :func:`read_mediapipe`) -> Motion, without a file.
 
     Args:
@@ -235,6 +236,9 @@ def mediapipe_to_motion(d: Mapping[str, np.ndarray], source: str, max_gap: int =
         source: Where they came from (error messages and ``meta["file"]``).
         max_gap: Longest gap [frames] that is interpolated.
         min_visibility: Pose visibility below which an arm landmark counts as missing.
+        condition: Condition the clip (:func:`~dextele.motion.conditioning.condition_motion`); False for
+            one live frame at a time, which a :class:`~dextele.motion.conditioning.StreamingConditioner`
+            conditions causally instead.
     """
     path = source
     need = ("pose_world_landmarks", "left_hand_world_landmarks", "right_hand_world_landmarks")
@@ -282,7 +286,8 @@ def mediapipe_to_motion(d: Mapping[str, np.ndarray], source: str, max_gap: int =
         arm[side] = a
         hand[side] = a[:, 2:3] + local
     meta = {"source": "mediapipe", "file": str(path), "max_gap": max_gap, "min_visibility": min_visibility}
-    return _assemble(fps, meta, arm, hand, R_hand, view_axis=R[:, 2])  # MediaPipe z (depth) in torso axes
+    return _assemble(fps, meta, arm, hand, R_hand, view_axis=R[:, 2],  # MediaPipe z (depth) in torso axes
+                     condition=condition)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -85,5 +85,11 @@ class Retargeter(abc.ABC):
             q [N].
         """
 
+    def warm_up(self) -> None:
+        """Do now the one-time set-up that the first :meth:`step` would otherwise pay for (tracing a network,
+        loading compiled code), leaving no streaming state behind. The live loop calls it before its source
+        starts, so that the set-up does not stall the first frames of a session (and drop those behind them).
+        The default does nothing."""
+
     def reset(self) -> None:
         """Forget streaming state (the next :meth:`step` starts cold)."""

@@ -455,6 +455,19 @@ class LatentRetargeter(Retargeter):
         return self.refiner.compiler.wait(timeout)
 
     # ---- streaming ---------------------------------------------------------------------------------
+    def warm_up(self) -> None:
+        """Trace the encoder–decoder (:meth:`_decode_frame`) and run the refinement once, on a synthetic frame,
+        so that the first live frame does not wait for them (about 0.5 s on yumi: the trace 0.35 s). The
+        streaming state is untouched: the result of that frame is dropped."""
+        from dextele.motion.synth import synthesize
+
+        frame = synthesize(0.1, 30.0, seed=0, noise=0.0).frame(0)
+        q_dec = self._decode_frame(human_graphs(frame))
+        if self.refiner is not None:
+            params = self.refiner.pack(make_targets(frame, self.kin, HumanLengths().update(frame, self.kin),
+                                                    as_numpy=True))
+            self._track_frame(q_dec, params[:, 0], None, frame.fps)
+
     def reset(self) -> None:
         """Forget the previous frame (the next :meth:`step` starts from the encoder alone)."""
         self._z_prev = self._e_prev = self._prev = self._z = self._opt = None

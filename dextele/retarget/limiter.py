@@ -481,6 +481,11 @@ class LimitedRetargeter(Retargeter):
     def reset(self) -> None:
         self.method.reset()
 
+    def warm_up(self) -> None:
+        warm = getattr(self.method, "warm_up", None)
+        if warm is not None:
+            warm()
+
     @property
     def stream_limiter(self) -> MotionLimiter | None:
         """The streaming limiter (its state: the last command and velocity), None before the first step."""
