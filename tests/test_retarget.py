@@ -296,6 +296,32 @@ def test_warm_up_traces_the_network_and_leaves_no_streaming_state(twoarm, tiny_c
     np.testing.assert_array_equal(np.stack([warm.step(f) for f in frames]), np.stack([cold.step(f) for f in frames]))
 
 
+def test_a_frame_without_any_part_is_held_without_being_solved(twoarm, tiny_ckpt, clip, monkeypatch):
+    """A frame in which no part is present (the person left the picture) is not decoded or refined, in
+    streaming and offline alike: every joint is held (neutral before the limiter), and the next frame starts
+    cold, as after a reset."""
+    path, _ = tiny_ckpt
+    gone = {k: getattr(clip, k).copy() for k in ("left_arm_pos", "right_arm_pos", "left_arm_quat",
+                                                 "right_arm_quat", "left_hand_pos", "right_hand_pos")}
+    for v in gone.values():
+        v[10:15] = np.nan
+    clip = clip.replace(**gone)
+    rt = SAGGCNRetargeter(twoarm, checkpoint=path)
+    decoded = []
+    decode = rt._decode_frame
+    monkeypatch.setattr(rt, "_decode_frame", lambda g: decoded.append(1) or decode(g))
+    stream = []
+    for t in range(clip.T):
+        stream.append(rt.step(clip.frame(t)))
+        assert (rt._track is None) == (10 <= t < 15)
+        if t in (9, 15, 16):  # the frame after the gap refined cold (gn_cold_iters steps), its neighbours warm
+            assert (rt.refiner.last_iters == rt.cfg["gn_cold_iters"]) == (t == 15)
+    assert len(decoded) == clip.T - 5
+    np.testing.assert_array_equal(np.stack(stream[10:15]), np.tile(twoarm.neutral, (5, 1)))
+    offline = SAGGCNRetargeter(twoarm, checkpoint=path, offline="track").retarget(clip)
+    np.testing.assert_array_equal(offline[10:15], np.stack(stream[10:15]))
+
+
 def test_offline_plan_is_feasible_and_costs_less_than_tracking(twoarm, tiny_ckpt):
     """offline="plan" (the default): the clip planned within the motion limits in the loss's metric is within
     every bound (the limiter passes it unchanged) and its total cost (loss + prior, every frame) is below the

@@ -285,11 +285,15 @@ class LatentRetargeter(Retargeter):
 
     def _track_clip(self, q_dec: np.ndarray, params: np.ndarray, fps: float, rate_box: str | None = None) -> np.ndarray:
         """[T, N]: :meth:`_track_frame` over the frames of a clip, in order (``rate_box``: instead of the
-        option's)."""
+        option's); a frame with no part present is skipped (:meth:`_skip`), as :meth:`step` skips it."""
         out = np.empty_like(q_dec)
         track = None
+        present = self._tracked_joints(params).any(axis=0)  # [T]: some part in the frame
         for t in range(len(q_dec)):
-            out[t], track = self._track_frame(q_dec[t], params[:, t], track, fps, rate_box)
+            if present[t]:
+                out[t], track = self._track_frame(q_dec[t], params[:, t], track, fps, rate_box)
+            else:  # as step() does: nothing to track, every joint held
+                out[t], track = self.robot.neutral, self._skip(track, params[:, t])
             if t % 64 == 63 or t == len(q_dec) - 1:
                 advance(t % 64 + 1)
         return out
@@ -374,6 +378,14 @@ class LatentRetargeter(Retargeter):
         arm = ref.last_arm[k]
         v = np.where(boxed, (q[k] - track["q"]) * float(fps), 0.0)  # a free joint: at rest, as after a hold
         return q[k], {"q": q[k], "v": v, "tracked": tracked, "prev": ref.prev_columns(arm, params), "goal": goal}
+
+    def _skip(self, track, params: np.ndarray):
+        """The tracker's state after a frame with no part present, which is not decoded or refined (every joint
+        of it is held anyway: at the neutral pose here, at its last command by the motion limiter): None, so
+        the next frame with a part starts cold, as after :meth:`reset`. (Keeping the last solution as the warm
+        start instead was measured on the real recordings: yumi streaming Quat 0.451 against 0.434 cold;
+        solving the empty frame, as before, 0.422, with MPJPE 0.1108 against 0.1106 cold.)"""
+        return None
 
     def _tracked_joints(self, params: np.ndarray) -> np.ndarray:
         """[N] bool: joints of the parts present in a frame (its :meth:`~GaussNewtonRefiner.pack` column
@@ -482,10 +494,14 @@ class LatentRetargeter(Retargeter):
             self._lengths = HumanLengths()
         lengths = self._lengths.update(frame, self.kin)
         if self.refiner is not None:
-            q_dec = self._decode_frame(human_graphs(frame))
             params = self.refiner.pack(make_targets(frame, self.kin, lengths, as_numpy=True))
+            valid = self.refiner.part_valid(params)
+            if not any(v[0] for v in valid.values()):  # nothing to track: every joint held (see _skip)
+                self._track = self._skip(self._track, params[:, 0])
+                return self._held(self.robot.neutral[None], valid)[0]
+            q_dec = self._decode_frame(human_graphs(frame))
             q, self._track = self._track_frame(q_dec, params[:, 0], self._track, frame.fps)
-            return self._held(q[None], self.refiner.part_valid(params))[0]
+            return self._held(q[None], valid)[0]
         tg = make_targets(frame, self.kin, lengths)
         encode, decode = self.encoder, lambda z: self.decoder(z, per_joint=True)
         e = None
