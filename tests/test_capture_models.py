@@ -38,7 +38,7 @@ def fake(tmp_path, monkeypatch):
     site = tmp_path / "mediapipe"
     site.mkdir()
     monkeypatch.setattr(models, "mediapipe_dir", lambda: site)
-    model = dataclasses.replace(models.POSE_MODELS[0], sha256=hashlib.sha256(DATA).hexdigest(), size=len(DATA))
+    model = dataclasses.replace(models.POSE_MODELS[0], sha256=hashlib.sha256(DATA).hexdigest())
     monkeypatch.setitem(models.POSE_MODELS, 0, model)
     return site, model
 

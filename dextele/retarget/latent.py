@@ -285,15 +285,15 @@ class LatentRetargeter(Retargeter):
 
     def _track_clip(self, q_dec: np.ndarray, params: np.ndarray, fps: float, rate_box: str | None = None) -> np.ndarray:
         """[T, N]: :meth:`_track_frame` over the frames of a clip, in order (``rate_box``: instead of the
-        option's); a frame with no part present is skipped (:meth:`_skip`), as :meth:`step` skips it."""
+        option's); a frame with no part present is skipped as :meth:`step` skips it."""
         out = np.empty_like(q_dec)
         track = None
         present = self._tracked_joints(params).any(axis=0)  # [T]: some part in the frame
         for t in range(len(q_dec)):
             if present[t]:
                 out[t], track = self._track_frame(q_dec[t], params[:, t], track, fps, rate_box)
-            else:  # as step() does: nothing to track, every joint held
-                out[t], track = self.robot.neutral, self._skip(track, params[:, t])
+            else:  # as step() does: nothing to track, every joint held, the next frame cold
+                out[t], track = self.robot.neutral, None
             if t % 64 == 63 or t == len(q_dec) - 1:
                 advance(t % 64 + 1)
         return out
@@ -379,14 +379,6 @@ class LatentRetargeter(Retargeter):
         v = np.where(boxed, (q[k] - track["q"]) * float(fps), 0.0)  # a free joint: at rest, as after a hold
         return q[k], {"q": q[k], "v": v, "tracked": tracked, "prev": ref.prev_columns(arm, params), "goal": goal}
 
-    def _skip(self, track, params: np.ndarray):
-        """The tracker's state after a frame with no part present, which is not decoded or refined (every joint
-        of it is held anyway: at the neutral pose here, at its last command by the motion limiter): None, so
-        the next frame with a part starts cold, as after :meth:`reset`. (Keeping the last solution as the warm
-        start instead was measured on the real recordings: yumi streaming Quat 0.451 against 0.434 cold;
-        solving the empty frame, as before, 0.422, with MPJPE 0.1108 against 0.1106 cold.)"""
-        return None
-
     def _tracked_joints(self, params: np.ndarray) -> np.ndarray:
         """[N] bool: joints of the parts present in a frame (its :meth:`~GaussNewtonRefiner.pack` column
         [P]); [N, T] for columns [P, T]."""
@@ -468,17 +460,18 @@ class LatentRetargeter(Retargeter):
 
     # ---- streaming ---------------------------------------------------------------------------------
     def warm_up(self) -> None:
-        """Trace the encoder–decoder (:meth:`_decode_frame`) and run the refinement once, on a synthetic frame,
-        so that the first live frame does not wait for them (about 0.5 s on yumi: the trace 0.35 s). The
-        streaming state is untouched: the result of that frame is dropped."""
+        """Trace the encoder–decoder (:meth:`_decode_frame`) and run the Gauss–Newton refinement once, on a
+        synthetic frame, so that the first live frame does not wait for them (about 0.5 s on yumi: the trace
+        0.35 s). The streaming state is untouched: the result of that frame is dropped."""
         from dextele.motion.synth import synthesize
 
+        if self.refiner is None:  # the latent-adam streaming path runs the modules eagerly: nothing to set up
+            return
         frame = synthesize(0.1, 30.0, seed=0, noise=0.0).frame(0)
         q_dec = self._decode_frame(human_graphs(frame))
-        if self.refiner is not None:
-            params = self.refiner.pack(make_targets(frame, self.kin, HumanLengths().update(frame, self.kin),
-                                                    as_numpy=True))
-            self._track_frame(q_dec, params[:, 0], None, frame.fps)
+        params = self.refiner.pack(make_targets(frame, self.kin, HumanLengths().update(frame, self.kin),
+                                                as_numpy=True))
+        self._track_frame(q_dec, params[:, 0], None, frame.fps)
 
     def reset(self) -> None:
         """Forget the previous frame (the next :meth:`step` starts from the encoder alone)."""
@@ -496,8 +489,11 @@ class LatentRetargeter(Retargeter):
         if self.refiner is not None:
             params = self.refiner.pack(make_targets(frame, self.kin, lengths, as_numpy=True))
             valid = self.refiner.part_valid(params)
-            if not any(v[0] for v in valid.values()):  # nothing to track: every joint held (see _skip)
-                self._track = self._skip(self._track, params[:, 0])
+            if not any(v[0] for v in valid.values()):
+                # Nothing to track (the person out of the picture): every joint is held anyway (neutral here,
+                # at its last command by the motion limiter), so the frame is not decoded or refined, and the
+                # next frame with a part starts cold, as after reset() (docs/retargeting.md, "Missing data").
+                self._track = None
                 return self._held(self.robot.neutral[None], valid)[0]
             q_dec = self._decode_frame(human_graphs(frame))
             q, self._track = self._track_frame(q_dec, params[:, 0], self._track, frame.fps)
