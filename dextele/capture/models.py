@@ -16,7 +16,6 @@ import importlib.util
 import io
 import os
 import tarfile
-import tempfile
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from pathlib import Path
 import click
 
 from dextele.errors import DexTeleError, InputError, MissingExtraError
+from dextele.io import atomic_write_bytes
 from dextele.progress import progress_bar, quiet_option
 
 
@@ -103,7 +103,7 @@ def fetch(models=None, registry: str | None = None, force: bool = False) -> list
 
     A model already installed with the right checksum is left alone (unless ``force``). Each package tarball
     is downloaded from ``registry`` (default :func:`registry_url`) into memory, the model read out of it and
-    checked against its SHA-256, then written to a temporary file beside its destination and renamed.
+    checked against its SHA-256, then written atomically (:func:`dextele.io.atomic_write_bytes`).
 
     Returns:
         The models' paths.
@@ -132,18 +132,7 @@ def fetch(models=None, registry: str | None = None, force: bool = False) -> list
         digest = _sha256(data)
         if digest != model.sha256:
             raise DexTeleError(f"fetch-models: {url}: {model.member} has SHA-256 {digest}; expected {model.sha256}")
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=dest.parent, prefix=f".{dest.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)  # what a plain file gets (mkstemp's is private)
-            os.replace(tmp, dest)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write_bytes(dest, data)
         out.append(dest)
     return out
 

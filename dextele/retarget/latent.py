@@ -467,11 +467,12 @@ class LatentRetargeter(Retargeter):
 
         if self.refiner is None:  # the latent-adam streaming path runs the modules eagerly: nothing to set up
             return
-        frame = synthesize(0.1, 30.0, seed=0, noise=0.0).frame(0)
-        q_dec = self._decode_frame(human_graphs(frame))
-        params = self.refiner.pack(make_targets(frame, self.kin, HumanLengths().update(frame, self.kin),
-                                                as_numpy=True))
-        self._track_frame(q_dec, params[:, 0], None, frame.fps)
+        kept = getattr(self, "_track", None), getattr(self, "_lengths", None)
+        self._track = self._lengths = None  # the frame as a stream's first, with its own human lengths
+        try:
+            self.step(synthesize(0.1, 30.0, seed=0, noise=0.0).frame(0))
+        finally:
+            self._track, self._lengths = kept
 
     def reset(self) -> None:
         """Forget the previous frame (the next :meth:`step` starts from the encoder alone)."""
@@ -489,7 +490,7 @@ class LatentRetargeter(Retargeter):
         if self.refiner is not None:
             params = self.refiner.pack(make_targets(frame, self.kin, lengths, as_numpy=True))
             valid = self.refiner.part_valid(params)
-            if not any(v[0] for v in valid.values()):
+            if not self._present_joints(valid).any():
                 # Nothing to track (the person out of the picture): every joint is held anyway (neutral here,
                 # at its last command by the motion limiter), so the frame is not decoded or refined, and the
                 # next frame with a part starts cold, as after reset() (docs/retargeting.md, "Missing data").
