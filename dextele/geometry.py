@@ -55,6 +55,14 @@ def _convert(x: np.ndarray, core: int, out_core: tuple[int, ...], convert: Calla
     return out.reshape(lead + out_core)
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross products of 3-vectors over the last axis (broadcast), ``np.cross`` written out: the same
+    numbers, a third of its time on the one-frame arrays of a stream (np.cross moves axes first)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices of quaternions.
 

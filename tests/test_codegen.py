@@ -118,3 +118,26 @@ def test_a_failing_compiler_warns_and_keeps_the_virtual_machine(twoarm, compilin
         assert not ref.compiler.wait(60)
     assert ref.compiler.error.startswith("false failed")
     assert not list(compiling.glob("*"))  # nothing half-written left in the cache
+
+
+def test_a_compiler_refusing_march_native_still_compiles(twoarm, compiling, monkeypatch, tmp_path):
+    """``-march=native`` is tried first; a compiler that refuses it (as some do on some processors) gets the
+    portable flags, and the library gives the virtual machine's numbers."""
+    real = codegen.find_compiler()
+    seen = tmp_path / "flags"
+    picky = tmp_path / "picky-cc"
+    picky.write_text(f'#!/bin/sh\necho "$@" >> {seen}\nfor a in "$@"; do [ "$a" = -march=native ] && '
+                     f'{{ echo "error: unknown target CPU" >&2; exit 1; }}; done\nexec {real} "$@"\n')
+    picky.chmod(0o755)
+    monkeypatch.setattr(codegen, "find_compiler", lambda: str(picky))
+    ref = _refiner(twoarm)
+    assert ref.compiler.wait(300), ref.compiler.error
+    calls = seen.read_text().splitlines()
+    assert len(calls) == 2 and calls[0].startswith("-march=native") and "-march=native" not in calls[1]
+    assert "-O2" in calls[1] and "-ffp-contract=off" in calls[1]
+    q, params = _inputs(twoarm, ref)
+    compiled = ref._outputs(q, params)
+    ref.compiler.function = None
+    for a, b in zip(compiled, ref._outputs(q, params)):
+        if a is not None:
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)

@@ -92,3 +92,13 @@ def test_empty_batches_keep_their_shape():
     assert quat_to_matrix(np.zeros((0, 4))).shape == (0, 3, 3)
     assert quat_to_matrix(np.zeros((2, 0, 4))).shape == (2, 0, 3, 3)
     assert matrix_to_quat(np.zeros((0, 3, 3))).shape == (0, 4)
+
+
+def test_cross_is_numpys_to_the_bit():
+    from dextele.geometry import cross
+
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(size=(5, 7, 3)), rng.normal(size=(7, 3))  # broadcast over the leading axes
+    assert np.array_equal(cross(a, b), np.cross(a, b))
+    assert np.array_equal(cross(b[0], b[1]), np.cross(b[0], b[1]))
+    np.testing.assert_array_equal(cross(np.eye(3)[0], np.eye(3)[1]), [0.0, 0.0, 1.0])  # x × y = z

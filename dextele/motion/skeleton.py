@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dextele.geometry import matrix_to_quat
+from dextele.geometry import cross, matrix_to_quat
 
 #: MediaPipe hand joint names, index = position in the 21-point arrays
 HAND_JOINTS = (
@@ -54,7 +54,7 @@ def hand_frames(hand_pos: np.ndarray) -> np.ndarray:
     x = unit(p[:, 9] - p[:, 0])
     across = p[:, 5] - p[:, 17]
     y = unit(across - np.sum(across * x, axis=-1, keepdims=True) * x)
-    z = np.cross(x, y)
+    z = cross(x, y)
     return np.stack([x, y, z], axis=-1)
 
 
@@ -75,7 +75,7 @@ def arm_frames(arm_pos: np.ndarray, fallback_axis: np.ndarray | None = None) -> 
     p = np.asarray(arm_pos, dtype=float)
     xu = unit(p[:, 1] - p[:, 0])
     xf = unit(p[:, 2] - p[:, 1])
-    n = np.cross(xu, xf)
+    n = cross(xu, xf)
     norm = np.linalg.norm(n, axis=-1)
     ok = norm > _DEGENERATE
     n = n / np.where(ok, norm, 1.0)[:, None]
@@ -92,7 +92,7 @@ def arm_frames(arm_pos: np.ndarray, fallback_axis: np.ndarray | None = None) -> 
     frames = []
     for x in (xu, xf):
         y = unit(n - np.sum(n * x, axis=-1, keepdims=True) * x)
-        frames.append(np.stack([x, y, np.cross(x, y)], axis=-1))
+        frames.append(np.stack([x, y, cross(x, y)], axis=-1))
     return np.stack(frames, axis=1)
 
 

@@ -2,12 +2,15 @@
 
 CasADi evaluates an SX function with its virtual machine; the same function generated as C and compiled
 with the system's C compiler runs about 4x faster (the Gauss–Newton refiner's normal equations, 3 frames at
-once: 0.29 ms -> 0.07 ms on one core). Compiling takes seconds, so :class:`BackgroundCompiler` does it in a
-thread (the compiler is a separate process, so Python keeps running) while the caller goes on with the
-virtual machine, and swaps the compiled function in when it is ready. The library is cached by the hash
-of its C source (and CasADi's version), so each robot compiles once per machine; the compiler runs in a
-session of its own and moves its library into the cache itself, so a command that ends first still leaves
-it for the next.
+once: 0.29 ms -> 0.07 ms on one core). It is built for the processor it runs on (``-O2 -march=native``,
+15–20 % faster than a generic ``-O1`` build; ``-ffp-contract=off`` keeps the virtual machine's rounding: no
+fused multiply-adds), and without ``-march=native`` where the compiler refuses it. Compiling takes
+seconds, so :class:`BackgroundCompiler` does it in a thread (the compiler is a separate process, so Python
+keeps running) while the caller goes on with the virtual machine, and swaps the compiled function in when
+it is ready. The library is cached by the hash of its C source, CasADi's version, the flags and the host's
+processor, so each robot compiles once per machine (a cache folder shared by different processors keeps
+one library for each); the compiler runs in a session of its own and moves its library into the cache
+itself, so a command that ends first still leaves it for the next.
 
 Off with ``DEXTELE_CODEGEN=0``. No compiler (``$CC``, else ``cc``/``gcc``/``clang`` on the PATH) or a
 failed compile: the virtual machine stays, with one warning naming the reason. The cache folder is
@@ -27,7 +30,8 @@ import warnings
 from pathlib import Path
 
 ENV = "DEXTELE_CODEGEN"
-COMPILE_FLAGS = ("-O1", "-shared", "-fPIC")
+COMPILE_FLAGS = ("-O2", "-ffp-contract=off", "-shared", "-fPIC")
+NATIVE_FLAG = "-march=native"  # tried first; dropped when the compiler refuses it
 COMPILE_TIMEOUT_S = 300
 
 
@@ -51,6 +55,18 @@ def find_compiler() -> str | None:
     return None
 
 
+def _host_processor() -> str:
+    """The host's processor, as far as the OS names it (the cache key of a ``-march=native`` build)."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as info:
+            names = [ln.split(":", 1)[1].strip() for ln in info if ln.startswith(("model name", "flags"))][:2]
+    except OSError:
+        names = []
+    return " ".join([platform.machine(), platform.processor(), *names])
+
+
 def compile_function(f, compiler: str | None = None):
     """``f`` (a CasADi Function) as a compiled external Function, from the cache when it holds it.
 
@@ -70,7 +86,8 @@ def compile_function(f, compiler: str | None = None):
         gen.add(f)
         gen.generate(tmp + os.sep)
         code = (Path(tmp) / f"{name}.c").read_bytes()
-    digest = hashlib.sha256(code + ca.__version__.encode() + " ".join(COMPILE_FLAGS).encode()).hexdigest()[:20]
+    key = "\n".join([ca.__version__, NATIVE_FLAG, *COMPILE_FLAGS, _host_processor()]).encode()
+    digest = hashlib.sha256(code + key).hexdigest()[:20]
     library = cache_dir() / f"{name}-{digest}.so"
     if not library.is_file():
         if compiler is None:
@@ -80,12 +97,12 @@ def compile_function(f, compiler: str | None = None):
         source, staged, log = (library.with_name(stem + x) for x in (".c", ".so.tmp", ".log"))
         source.write_bytes(code)
         # compile, then rename into place (atomic: a concurrent process sees the whole library or none)
-        script = ('cc="$1"; shift; "$cc" "$@" && mv -f "$STAGED" "$LIBRARY" && rm -f "$LOG"; status=$?; '
-                  'rm -f "$SOURCE" "$STAGED"; exit $status')
+        script = ('cc="$1"; shift; { "$cc" "$NATIVE" "$@" 2>/dev/null || "$cc" "$@"; } '
+                  '&& mv -f "$STAGED" "$LIBRARY" && rm -f "$LOG"; status=$?; rm -f "$SOURCE" "$STAGED"; exit $status')
         with open(log, "wb") as err:
             proc = subprocess.Popen(["sh", "-c", script, "sh", compiler, *COMPILE_FLAGS, str(source), "-o", str(staged)],
                                     stdout=subprocess.DEVNULL, stderr=err, start_new_session=True,
-                                    env=os.environ | {"STAGED": str(staged), "LIBRARY": str(library),
+                                    env=os.environ | {"STAGED": str(staged), "LIBRARY": str(library), "NATIVE": NATIVE_FLAG,
                                                       "SOURCE": str(source), "LOG": str(log)})
         try:
             proc.wait(timeout=COMPILE_TIMEOUT_S)

@@ -114,19 +114,16 @@ def human_graphs(motion) -> HumanGraphs:
             arm_feat[only, sl, :3] = _normalise(arm_pos[only, sl])
             arm_feat[only, sl, 3:] = np.nan_to_num(arm_quat[only, sl])
 
-    hand_feat = np.zeros((T, N_HAND_NODES, NODE_DIM))
-    hand_ok = []
-    for k, s in enumerate(SIDES):
-        pts = getattr(motion, f"{s}_hand_pos").astype(float)  # [T, 21, 3]
-        quat = getattr(motion, f"{s}_arm_quat")[:, 2].astype(float)  # [T, 4]
-        ok = np.isfinite(pts).all(axis=(1, 2)) & np.isfinite(quat).all(axis=1)
-        hand_ok.append(ok)
-        if ok.any():
-            R = quat_to_matrix(quat[ok])  # [t, 3, 3] hand -> torso
-            local = np.einsum("tji,tkj->tki", R, _normalise(pts[ok]))  # R^T p̄
-            hand_feat[ok, 21 * k:21 * k + 21, :3] = local
-            hand_feat[ok, 21 * k:21 * k + 21, 3:] = quat[ok][:, None, :]
-    valid = np.stack([side_ok[0], side_ok[1], hand_ok[0], hand_ok[1]], axis=1)
+    hand_feat = np.zeros((T, 2, 21, NODE_DIM))  # left hand's nodes, then the right's
+    pts = np.stack([motion.left_hand_pos, motion.right_hand_pos], axis=1).astype(float)  # [T, 2, 21, 3]
+    quat = np.stack([motion.left_arm_quat[:, 2], motion.right_arm_quat[:, 2]], axis=1).astype(float)  # [T, 2, 4]
+    hand_ok = np.isfinite(pts).all(axis=(2, 3)) & np.isfinite(quat).all(axis=2)  # [T, 2]
+    if hand_ok.any():  # both hands at once
+        R = quat_to_matrix(quat[hand_ok])  # [h, 3, 3] hand -> torso
+        hand_feat[hand_ok, :, :3] = np.einsum("tji,tkj->tki", R, _normalise(pts[hand_ok]))  # R^T p̄
+        hand_feat[hand_ok, :, 3:] = quat[hand_ok][:, None, :]
+    hand_feat = hand_feat.reshape(T, N_HAND_NODES, NODE_DIM)
+    valid = np.stack([side_ok[0], side_ok[1], hand_ok[:, 0], hand_ok[:, 1]], axis=1)
     f = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
     return HumanGraphs(f(arm_feat), f(hand_feat), torch.as_tensor(valid))
 
