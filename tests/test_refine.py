@@ -74,6 +74,23 @@ def test_gradient_matches_finite_differences(setup):
         assert checked_collision, "no random pose with touching capsules to check the collision gradient"
 
 
+def test_finger_terms_do_not_depend_on_the_arm_joints(setup):
+    """The graph writes the finger terms in the wrist's joint frame: its normal equations have no arm-hand
+    blocks (they are zero in value anyway; the collision hinge, added outside the graph, is the one term
+    that couples them), while the hands' own blocks are there."""
+    robot, kin, loss, clip, tg = setup
+    ref = GaussNewtonRefiner(loss, kin, SAG_WEIGHTS, prior=0.0)
+    rng = np.random.default_rng(3)
+    q = np.stack([_random_q(robot, rng) for _ in range(3)])
+    H = ref._outputs(q, np.repeat(ref.pack(tg[2:3]), 3, axis=1))[0]
+    sl = robot.descriptor.joint_slices()
+    for arm in ("left_arm", "right_arm"):
+        for hand in ("left_hand", "right_hand"):
+            assert not H[:, sl[arm], sl[hand]].any() and not H[:, sl[hand], sl[arm]].any()
+    for hand in ("left_hand", "right_hand"):
+        assert np.abs(H[:, sl[hand], sl[hand]]).max() > 1e-3
+
+
 def test_elbow_position_term_is_the_weighted_squared_elbow_distance(setup):
     """``elbow_pos`` alone: the cost is ``w Σ_sides ‖p_elbow − p̂_elbow‖²`` with the elbow from Pinocchio's FK
     and the target the mapped human elbow (the point MPJPE scores)."""

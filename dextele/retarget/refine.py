@@ -59,18 +59,21 @@ def _rodrigues(ca, axis: np.ndarray, theta):
     return ca.SX.eye(3) + ca.sin(theta) * K + (1 - ca.cos(theta)) * ca.mtimes(K, K)
 
 
-def _fk(ca, kin, q, frames: list[str]):
+def _fk(ca, kin, q, frames: list[str], base: int = 0):
     """SX positions and rotations of ``frames`` for actuated joints ``q``: the map of
-    :class:`~dextele.robot.kinematics.TorchFK` (its joint axes, placements and mimic map) written in CasADi."""
-    from dextele.robot.kinematics import TorchFK
+    :class:`~dextele.robot.kinematics.TorchFK` (its joint axes, placements and mimic map) written in CasADi.
 
-    tf = TorchFK(kin.model, kin.A, kin.b, frames)  # float64 buffers
+    With ``base`` (a joint of the model), in that joint's frame, through the joints below it only, for
+    frames below it (None for the others): expressions free of the joints above ``base``."""
+    tf = _tree(kin, frames)
     axes, prismatic = tf.axes.numpy(), tf.prismatic.numpy()
     R_place, p_place = tf.R_place.numpy(), tf.p_place.numpy()
     theta = ca.mtimes(ca.DM(tf.A.numpy()), q) + ca.DM(tf.b.numpy())
-    R, p = {0: ca.SX.eye(3)}, {0: ca.SX.zeros(3)}
+    R, p = {base: ca.SX.eye(3)}, {base: ca.SX.zeros(3)}
     for j in range(1, len(tf.parents)):
         par, i = tf.parents[j], j - 1
+        if par not in R or j == base:
+            continue  # not below base (joints come after their parents)
         R_loc, p_loc = ca.DM(R_place[i]), ca.DM(p_place[i])
         if prismatic[i]:
             p_loc = p_loc + ca.mtimes(ca.DM(R_place[i]), ca.DM(axes[i]) * theta[i])
@@ -79,9 +82,17 @@ def _fk(ca, kin, q, frames: list[str]):
         R[j] = ca.mtimes(R[par], R_loc)
         p[j] = p[par] + ca.mtimes(R[par], p_loc)
     f_R, f_p = tf.f_R.numpy(), tf.f_p.numpy()
-    pos = [p[j] + ca.mtimes(R[j], ca.DM(f_p[k])) for k, j in enumerate(tf.frame_joints)]
-    rot = [ca.mtimes(R[j], ca.DM(f_R[k])) for k, j in enumerate(tf.frame_joints)]
+    pos = [p[j] + ca.mtimes(R[j], ca.DM(f_p[k])) if j in R else None for k, j in enumerate(tf.frame_joints)]
+    rot = [ca.mtimes(R[j], ca.DM(f_R[k])) if j in R else None for k, j in enumerate(tf.frame_joints)]
     return pos, rot
+
+
+def _tree(kin, frames: list[str]):
+    """The :class:`~dextele.robot.kinematics.TorchFK` of ``frames`` (float64 buffers): the joint tree
+    :func:`_fk` writes out."""
+    from dextele.robot.kinematics import TorchFK
+
+    return TorchFK(kin.model, kin.A, kin.b, frames)
 
 
 def _norm(ca, v):
@@ -152,6 +163,19 @@ class GaussNewtonRefiner:
         pos, rot = _fk(ca, kin, q, frames)
         ai = loss.arm_idx.tolist()
         R_wh = loss.R_wrist_hand.double().numpy()
+        # The finger terms are the same in any frame fixed to the hand. Written in the wrist's joint frame,
+        # through the hand's own joints, they do not depend on the arm's joints: the graph then has no arm
+        # columns for them (whose entries are zero in value but not in CasADi's structure), and its JᵀJ no
+        # arm-hand blocks. That took yumi's graph from 65.8k to 46.8k operations.
+        tree = _tree(kin, frames)
+        local = {}
+        for s in range(2):
+            wrist = tree.frame_joints[ai[s][2]]
+            p_loc, R_loc = _fk(ca, kin, q, frames, base=wrist)
+            if F and all(p_loc[i] is not None for i in loss.finger_idx[s].reshape(-1).tolist()):
+                # the hand frame in that joint frame: the wrist frame's placement, then R_wrist_hand
+                R_h_loc = ca.DM(tree.f_R.numpy()[ai[s][2]] @ R_wh[s])
+                local[s] = (p_loc, R_h_loc)
         sq = {t: float(np.sqrt(self.w[t])) for t in TERMS}
         if not any(sq[t] for t in TERMS if t != "col"):
             raise ValueError("GaussNewtonRefiner: every loss-term weight is 0; expected a weight for ee, ori, ...")
@@ -184,8 +208,9 @@ class GaussNewtonRefiner:
                     res.append(pv * ((x - x_prev) - (tgt[i + 1] - h_prev)))
             if F and (sq["fin1"] or sq["fin2"]):
                 fv = P["finger_valid"][s]
+                fpos, R_h = local.get(s, (pos, R_h))
                 for f in range(F):
-                    b, m, t = (pos[i] for i in loss.finger_idx[s, f].tolist())
+                    b, m, t = (fpos[i] for i in loss.finger_idx[s, f].tolist())
                     if sq["fin1"]:
                         u = (t - m) / _norm(ca, t - m)
                         target = P["finger_dir"][(s * F + f) * 3:(s * F + f) * 3 + 3]
