@@ -46,11 +46,15 @@ def test_compiled_graph_equals_the_virtual_machine(twoarm, compiling):
     assert list(compiling.glob("gauss_newton-*.so"))
     q, params = _inputs(twoarm, ref)
     compiled = ref._outputs(q, params)
+    assert ref.has_collision and ref.compiler.others  # the capsule Jacobians: the same library
+    caps = [ref._cap_jacobians(x) for x in q]
     ref.compiler.function = None  # back to the virtual machine
     interpreted = ref._outputs(q, params)
     for a, b in zip(compiled, interpreted):
         if a is not None:
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    for a, x in zip(caps, q):
+        np.testing.assert_allclose(a, ref._cap_jacobians(x), rtol=1e-12, atol=1e-12)
 
 
 def test_second_refiner_loads_the_cached_library_without_compiling(twoarm, compiling, monkeypatch):

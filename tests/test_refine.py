@@ -91,6 +91,22 @@ def test_finger_terms_do_not_depend_on_the_arm_joints(setup):
         assert np.abs(H[:, sl[hand], sl[hand]]).max() > 1e-3
 
 
+def test_capsule_end_point_jacobians_match_finite_differences(setup):
+    """The collision hinge's Jacobians come from the capsule end points' (a second function of the graph):
+    they are the end points' derivatives, column by column."""
+    robot, kin, loss, clip, tg = setup
+    ref = GaussNewtonRefiner(loss, kin, SAG_WEIGHTS, prior=0.0)
+    q = _random_q(robot, np.random.default_rng(5))[None]
+    params = ref.pack(tg[0:1])
+    J, h = ref._cap_jacobians(q[0]), 1e-6
+    assert np.abs(J).max() > 0.1
+    for j in range(kin.n):
+        e = np.zeros(kin.n)
+        e[j] = h
+        ends = [ref._outputs(q + sign * e, params)[4][0] for sign in (1.0, -1.0)]  # [C, 2, 3]
+        np.testing.assert_allclose(J[..., j], (ends[0] - ends[1]) / (2 * h), atol=1e-6)
+
+
 def test_elbow_position_term_is_the_weighted_squared_elbow_distance(setup):
     """``elbow_pos`` alone: the cost is ``w Σ_sides ‖p_elbow − p̂_elbow‖²`` with the elbow from Pinocchio's FK
     and the target the mapped human elbow (the point MPJPE scores)."""

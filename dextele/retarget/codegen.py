@@ -68,7 +68,8 @@ def _host_processor() -> str:
 
 
 def compile_function(f, compiler: str | None = None):
-    """``f`` (a CasADi Function) as a compiled external Function, from the cache when it holds it.
+    """``f`` (a CasADi Function, or a list of them: one library) as a compiled external Function (a list
+    of them), from the cache when it holds it.
 
     The compiler runs as a process of its own session that also moves the finished library into the cache:
     a short command that exits while it compiles (a ``retarget`` of a few seconds) still leaves the library
@@ -80,10 +81,12 @@ def compile_function(f, compiler: str | None = None):
     import casadi as ca
 
     compiler = compiler or find_compiler()
-    name = f.name()
+    functions = list(f) if isinstance(f, (list, tuple)) else [f]
+    name = functions[0].name()
     with tempfile.TemporaryDirectory(prefix="dextele-codegen-") as tmp:
         gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        gen.add(f)
+        for fn in functions:
+            gen.add(fn)
         gen.generate(tmp + os.sep)
         code = (Path(tmp) / f"{name}.c").read_bytes()
     key = "\n".join([ca.__version__, NATIVE_FLAG, *COMPILE_FLAGS, _host_processor()]).encode()
@@ -114,7 +117,8 @@ def compile_function(f, compiler: str | None = None):
         if not library.is_file():  # (a concurrent compile of the same source may have put it there first)
             first = next((ln for ln in message.splitlines() if "error" in ln), message.strip()[:200])
             raise RuntimeError(f"{Path(compiler).name} failed: {first}")
-    return ca.external(name, str(library))
+    compiled = [ca.external(fn.name(), str(library)) for fn in functions]
+    return compiled if isinstance(f, (list, tuple)) else compiled[0]
 
 
 class BackgroundCompiler:
@@ -123,11 +127,13 @@ class BackgroundCompiler:
     Args:
         f: The CasADi Function.
         start: Begin at once (when :func:`enabled`); otherwise call :meth:`start`.
+        more: Further functions compiled into the same library (:attr:`others`: theirs, once ready).
     """
 
-    def __init__(self, f, start: bool = True):
-        self._f = f
+    def __init__(self, f, start: bool = True, more: tuple = ()):
+        self._f, self._more = f, tuple(more)
         self.function = None
+        self.others: list | None = None
         self.error: str | None = None
         self._thread: threading.Thread | None = None
         if start and enabled():
@@ -141,7 +147,11 @@ class BackgroundCompiler:
 
     def _run(self) -> None:
         try:
-            self.function = compile_function(self._f)
+            if self._more:
+                first, *others = compile_function([self._f, *self._more])
+                self.others, self.function = others, first  # (function last: it says all are ready)
+            else:
+                self.function = compile_function(self._f)
         except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
             self.error = str(exc)
             warnings.warn(f"CasADi code generation off ({self.error}); using its virtual machine "

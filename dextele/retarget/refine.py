@@ -146,8 +146,6 @@ class GaussNewtonRefiner:
 
     # ---- the expression graph --------------------------------------------------------------------
     def _build(self, loss, kin) -> None:
-        from dextele.robot.kinematics import PinocchioFK
-
         ca = _casadi()
         F = self.n_fingers
         frames = list(loss.fk_small.frame_names)
@@ -225,9 +223,14 @@ class GaussNewtonRefiner:
         if self.has_collision:  # capsule end points out; the hinge is added per active pair (_collision)
             for f, a, b in zip(loss.cap_frame.tolist(), loss.cap_a.double().numpy(), loss.cap_b.double().numpy()):
                 caps += [pos[f] + ca.mtimes(rot[f], ca.DM(a)), pos[f] + ca.mtimes(rot[f], ca.DM(b))]
-            links = list(dict.fromkeys(loss.cap_frame.tolist()))
-            self._cap_fk = PinocchioFK(kin, [frames[f] for f in links])  # the capsules' links
-            self._cap_link = np.array([links.index(f) for f in loss.cap_frame.tolist()])  # capsule -> link row
+            # the end points' Jacobians, a second function of the same library, evaluated only for the
+            # frames with a touching pair: their nonzeros, scattered into [C, 2, 3, N] by _cap_jacobians
+            # (the closest point's Jacobian is its end points' interpolated: the point is fixed to the link)
+            Jc = ca.jacobian(ca.vertcat(*caps), q)
+            rows, cols = Jc.sparsity().get_triplet()
+            self._cap_nz = np.asarray(rows, dtype=np.intp) * self.n + np.asarray(cols, dtype=np.intp)
+            nz = ca.vertcat(*Jc.nonzeros()) if Jc.nnz() else ca.SX.zeros(1)
+            self._cap_f = ca.Function("capsule_jacobians", [q], [ca.densify(ca.cse(nz) if hasattr(ca, "cse") else nz)])
             self._pairs = loss.pairs.numpy()
             self._radius = loss.cap_r.double().numpy()
             # every pair's penetration r_a + r_b + margin − d_ab out (values only: no derivatives in the graph)
@@ -244,13 +247,14 @@ class GaussNewtonRefiner:
         # them itself); 0.2 s more to build.
         out = ca.cse(out) if hasattr(ca, "cse") else out
         self._f = ca.Function("gauss_newton", [q, par], [ca.densify(out)])  # dense: evaluated into a buffer
-        self.compiler = BackgroundCompiler(self._f)  # native code swapped in when ready (codegen.py)
+        # native code swapped in when ready (codegen.py); the capsule Jacobians in the same library
+        self.compiler = BackgroundCompiler(self._f, more=(self._cap_f,) if self.has_collision else ())
 
     def _collision(self, q: np.ndarray, ends: np.ndarray, pen: np.ndarray):
         """Normal equations and cost [B] of the capsule hinge from the graph's end points ``ends``
         [B, C, 2, 3] and penetrations ``pen`` [B, pairs]. Only pairs closer than their radii + margin count
         (value and gradient are zero for the others; most frames have none), so only they are
-        differentiated, through Pinocchio's frame Jacobians of their links."""
+        differentiated, through the capsule end points' Jacobians (:meth:`_cap_jacobians`)."""
         B = q.shape[0]
         H, g, cost = np.zeros((B, self.n, self.n)), np.zeros((B, self.n)), np.zeros(B)
         rows, act = np.nonzero(pen > 0)
@@ -258,25 +262,36 @@ class GaussNewtonRefiner:
         for b in np.unique(rows):
             k = act[rows == b]
             ia, ja = self._pairs[k, 0], self._pairs[k, 1]
-            c1, c2, dist, _, _ = segment_closest(ends[b, ia, 0], ends[b, ia, 1], ends[b, ja, 0], ends[b, ja, 1])
-            dc = self._point_jacobians(q[b], np.concatenate([ia, ja]), np.concatenate([c1, c2]))
-            dc1, dc2 = dc[:len(ia)], dc[len(ia):]  # [A, 3, N]: the closest points' Jacobians
+            c1, c2, dist, s, t = segment_closest(ends[b, ia, 0], ends[b, ia, 1], ends[b, ja, 0], ends[b, ja, 1])
+            J = self._cap_jacobians(q[b])  # [C, 2, 3, N]
+            s, t = s[:, None, None], t[:, None, None]
+            dc1 = (1.0 - s) * J[ia, 0] + s * J[ia, 1]  # [A, 3, N]: the closest points' Jacobians
+            dc2 = (1.0 - t) * J[ja, 0] + t * J[ja, 1]
             nrm = (c1 - c2) / dist[:, None]  # [A, 3], from pair j towards pair i
             Jr = -(nrm[:, :, None] * (dc1 - dc2)).sum(1)  # [A, N]: d pen / d q
             r = pen[b, k]
             H[b], g[b], cost[b] = w * Jr.T @ Jr, w * Jr.T @ r, w * (r * r).sum()
         return H, g, cost
 
-    def _point_jacobians(self, q: np.ndarray, caps: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """[K, 3, N] Jacobians of points [K, 3] fixed to the links of capsules ``caps`` [K] at pose ``q`` [N]:
-        ``J_v − [c − p_link]× J_ω`` from Pinocchio's frame Jacobians of those links only."""
-        rows = self._cap_link[caps]
-        unique, idx = np.unique(rows, return_inverse=True)
-        origin, _, J = self._cap_fk.frame_jacobians(q, unique)
-        lx, ly, lz = (points - origin[idx]).T[:, :, None]  # the lever c − p_link, [K, 1] each
-        Jv, (wx, wy, wz) = J[idx, :3], J[idx, 3:].transpose(1, 0, 2)  # [K, 3, N]; ω rows [K, N]
-        # J_v − lever × J_ω, the cross product written out (np.cross with axes costs more than the arithmetic)
-        return Jv - np.stack([ly * wz - lz * wy, lz * wx - lx * wz, lx * wy - ly * wx], axis=1)
+    def _cap_jacobians(self, q: np.ndarray) -> np.ndarray:
+        """[C, 2, 3, N] the Jacobians of every capsule's end points at one pose ``q`` [N] (the compiled
+        function once the background compile is done, the virtual machine's until then)."""
+        others = self.compiler.others
+        compiled = others[0] if others and self.compiler.function is not None else None
+        key = ("capsules", compiled is not None)
+        if key not in self._mapped:
+            f = self._cap_f if compiled is None else compiled
+            q_in, out = np.zeros(self.n), np.zeros(f.size1_out(0))
+            buffer, run = f.buffer()
+            buffer.set_arg(0, q_in)
+            buffer.set_res(0, out)
+            self._mapped[key] = (run, q_in, out, buffer)
+        run, q_in, out, _ = self._mapped[key]
+        q_in[:] = q
+        run()
+        J = np.zeros(len(self._radius) * 6 * self.n)
+        J[self._cap_nz] = out[:len(self._cap_nz)]
+        return J.reshape(len(self._radius), 2, 3, self.n)
 
     def _function(self, B: int):
         """The normal-equation function over B frames (CasADi map, cached per B) bound to numpy buffers:
