@@ -179,7 +179,8 @@ def test_segment_closest_against_brute_force():
 
 def test_graph_penetrations_equal_numpy_segment_distances(setup):
     """The graph's per-pair penetration (CasADi) equals r_a + r_b + margin − d from :func:`segment_closest`
-    on its capsule end points, over random poses, touching pairs and distant ones alike."""
+    on its capsule end points, and its closest points' parameters s, t that function's, over random poses,
+    touching pairs and distant ones alike."""
     from dextele.retarget.losses import COLLISION_MARGIN
     from dextele.retarget.refine import segment_closest
 
@@ -191,6 +192,8 @@ def test_graph_penetrations_equal_numpy_segment_distances(setup):
     q = np.stack([_random_q(robot, rng) for _ in range(5)])
     *_, ends, pen = ref._outputs(q, np.repeat(ref.pack(tg[7:8]), 5, axis=1))
     i, j = ref._pairs[:, 0], ref._pairs[:, 1]
-    _, _, dist, _, _ = segment_closest(ends[:, i, 0], ends[:, i, 1], ends[:, j, 0], ends[:, j, 1])
+    _, _, dist, s, t = segment_closest(ends[:, i, 0], ends[:, i, 1], ends[:, j, 0], ends[:, j, 1])
+    pen, st = pen[:, :len(i)], pen[:, len(i):].reshape(5, len(i), 2)
     np.testing.assert_allclose(pen, ref._radius[i] + ref._radius[j] + COLLISION_MARGIN - dist, atol=1e-9)
+    np.testing.assert_allclose(st, np.stack([s, t], axis=-1), atol=1e-9)
     assert (pen < 0).any()

@@ -105,10 +105,11 @@ def _plane_normal(ca, s, e, w):
 
 
 def _segment_distance(ca, p1, q1, p2, q2):
-    """SX distance of two segments (3-vectors): :func:`~dextele.retarget.losses.segment_parameters` in CasADi."""
+    """SX distance of two segments (3-vectors) and the closest points' parameters ``s``, ``t``
+    (:func:`~dextele.retarget.losses.segment_parameters` in CasADi)."""
     d1, d2 = q1 - p1, q2 - p2
     s, t = segment_parameters(d1, d2, p1 - p2, ca.dot, lambda x: ca.fmin(ca.fmax(x, 0.0), 1.0), ca.fmax)
-    return ca.sqrt(ca.sumsqr((p1 + d1 * s) - (p2 + d2 * t)) + 1e-12)
+    return ca.sqrt(ca.sumsqr((p1 + d1 * s) - (p2 + d2 * t)) + 1e-12), s, t
 
 
 def segment_closest(p1, q1, p2, q2):
@@ -233,10 +234,14 @@ class GaussNewtonRefiner:
             self._cap_f = ca.Function("capsule_jacobians", [q], [ca.densify(ca.cse(nz) if hasattr(ca, "cse") else nz)])
             self._pairs = loss.pairs.numpy()
             self._radius = loss.cap_r.double().numpy()
-            # every pair's penetration r_a + r_b + margin − d_ab out (values only: no derivatives in the graph)
+            # every pair's penetration r_a + r_b + margin − d_ab out, then its closest points' parameters s
+            # and t (values only: no derivatives in the graph)
+            params = []
             for a, b in self._pairs.tolist():
-                dist = _segment_distance(ca, caps[2 * a], caps[2 * a + 1], caps[2 * b], caps[2 * b + 1])
+                dist, s_ab, t_ab = _segment_distance(ca, caps[2 * a], caps[2 * a + 1], caps[2 * b], caps[2 * b + 1])
                 pens.append(self._radius[a] + self._radius[b] + COLLISION_MARGIN - dist)
+                params += [s_ab, t_ab]
+            pens += params
         r = ca.vertcat(*res)
         J = ca.jacobian(r, q)
         # one output column (one conversion per call): JᵀJ (column-major), Jᵀr, cost, arm and capsule points
@@ -252,25 +257,32 @@ class GaussNewtonRefiner:
 
     def _collision(self, q: np.ndarray, ends: np.ndarray, pen: np.ndarray):
         """Normal equations and cost [B] of the capsule hinge from the graph's end points ``ends``
-        [B, C, 2, 3] and penetrations ``pen`` [B, pairs]. Only pairs closer than their radii + margin count
-        (value and gradient are zero for the others; most frames have none), so only they are
-        differentiated, through the capsule end points' Jacobians (:meth:`_cap_jacobians`)."""
-        B = q.shape[0]
+        [B, C, 2, 3] and its pair outputs ``pen`` [B, 3 · pairs] (penetrations, then each pair's closest
+        points' parameters s, t). Only pairs closer than their radii + margin count (value and gradient are
+        zero for the others; most frames have none), so only they are differentiated, through the capsule
+        end points' Jacobians (:meth:`_cap_jacobians`), all touching pairs of all frames at once."""
+        B, n_pairs = q.shape[0], len(self._pairs)
         H, g, cost = np.zeros((B, self.n, self.n)), np.zeros((B, self.n)), np.zeros(B)
-        rows, act = np.nonzero(pen > 0)
-        w = self.w["col"]
-        for b in np.unique(rows):
-            k = act[rows == b]
-            ia, ja = self._pairs[k, 0], self._pairs[k, 1]
-            c1, c2, dist, s, t = segment_closest(ends[b, ia, 0], ends[b, ia, 1], ends[b, ja, 0], ends[b, ja, 1])
-            J = self._cap_jacobians(q[b])  # [C, 2, 3, N]
-            s, t = s[:, None, None], t[:, None, None]
-            dc1 = (1.0 - s) * J[ia, 0] + s * J[ia, 1]  # [A, 3, N]: the closest points' Jacobians
-            dc2 = (1.0 - t) * J[ja, 0] + t * J[ja, 1]
-            nrm = (c1 - c2) / dist[:, None]  # [A, 3], from pair j towards pair i
-            Jr = -(nrm[:, :, None] * (dc1 - dc2)).sum(1)  # [A, N]: d pen / d q
-            r = pen[b, k]
-            H[b], g[b], cost[b] = w * Jr.T @ Jr, w * Jr.T @ r, w * (r * r).sum()
+        rows, act = np.nonzero(pen[:, :n_pairs] > 0)
+        if not len(rows):
+            return H, g, cost
+        frames, row_of = np.unique(rows, return_inverse=True)
+        J = np.stack([self._cap_jacobians(q[b]) for b in frames])  # [F, C, 2, 3, N]
+        ia, ja = self._pairs[act, 0], self._pairs[act, 1]
+        st = pen[:, n_pairs:].reshape(B, n_pairs, 2)[rows, act]  # [A, 2]
+        s, t = st[:, 0, None], st[:, 1, None]
+        a0, a1, b0, b1 = ends[rows, ia, 0], ends[rows, ia, 1], ends[rows, ja, 0], ends[rows, ja, 1]  # [A, 3]
+        c1, c2 = a0 + s * (a1 - a0), b0 + t * (b1 - b0)  # the closest points
+        nrm = (c1 - c2) / np.sqrt(((c1 - c2) ** 2).sum(-1) + 1e-12)[:, None]  # [A, 3], from pair j towards i
+        s, t = s[:, :, None], t[:, :, None]
+        # the closest points' Jacobians [A, 3, N]: their end points' interpolated (fixed to the links)
+        dc1 = (1.0 - s) * J[row_of, ia, 0] + s * J[row_of, ia, 1]
+        dc2 = (1.0 - t) * J[row_of, ja, 0] + t * J[row_of, ja, 1]
+        Jr = -(nrm[:, :, None] * (dc1 - dc2)).sum(1)  # [A, N]: d pen / d q
+        r, w = pen[rows, act], self.w["col"]
+        for u, b in enumerate(frames):  # (np.add.at is slower than these few products)
+            sel = row_of == u
+            H[b], g[b], cost[b] = w * Jr[sel].T @ Jr[sel], w * Jr[sel].T @ r[sel], w * (r[sel] ** 2).sum()
         return H, g, cost
 
     def _cap_jacobians(self, q: np.ndarray) -> np.ndarray:
@@ -343,7 +355,7 @@ class GaussNewtonRefiner:
     def evaluate(self, q: np.ndarray, params: np.ndarray):
         """``(JᵀJ [B, N, N], Jᵀr [B, N], cost [B] (data terms), arm points [B, 2, 3, 3])`` at ``q`` [B, N]."""
         H, g, c, arm, ends, pen = self._outputs(q, params)
-        if self.has_collision and (pen > 0).any():  # most evaluations have no touching pair
+        if self.has_collision and (pen[:, :len(self._pairs)] > 0).any():  # most evaluations have no touching pair
             Hc, gc, cc = self._collision(q, ends, pen)
             H, g, c = H + Hc, g + gc, c + cc
         return H, g, c, arm
@@ -363,7 +375,7 @@ class GaussNewtonRefiner:
         if self.has_collision:
             C = 6 * len(self._radius)
             ends = out[:, n * n + n + 19:n * n + n + 19 + C].reshape(B, -1, 2, 3)
-            pen = out[:, n * n + n + 19 + C:]
+            pen = out[:, n * n + n + 19 + C:]  # [B, 3 · pairs]: penetrations, then (s, t) per pair
         return H, g, c, arm.reshape(B, 2, 3, 3), ends, pen
 
     # ---- the solve -------------------------------------------------------------------------------
