@@ -27,10 +27,13 @@ The residuals, the robot's forward kinematics (from the Pinocchio model: joint p
 map) and the normal equations ``JᵀJ``, ``Jᵀr`` are one CasADi expression graph, differentiated exactly by
 CasADi and evaluated by its virtual machine (no Python per operation): ~0.15 ms per frame and step on one
 core, and ~4x less once the same graph, generated as C, has been compiled in the background
-(:mod:`dextele.retarget.codegen`; cached per machine). The collision hinge is the exception: its value and gradient vanish for pairs apart by more than
-their radii + margin, so the graph only gives the capsule end points, and the pairs that touch are
-differentiated with Pinocchio's frame Jacobians of their links (the closest points' sliding along the
-segments is second order).
+(:mod:`dextele.retarget.codegen`; cached per machine). The finger terms are written in the wrist's joint
+frame, so they do not depend on the arm joints even in the graph's structure, and the graph's common
+subexpressions are merged. The collision hinge is the exception: its value and gradient vanish for pairs
+apart by more than their radii + margin, so the graph only gives each pair's penetration and closest
+points' parameters, and the pairs that touch are differentiated with the capsule end points' Jacobians, a
+second function of the same library evaluated only for those frames (the closest points' sliding along
+the segments is second order).
 
 Each step solves ``(JᵀJ + (μ + λ) I) δ = −(Jᵀr + μ (q − q_dec))`` over the joints not held at a limit (a
 joint at a limit that the gradient pushes outward is held), clips into the limits and keeps the step only
