@@ -56,15 +56,21 @@ def find_compiler() -> str | None:
 
 
 def _host_processor() -> str:
-    """The host's processor, as far as the OS names it (the cache key of a ``-march=native`` build)."""
+    """The host's processor, as far as the OS names it (the cache key of a ``-march=native`` build): the
+    machine type and, on Linux, the first core's model and instruction-set lines of ``/proc/cpuinfo``."""
     import platform
 
+    keys = ("model name", "flags", "Features", "CPU implementer", "CPU architecture", "CPU part")
+    seen: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as info:
-            names = [ln.split(":", 1)[1].strip() for ln in info if ln.startswith(("model name", "flags"))][:2]
+            for ln in info:
+                key, _, value = ln.partition(":")
+                if key.strip() in keys:
+                    seen.setdefault(key.strip(), value.strip())
     except OSError:
-        names = []
-    return " ".join([platform.machine(), platform.processor(), *names])
+        pass
+    return " ".join([platform.machine(), platform.processor(), *(f"{k}={v}" for k, v in sorted(seen.items()))])
 
 
 def compile_function(f, compiler: str | None = None):

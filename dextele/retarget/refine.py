@@ -62,13 +62,14 @@ def _rodrigues(ca, axis: np.ndarray, theta):
     return ca.SX.eye(3) + ca.sin(theta) * K + (1 - ca.cos(theta)) * ca.mtimes(K, K)
 
 
-def _fk(ca, kin, q, frames: list[str], base: int = 0):
+def _fk(ca, kin, q, frames: list[str], base: int = 0, tree=None):
     """SX positions and rotations of ``frames`` for actuated joints ``q``: the map of
     :class:`~dextele.robot.kinematics.TorchFK` (its joint axes, placements and mimic map) written in CasADi.
 
     With ``base`` (a joint of the model), in that joint's frame, through the joints below it only, for
-    frames below it (None for the others): expressions free of the joints above ``base``."""
-    tf = _tree(kin, frames)
+    frames below it (None for the others): expressions free of the joints above ``base``. ``tree``:
+    :func:`_tree` of ``frames`` when the caller has it."""
+    tf = _tree(kin, frames) if tree is None else tree
     axes, prismatic = tf.axes.numpy(), tf.prismatic.numpy()
     R_place, p_place = tf.R_place.numpy(), tf.p_place.numpy()
     theta = ca.mtimes(ca.DM(tf.A.numpy()), q) + ca.DM(tf.b.numpy())
@@ -162,18 +163,18 @@ class GaussNewtonRefiner:
         self.prev_slice = slice(self._layout["prev_arm"].start, int(ends[-1]))  # the previous frame's entries
         par = ca.SX.sym("p", int(ends[-1]))
         P = {name: par[sl] for name, sl in self._layout.items()}
-        pos, rot = _fk(ca, kin, q, frames)
+        tree = _tree(kin, frames)
+        pos, rot = _fk(ca, kin, q, frames, tree=tree)
         ai = loss.arm_idx.tolist()
         R_wh = loss.R_wrist_hand.double().numpy()
         # The finger terms are the same in any frame fixed to the hand. Written in the wrist's joint frame,
         # through the hand's own joints, they do not depend on the arm's joints: the graph then has no arm
         # columns for them (whose entries are zero in value but not in CasADi's structure), and its JᵀJ no
         # arm-hand blocks. That took yumi's graph from 65.8k to 46.8k operations.
-        tree = _tree(kin, frames)
         local = {}
         for s in range(2):
             wrist = tree.frame_joints[ai[s][2]]
-            p_loc, R_loc = _fk(ca, kin, q, frames, base=wrist)
+            p_loc, _ = _fk(ca, kin, q, frames, base=wrist, tree=tree)
             if F and all(p_loc[i] is not None for i in loss.finger_idx[s].reshape(-1).tolist()):
                 # the hand frame in that joint frame: the wrist frame's placement, then R_wrist_hand
                 R_h_loc = ca.DM(tree.f_R.numpy()[ai[s][2]] @ R_wh[s])
