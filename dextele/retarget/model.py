@@ -216,11 +216,11 @@ class NeighbourTable(nn.Module):
 
     def gather(self, x: torch.Tensor) -> torch.Tensor:
         """[n, K, ...] slot features (slot ``d`` of node ``i``: node ``nbr[i, d]``) of ``x`` [n, ...]."""
-        return x.index_select(0, self.idx.nbr).view(self.n, self.K, *x.shape[1:])
+        return x.index_select(0, self.idx.nbr).unflatten(0, (self.n, self.K))  # (no shape arithmetic traced)
 
     def edges(self, slots: torch.Tensor) -> torch.Tensor:
         """[E, ...] per-edge values (target order) of slot values [n, K, ...]."""
-        return slots.reshape(self.n * self.K, *slots.shape[2:]).index_select(0, self.idx.slot)
+        return slots.flatten(0, 1).index_select(0, self.idx.slot)
 
     def slots(self, values: torch.Tensor) -> torch.Tensor:
         """[n, K, ...] slot values of per-edge ``values`` [E, ...] in ``edge_index`` order (0 on padded slots)."""
@@ -304,16 +304,16 @@ class SBB(nn.Module):
             m [n·B, H].
         """
         n, H, A = table.n, self.out_dim, self.att_dim
-        B = hi.shape[0] // n
         pe_h, pe_s = edge
         idx = table.idx
-        hidden = F.silu(hj.view(n, B, H).index_select(0, idx.src)
-                        + (hi.view(n, B, H).index_select(0, idx.dst) + pe_h))  # [E, B, H]
-        sim = (table.gather(kj.view(n, B, A)) * qi.view(n, 1, B, A)).sum(-1)  # [n, K, B]
+        # (the frame axis as -1 throughout: a trace then holds no shape arithmetic for it)
+        hidden = F.silu(hj.view(n, -1, H).index_select(0, idx.src)
+                        + (hi.view(n, -1, H).index_select(0, idx.dst) + pe_h))  # [E, B, H]
+        sim = (table.gather(kj.view(n, -1, A)) * qi.view(n, 1, -1, A)).sum(-1)  # [n, K, B]
         alpha = torch.softmax(torch.add(pe_s, sim, alpha=self._scale), dim=1)  # over each node's slots
         alpha = table.edges(alpha)  # [E, B]
-        agg = torch.matmul(idx.incidence, (alpha.unsqueeze(-1) * hidden).view(table.E, B * H))  # [n, B·H]
-        return typed_linear(agg.view(n * B, H), phi2, split)
+        agg = torch.matmul(idx.incidence, (alpha.unsqueeze(-1) * hidden).view(table.E, -1))  # [n, B·H]
+        return typed_linear(agg.view(-1, H), phi2, split)
 
 
 class GRB(nn.Module):
