@@ -483,7 +483,7 @@ class SAGEncoder(_DerivedWeights):
             z [B, 4, Z].
         """
         w1, w2, w3 = self.derived()
-        B, st, ft = arm.shape[0], self.stream_table, self.fused_table
+        st, ft = self.stream_table, self.fused_table
         x = torch.cat([arm.transpose(0, 1), hand.transpose(0, 1)])  # [n, B, 7], node-major
         p = x[..., :3]
         a_s = stream_channels(p.unsqueeze(1) - st.gather(p), self.onehot)  # [n, K, B, 6]: p_i − p_j
@@ -491,7 +491,7 @@ class SAGEncoder(_DerivedWeights):
         h = self.stream1(x.view(-1, NODE_DIM), st, self.stream1.edge_projection(a_s, st, w1), N_ARM_NODES, w1)
         h = self.stream2(h, st, self.stream2.edge_projection(a_s, st, w2), N_ARM_NODES, w2)
         h = self.fuse(h, ft, self.fuse.edge_projection(a_f, ft, w3), None, w3)  # [n·B, H]
-        pooled = torch.matmul(self.pool, h.view(N_HUMAN_NODES, -1)).view(len(PARTS), B, -1)
+        pooled = torch.matmul(self.pool, h.view(N_HUMAN_NODES, -1)).view(len(PARTS), -1, self.head.in_features)
         return self.head(pooled).transpose(0, 1).contiguous()
 
 
@@ -571,7 +571,7 @@ class SAGDecoder(_RobotDecoderBase, _DerivedWeights):
         [B, N, Z] with ``per_joint``)."""
         (w1, e1), (w2, e2), (w3, e3) = self.derived()
         h = self._node_inputs(z, per_joint)  # [N, B, H]
-        h = self.fuse(h.view(-1, h.shape[-1]), self.fused_table, e1, None, w1)
+        h = self.fuse(h.flatten(0, 1), self.fused_table, e1, None, w1)
         h = self.stream1(h, self.stream_table, e2, self.n_arm, w2)
         h = self.stream2(h, self.stream_table, e3, self.n_arm, w3)  # [N·B, H]
         return self._squash(self.out(h).view(self.n, -1).t())
