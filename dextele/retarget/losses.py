@@ -122,24 +122,23 @@ def make_targets(motion, kin, human_lengths: dict | None = None, as_numpy: bool 
     hand_rot[quat_ok] = quat_to_matrix(quat[quat_ok])
     hand_pos = np.stack([mt.hand_pos[s] for s in SIDES], axis=1)
     hand_valid = np.stack([mt.hand_valid[s] for s in SIDES], axis=1) & np.isfinite(hand_pos).all(axis=(2, 3))
-    finger_dir = np.zeros((T, 2, len(fingers), 3))
-    finger_angle = np.zeros((T, 2, len(fingers)))
-    finger_valid = np.zeros((T, 2), dtype=bool)
+    finger_dir = np.zeros((T * 2, len(fingers), 3))  # both sides at once: rows (frame, side)
+    finger_angle = np.zeros((T * 2, len(fingers)))
     bmt = np.array([FINGER_ANGLE_POINTS[f] for f in fingers], dtype=int).reshape(-1, 3)  # [F, 3]
-    for k, side in enumerate(SIDES):
-        pts = motion.hand_pos(side)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            R = hand_frames(pts)  # [T, 3, 3] R_torso_hand
-            ok = np.isfinite(pts).all(axis=(1, 2)) & np.isfinite(R).all(axis=(1, 2))
-            if fingers:  # all fingers at once: base b, middle m, tip t points [T, F, 3]
-                b, m, t = pts[:, bmt[:, 0]], pts[:, bmt[:, 1]], pts[:, bmt[:, 2]]
-                a, c = b - m, t - m
-                na, nc = np.linalg.norm(a, axis=-1), np.linalg.norm(c, axis=-1)
-                finger_dir[:, k] = np.einsum("tji,tfj->tfi", R, c / nc[..., None])
-                cos = (a * c).sum(-1) / (na * nc)
-                finger_angle[:, k] = np.arccos(np.clip(cos, -1.0, 1.0))
-        ok &= np.isfinite(finger_dir[:, k]).all(axis=(1, 2)) & np.isfinite(finger_angle[:, k]).all(axis=1)
-        finger_valid[:, k] = ok
+    pts = np.stack([motion.hand_pos(side) for side in SIDES], axis=1).reshape(T * 2, 21, 3)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        R = hand_frames(pts)  # [2T, 3, 3] R_torso_hand
+        ok = np.isfinite(pts).all(axis=(1, 2)) & np.isfinite(R).all(axis=(1, 2))
+        if fingers:  # all fingers at once: base b, middle m, tip t points [2T, F, 3]
+            b, m, t = pts[:, bmt[:, 0]], pts[:, bmt[:, 1]], pts[:, bmt[:, 2]]
+            a, c = b - m, t - m
+            na, nc = np.linalg.norm(a, axis=-1), np.linalg.norm(c, axis=-1)
+            finger_dir = np.einsum("tji,tfj->tfi", R, c / nc[..., None])
+            cos = (a * c).sum(-1) / (na * nc)
+            finger_angle = np.arccos(np.clip(cos, -1.0, 1.0))
+    ok &= np.isfinite(finger_dir).all(axis=(1, 2)) & np.isfinite(finger_angle).all(axis=1)
+    finger_valid = ok.reshape(T, 2)
+    finger_dir, finger_angle = finger_dir.reshape(T, 2, len(fingers), 3), finger_angle.reshape(T, 2, len(fingers))
     finite = lambda a: np.where(np.isfinite(a), a, 0.0)  # noqa: E731  (np.nan_to_num, 4x faster on one frame)
     if as_numpy:
         f = lambda a: finite(a).astype(np.float32).astype(float)  # noqa: E731
