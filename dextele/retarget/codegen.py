@@ -153,11 +153,8 @@ class BackgroundCompiler:
 
     def _run(self) -> None:
         try:
-            if self._more:
-                first, *others = compile_function([self._f, *self._more])
-                self.others, self.function = others, first  # (function last: it says all are ready)
-            else:
-                self.function = compile_function(self._f)
+            first, *others = compile_function([self._f, *self._more])
+            self.others, self.function = others, first  # (function last: it says all are ready)
         except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
             self.error = str(exc)
             warnings.warn(f"CasADi code generation off ({self.error}); using its virtual machine "

@@ -99,6 +99,17 @@ def _tree(kin, frames: list[str]):
     return TorchFK(kin.model, kin.A, kin.b, frames)
 
 
+def _bind(f, inputs: list, out: np.ndarray):
+    """``(run, buffer)``: CasADi function ``f`` bound to numpy arrays, its inputs ``inputs`` and its output
+    ``out`` (fill them, call ``run()``, read ``out``; no CasADi matrices in between). Keep ``buffer``: it keeps
+    the bindings alive."""
+    buffer, run = f.buffer()
+    for i, x in enumerate(inputs):
+        buffer.set_arg(i, x)
+    buffer.set_res(0, out.reshape(-1))
+    return run, buffer
+
+
 def _norm(ca, v):
     return ca.sqrt(ca.sumsqr(v) + 1e-18)
 
@@ -298,9 +309,7 @@ class GaussNewtonRefiner:
         if key not in self._mapped:
             f = self._cap_f if compiled is None else compiled
             q_in, out = np.zeros(self.n), np.zeros(f.size1_out(0))
-            buffer, run = f.buffer()
-            buffer.set_arg(0, q_in)
-            buffer.set_res(0, out)
+            run, buffer = _bind(f, [q_in], out)
             self._mapped[key] = (run, q_in, out, buffer)
         run, q_in, out, _ = self._mapped[key]
         q_in[:] = q
@@ -322,11 +331,8 @@ class GaussNewtonRefiner:
             f = self._f if compiled is None else compiled
             f = f if B == 1 else f.map(B)
             q, params, out = np.zeros(B * self.n), np.zeros(B * f.size1_in(1)), np.zeros((B, f.size1_out(0)))
-            buffer, run = f.buffer()
-            buffer.set_arg(0, q)
-            buffer.set_arg(1, params)
-            buffer.set_res(0, out.reshape(-1))
-            self._mapped[key] = (run, q, params, out, buffer)  # the buffer object keeps the bindings alive
+            run, buffer = _bind(f, [q, params], out)
+            self._mapped[key] = (run, q, params, out, buffer)
         return self._mapped[key][:4]
 
     # ---- parameters ------------------------------------------------------------------------------
