@@ -93,8 +93,11 @@ def bench_fk(robot_name, robot_paths, seconds, threads, as_json) -> None:
 @click.option("--method", "methods", multiple=True, help="Methods (repeatable; default all registered).")
 @click.option("--seconds", default=4.0, show_default=True, help="Length of the synthetic clip [s].")
 @click.option("--untrained", is_flag=True, help="Also time the learned methods without a checkpoint.")
+@click.option("--lookahead", "lookahead", multiple=True, type=click.IntRange(min=1), metavar="FRAMES",
+              help="Also time each method that looks ahead with this lookahead (repeatable; its streaming row "
+                   "only: offline is the same).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-def bench_retarget_cmd(robot_name, robot_paths, methods, seconds, untrained, as_json) -> None:
+def bench_retarget_cmd(robot_name, robot_paths, methods, seconds, untrained, lookahead, as_json) -> None:
     """Streaming p50/p95 ms per frame (both arms + both hands, motion limiter included; its own cost apart) and
     offline frames/s per method, one core."""
     from dextele.plugins import default, get_registry
@@ -103,7 +106,7 @@ def bench_retarget_cmd(robot_name, robot_paths, methods, seconds, untrained, as_
 
     robot = load_robot(robot_name, robot_paths)
     methods = list(methods) or get_registry(robot_paths).names("retarget_method")
-    res = bench_retarget(robot, methods, seconds, untrained=untrained)
+    res = bench_retarget(robot, methods, seconds, untrained=untrained, lookahead=lookahead)
     baseline = default("retarget_baseline")
     base = res["methods"].get(baseline)
     for row in res["methods"].values():

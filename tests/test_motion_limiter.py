@@ -354,6 +354,114 @@ def test_the_metric_solution_is_the_constrained_optimum():
     assert cost(without.ravel(), g * 0) < cost(x.ravel(), g * 0)  # the linear term moved it off the plain optimum
 
 
+@pytest.mark.parametrize("dense", [False, True])
+@pytest.mark.parametrize("T", [3, 4, 5])
+def test_short_clips_get_the_constrained_optimum(T, dense, monkeypatch):
+    """The banded system of a clip of 3-5 frames (where the difference operators' end rows overlap) is the
+    right one, and so is the dense one of a small problem: the ADMM result matches SLSQP on the same bounded
+    least-squares problem. With 3 frames the second difference's normal matrix is [1, -2, 1] ⊗ itself, middle
+    4, not the 5 of longer clips."""
+    from scipy.optimize import minimize
+
+    import dextele.retarget.limiter as limiter
+
+    monkeypatch.setattr(limiter, "DENSE_SIZE", 400 if dense else 0)
+
+    lim = MotionLimits(joint_names=("a",), lower=np.array([-1.0]), upper=np.array([1.0]),
+                       max_velocity=np.array([3.0]), max_acceleration=np.array([30.0]), wraps=np.array([False]),
+                       neutral=np.zeros(1), parts={"left_arm": slice(0, 1)})
+    fps = 10.0
+    targets = np.zeros((T, 1))
+    targets[-1] = 0.9  # a jump beyond one frame's acceleration
+    dt = 1 / fps
+    cons = [{"type": "ineq", "fun": lambda x, n=n, b=b: b - np.abs(np.diff(x, n=n))}
+            for n, b in ((1, 3.0 * dt), (2, 30.0 * dt * dt))]
+    ref = minimize(lambda x: np.sum((x - targets[:, 0]) ** 2), np.zeros(T), constraints=cons,
+                   bounds=[(-1, 1)] * T, method="SLSQP", options={"maxiter": 500, "ftol": 1e-12}).x
+    # (an identity metric: without one the solver stops once feasible, and the causal pass finishes)
+    x = least_deviation(targets, lim, fps, metric=np.ones((T, 1, 1)), max_iters=20000, tol=1e-7, settle=1e-7)
+    np.testing.assert_allclose(x[:, 0], ref, atol=2e-3)
+
+
+def _random_problem(T, N, seed):
+    rng = np.random.default_rng(seed)
+    lim = MotionLimits(joint_names=tuple(f"j{i}" for i in range(N)), lower=-np.full(N, 2.0), upper=np.full(N, 2.0),
+                       max_velocity=np.full(N, 2.0), max_acceleration=np.full(N, 20.0), wraps=np.zeros(N, bool),
+                       neutral=np.zeros(N), parts={"left_arm": slice(0, N)})
+    targets = np.cumsum(rng.normal(size=(T, N)) * 0.3, axis=0)  # faster than the joints
+    A = rng.normal(size=(T, N, N))
+    return lim, targets, np.einsum("tij,tkj->tik", A, A) + np.eye(N), rng.normal(size=(T, N))
+
+
+@pytest.mark.parametrize("T, N", [(5, 7), (12, 3)])
+def test_the_dense_solver_of_small_problems_is_the_banded_one(T, N, monkeypatch):
+    """Below DENSE_SIZE unknowns least_deviation runs the same ADMM with dense matrices (a stream's window):
+    the same iterates, so the same result to round-off, with and without a metric."""
+    import dextele.retarget.limiter as limiter
+
+    lim, targets, M, g = _random_problem(T, N, 1)
+    for kw in ({}, {"metric": M, "gradient": g}):
+        monkeypatch.setattr(limiter, "DENSE_SIZE", 0)
+        banded = least_deviation(targets, lim, FPS, max_iters=300, **kw)
+        monkeypatch.setattr(limiter, "DENSE_SIZE", 400)
+        dense = least_deviation(targets, lim, FPS, max_iters=300, **kw)
+        np.testing.assert_allclose(dense, banded, atol=1e-10)
+
+
+def test_pinned_frames_are_fixed_and_the_rest_optimal(monkeypatch):
+    """The first frames pinned (a stream's last commands): the dense solver (pinned frames as constants) and
+    the banded one (their bounds at their values) reach the optimum SLSQP finds with the pins as equality
+    constraints; a warm start from a shifted window reaches the same optimum."""
+    from scipy.optimize import minimize
+
+    import dextele.retarget.limiter as limiter
+
+    T, N = 6, 2
+    lim, targets, M, g = _random_problem(T, N, 2)
+    pins = np.stack([targets[0], targets[0] + 0.03])  # moving within the limits
+    dt = 1 / FPS
+
+    def cost(x):
+        d = x.reshape(T, N) - targets
+        return 0.5 * np.einsum("ti,tij,tj->", d, M, d) + (g * d).sum()
+
+    cons = [{"type": "ineq", "fun": lambda x, n=n, b=b: (b - np.abs(np.diff(x.reshape(T, N), n=n, axis=0))).ravel()}
+            for n, b in ((1, 2.0 * dt), (2, 20.0 * dt * dt))]
+    cons.append({"type": "eq", "fun": lambda x: (x.reshape(T, N)[:2] - pins).ravel()})
+    x0 = np.vstack([pins, np.repeat(pins[1:], T - 2, axis=0)]).ravel()
+    ref = minimize(cost, x0, constraints=cons, bounds=[(-2, 2)] * (T * N), method="SLSQP",
+                   options={"maxiter": 1000, "ftol": 1e-14}).x.reshape(T, N)
+    kw = dict(metric=M, gradient=g, pinned=pins, max_iters=50000, tol=1e-8, settle=1e-8)
+    for size in (0, 400):
+        monkeypatch.setattr(limiter, "DENSE_SIZE", size)
+        x = least_deviation(targets, lim, FPS, **kw)
+        np.testing.assert_allclose(x[:2], pins, atol=1e-6)
+        np.testing.assert_allclose(x, ref, atol=1e-4)
+    # the window one frame on: a warm start from the solve above, moved by one frame
+    warm = {}
+    least_deviation(targets, lim, FPS, warm=warm, **kw)
+    nxt = np.vstack([targets[1:], targets[-1:] + 0.05])
+    kw_next = dict(kw, pinned=np.stack([ref[1], ref[2]]))
+    cold = least_deviation(nxt, lim, FPS, **kw_next)
+    warm["shift"] = 1
+    np.testing.assert_allclose(least_deviation(nxt, lim, FPS, warm=warm, **kw_next), cold, atol=1e-5)
+
+
+def test_a_trajectory_from_a_start_continues_within_the_limits():
+    """smooth_trajectory(start=(q, v)): the window continues from a command already sent, so the steps from
+    that command and velocity on are within the velocity and acceleration limits, whatever the targets."""
+    lim = toy_limits()
+    rng = np.random.default_rng(4)
+    q0, v0 = np.array([0.2, 1.0, 0.3]), np.array([1.5, -2.0, 0.4])  # moving, within the velocity limits
+    for _ in range(5):
+        targets = rng.uniform(lim.lower, lim.upper, size=(4, 3))
+        out = smooth_trajectory(targets, lim, FPS, start=(q0, v0), max_iters=30)
+        whole = np.vstack([q0 - v0 / FPS, q0, out])
+        v = rate_violations(whole, lim, FPS)
+        assert v["velocity"] == 0 and v["acceleration"] == 0, v
+        assert_within(out, lim)
+
+
 def test_hold_filled_keeps_the_last_tracked_value():
     from dextele.retarget.limiter import hold_filled
 

@@ -40,6 +40,7 @@ class MethodSetup:
         method: Registered method name.
         checkpoint: Checkpoint bytes for a learned method (None: none, untrained or not a learned method).
         limit: Follow the method with the motion limiter.
+        options: The method's own options, ``((key, value), ...)`` (e.g. ``(("lookahead", 2),)``).
     """
 
     robot_name: str
@@ -47,6 +48,7 @@ class MethodSetup:
     method: str
     checkpoint: bytes | None
     limit: bool
+    options: tuple[tuple[str, object], ...] = ()
 
     @property
     def robot_digest(self) -> str:
@@ -60,8 +62,10 @@ class MethodSetup:
 
     @property
     def key(self) -> str:
-        """Names the setup in tasks: robot, method, checkpoint and limiter."""
-        return f"{self.robot_name}:{self.method}:{self.robot_digest[:16]}:{self.checkpoint_digest[:16]}:{int(self.limit)}"
+        """Names the setup in tasks: robot, method, checkpoint, limiter and options."""
+        options = "".join(f":{k}={v!r}" for k, v in self.options)
+        return (f"{self.robot_name}:{self.method}:{self.robot_digest[:16]}:{self.checkpoint_digest[:16]}:"
+                f"{int(self.limit)}{options}")
 
 
 def robot_files(robot) -> tuple[tuple[str, bytes], ...]:
@@ -99,13 +103,15 @@ def checkpoint_path(method: str, robot, checkpoint) -> Path | None:
     return None if path is None else Path(path)
 
 
-def method_setup(robot, method: str, checkpoint=None, limit: bool = True) -> MethodSetup:
-    """The :class:`MethodSetup` of a loaded robot and a method name (the checkpoint resolved and read)."""
+def method_setup(robot, method: str, checkpoint=None, limit: bool = True, options: dict | None = None) -> MethodSetup:
+    """The :class:`MethodSetup` of a loaded robot and a method name (the checkpoint resolved and read;
+    ``options``: the method's own)."""
     from dextele.plugins import get_registry
 
     get_registry().get("retarget_method", method)  # an unknown method fails here, in the parent
     path = checkpoint_path(method, robot, checkpoint)
-    return MethodSetup(robot.name, robot_files(robot), method, path.read_bytes() if path else None, limit)
+    return MethodSetup(robot.name, robot_files(robot), method, path.read_bytes() if path else None, limit,
+                       tuple(sorted((options or {}).items())))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -143,7 +149,7 @@ def load_setup(setup: MethodSetup) -> tuple:
         robot = load_descriptor(folder)
         with warnings.catch_warnings():  # --no-limit's warning is printed once by the parent
             warnings.simplefilter("ignore")
-            rt = make_retargeter(setup.method, robot, ckpt, limit=setup.limit)
+            rt = make_retargeter(setup.method, robot, ckpt, limit=setup.limit, **dict(setup.options))
         _loaded[setup.key] = (robot, rt)
     return _loaded[setup.key]
 

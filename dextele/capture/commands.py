@@ -106,6 +106,9 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @robot_path_option
 @click.option("--method", default=None, help="Retargeting method (default: registry default, falling back to ik).")
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Checkpoint for the method.")
+@click.option("--lookahead", type=click.IntRange(min=0), default=0, show_default=True, metavar="FRAMES",
+              help="Each command of a method that looks ahead (sag-gcn) waits for this many frames after its own: "
+                   "closer to the offline quality, latency + FRAMES/fps (docs/retargeting.md, 'Lookahead').")
 @click.option("--grasp-policy", default=None, help="Grasp policy for the hands (dextele plugins); adds an object.")
 @click.option("--vlm", default=None, help="VLM backend asked for the target force at first contact.")
 @click.option("--object", "object_name", default=None,
@@ -138,7 +141,7 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output (per-stage breakdown).")
 @quiet_option
 @verbose_option
-def teleop_cmd(video, camera, motion_path, scripted, robot, robot_paths, method, checkpoint, grasp_policy, vlm,
+def teleop_cmd(video, camera, motion_path, scripted, robot, robot_paths, method, checkpoint, lookahead, grasp_policy, vlm,
                object_name, hands, seed, no_sim, output, video_out, record_dir, task, realtime, loops, threads,
                no_filter, min_cutoff, beta, capture_quality, split_mediapipe, max_frames, sequential, queue_size,
                no_limit, view, view_port, as_json) -> None:
@@ -179,7 +182,8 @@ def teleop_cmd(video, camera, motion_path, scripted, robot, robot_paths, method,
         filter_params=None if no_filter else {"min_cutoff": min_cutoff, "beta": beta},
         max_frames=max_frames, pipelined=not sequential, queue_size=queue_size, split_mediapipe=split_mediapipe,
         limit=not no_limit, viewer=viewer, capture_quality=capture_quality, scripted=scripted,
-        hands=("left", "right") if hands == "both" else (hands,), seed=seed, record=record_dir, task=task)
+        hands=("left", "right") if hands == "both" else (hands,), seed=seed, record=record_dir, task=task,
+        lookahead=lookahead)
     if viewer is not None:  # once the report is printed, serve the session until Ctrl-C
         click.get_current_context().call_on_close(lambda: _serve_until_interrupted(viewer))
     if as_json:

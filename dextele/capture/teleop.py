@@ -12,6 +12,7 @@ frame by frame as if it were live (``--motion``; no MediaPipe needed).
 
 from __future__ import annotations
 
+import collections
 import json
 import threading
 import time
@@ -132,6 +133,10 @@ class LimitStage(Stage):
 class RetargetStage(Stage):
     """``data["motion"]`` (one frame) -> ``data["q_retarget"]`` [N] through ``retargeter.step``.
 
+    A retargeter with a ``lag`` of K frames (SAG-GCN's ``lookahead``) gives frame ``i − K``'s command at
+    frame i: the packet's ``t_source`` becomes that frame's (the latency is counted from the frame the command
+    is for) and ``data["lag"]`` is K. Its first K commands hold the robot where it starts.
+
     Args:
         retargeter: A :class:`dextele.retarget.base.Retargeter` (or anything with ``step(frame)`` and
             ``reset()``).
@@ -143,9 +148,11 @@ class RetargetStage(Stage):
     def __init__(self, retargeter, n_joints: int):
         self.retargeter = retargeter
         self.n_joints = n_joints
+        self._sources: collections.deque = collections.deque()  # with a lag: the waiting frames' t_source
 
     def open(self) -> None:
         self.retargeter.reset()
+        self._sources.clear()
         warm = getattr(self.retargeter, "warm_up", None)  # before the source starts (Retargeter.warm_up)
         if warm is not None:
             warm()
@@ -156,6 +163,12 @@ class RetargetStage(Stage):
             raise RetargetError(f"retargeter {type(self.retargeter).__name__}.step returned shape {q.shape}; "
                                 f"expected ({self.n_joints},)")
         packet.data["q_retarget"] = q
+        lag = int(getattr(self.retargeter, "lag", 0) or 0)
+        if lag:
+            self._sources.append(packet.t_source)
+            if len(self._sources) > lag:
+                packet.t_source = self._sources.popleft()  # the frame this command is for
+            packet.data["lag"] = lag
         return packet
 
 
@@ -196,6 +209,7 @@ def make_retargeter(robot, method: str | None, robot_paths=(), fallback: str | N
         warnings.warn(f"retarget method {name!r} unavailable for {robot.name} ({exc}); using {fallback!r}",
                       stacklevel=2)
         options.pop("checkpoint", None)
+        options.pop("lookahead", None)  # the fallback's own timing
         return build(fallback, robot, **options), fallback
 
 
@@ -221,6 +235,7 @@ class SessionRecorder:
         self.latency_ms: list[float] = []
         self.motion_frames: list = []
         self.images: list[np.ndarray] = []
+        self.lag = 0  # frames between a packet's motion and its command's (the retargeter's lag)
 
     def __call__(self, packet: Packet) -> None:
         data = packet.data
@@ -235,6 +250,7 @@ class SessionRecorder:
                                              else np.full(n, np.nan) for side in ("left", "right")]))
         if "motion" in data:
             self.motion_frames.append(data["motion"])
+        self.lag = int(data.get("lag", 0))
         self.t.append(float(data["t"]))
         self.index.append(packet.index)
         self.latency_ms.append((packet.t_done - packet.t_source) * 1e3)
@@ -327,7 +343,7 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
                max_frames: int | None = None, pipelined: bool = True, queue_size: int = 2,
                retargeter=None, split_mediapipe: bool = False, limit: bool = True, viewer=None,
                capture_quality: str | None = None, scripted: bool = False, hands=("left", "right"),
-               seed: int = 0, record=None, task: str | None = None) -> dict:
+               seed: int = 0, record=None, task: str | None = None, lookahead: int = 0) -> dict:
     """Assemble and run one teleoperation session (see ``dextele teleop --help`` for the options).
 
     ``retargeter`` (an object with ``step(frame)`` and ``reset()``) replaces the registry lookup of
@@ -345,6 +361,8 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
     ``hands`` grasps its own object in the robot's scene.
     ``record`` (a folder) appends the session, with the scene camera when the robot is simulated, as the next
     episode of a LeRobot dataset there (:class:`dextele.record.writer.EpisodeRecorder`, task text ``task``).
+    ``lookahead`` (frames) is the method's option of that name (:attr:`Retargeter.looks_ahead`): each command
+    waits for that many frames after its own, and the latency grows by ``lookahead / fps``.
 
     Returns:
         ``{"input", "robot", "method", "grasp_policy", "timings", "metrics", "output", "video_out", "record"}``;
@@ -377,6 +395,18 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
         stages += [*mediapipe_stages(split_mediapipe, settings), AssembleStage(source.image_wh, None),
                    LandmarksToMotionStage(fps, source.image_wh, source.name, one_euro=one_euro)]
     options = {"checkpoint": checkpoint} if checkpoint else {}
+    if lookahead:
+        from dextele.plugins import default
+        from dextele.retarget.api import looks_ahead
+
+        name = method or default("retarget_method")
+        if scripted or retargeter is not None or not looks_ahead(name):
+            raise TeleopInputError(f"teleop: --lookahead {lookahead}: "
+                                   + ("--scripted has no retargeting method" if scripted else
+                                      "set it on the retargeter given" if retargeter is not None else
+                                      f"method {name!r} does not look ahead") + "; expected a method that "
+                                   "does (sag-gcn)")
+        options["lookahead"] = lookahead
     if scripted:
         method_name = "scripted"
     elif retargeter is None:
@@ -568,6 +598,7 @@ def _session_metrics(recorder: SessionRecorder, robot) -> dict:
     except ImportError:
         return {}
     motion = recorder.motion()
-    if motion is None or len(recorder) < 3:
+    lag = recorder.lag  # each command against the frame it is for
+    if motion is None or len(recorder) - lag < 3 or motion.T != len(recorder):
         return {}
-    return evaluate(motion, kinematics_of(robot), np.stack(recorder.q_command))
+    return evaluate(motion.slice(0, motion.T - lag), kinematics_of(robot), np.stack(recorder.q_command)[lag:])

@@ -61,3 +61,11 @@ def trainable_method(name: str) -> type:
     if name not in methods:
         raise InputError(f"--method: {name!r} is not a trainable method; expected one of {', '.join(methods)}")
     return methods[name]
+
+
+def looks_ahead(name: str) -> bool:
+    """Whether the registered method ``name`` takes the ``lookahead`` option
+    (:attr:`~dextele.retarget.base.Retargeter.looks_ahead`)."""
+    from dextele.plugins import get_registry
+
+    return bool(getattr(get_registry().get("retarget_method", name).value, "looks_ahead", False))

@@ -25,10 +25,18 @@ class Retargeter(abc.ABC):
         name: The name users select the method by (``--method``).
         uses_checkpoint: True for a learned method: its constructor takes ``checkpoint`` (a model file;
             None: the one the robot ships for the method in its ``robot.yaml`` ``checkpoints:``, if any).
+        lag: Frames between the frame :meth:`step` is given and the frame its command is for (0: the same
+            frame). A method that looks ahead (SAG-GCN's ``lookahead``) returns a row of NaN ("no command
+            yet": a limiter holds) for the first ``lag`` frames of a stream, then the command of frame
+            ``t - lag`` at each step; :meth:`flush` gives the last ``lag`` frames' commands at its end.
+        looks_ahead: True for a method that takes the option ``lookahead`` (frames; its :attr:`lag`), which
+            ``eval --lookahead`` and ``teleop --lookahead`` set.
     """
 
     name: str = ""
     uses_checkpoint: ClassVar[bool] = False
+    looks_ahead: ClassVar[bool] = False
+    lag: int = 0
 
     def __init__(self, robot: Robot, **options):
         self.robot = robot
@@ -84,6 +92,11 @@ class Retargeter(abc.ABC):
         Returns:
             q [N].
         """
+
+    def flush(self) -> np.ndarray:
+        """The commands [k, N] of the frames a stream's last :meth:`step` calls are still waiting on (``k =
+        lag``, or fewer in a shorter stream), in order, at its end; the default (``lag`` 0): none."""
+        return np.empty((0, len(self.robot.joint_names)))
 
     def warm_up(self) -> None:
         """Do now the one-time set-up that the first :meth:`step` would otherwise pay for (tracing a network,

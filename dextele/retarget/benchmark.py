@@ -16,7 +16,7 @@ import numpy as np
 
 
 def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warmup: int = 10, seed: int = 7,
-                   untrained: bool = False, rounds: int = 3) -> dict:
+                   untrained: bool = False, rounds: int = 3, lookahead=()) -> dict:
     """Timings per method.
 
     Args:
@@ -29,6 +29,8 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
         untrained: Also time every trainable method without a checkpoint (row ``<name>/untrained``): what a
             robot nobody trained for gets.
         rounds: Offline runs per method, in turns; the fastest counts.
+        lookahead: Also time each method that looks ahead with each of these lookaheads [frames] (row
+            ``<name>/lookahead=K``; its offline figure is the method's own, which does not look ahead).
 
     Returns:
         ``{"frames": T, "methods": {name: {"stream_p50_ms", "stream_p95_ms", "limiter_p50_ms",
@@ -45,11 +47,13 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
     clip = synthesize(seconds, fps, seed=seed, noise=0.002)
     frames = [clip.frame(t) for t in range(clip.T)]
     out = {"robot": robot.name, "frames": clip.T, "torch_threads": torch.get_num_threads(), "methods": {}}
-    from dextele.retarget.api import trainable_methods
+    from dextele.retarget.api import looks_ahead, trainable_methods
 
     runs = [(name, name, {}) for name in methods]
     if untrained:
         runs += [(f"{name}/untrained", name, {"checkpoint": False}) for name in methods if name in trainable_methods()]
+    runs += [(f"{name}/lookahead={k}", name, {"lookahead": int(k)}) for k in lookahead for name in methods
+             if looks_ahead(name)]
     rts = {}
     compiled = {}
     for label, name, options in runs:

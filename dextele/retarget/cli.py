@@ -10,7 +10,7 @@ import click
 from dextele.cli import axes_option, echo_json, no_limit_option, robot_path_option
 from dextele.errors import InputError, MotionError
 from dextele.progress import progress_bar, quiet_option
-from dextele.retarget.api import make_retargeter, trainable_methods
+from dextele.retarget.api import looks_ahead, make_retargeter, trainable_methods
 from dextele.retarget.runner import (evaluate_methods, load_clips, resolve_robot, run_method, table_lines,
                                      trajectory_metrics)
 
@@ -180,6 +180,9 @@ def print_table(table: dict) -> None:
 @click.option("--threads", type=int, default=1, show_default=True, help="torch CPU threads.")
 @click.option("--streaming", is_flag=True,
               help="Run every method frame by frame (step(), the path teleop takes) instead of offline.")
+@click.option("--lookahead", type=int, default=0, show_default=True, metavar="FRAMES",
+              help="With --streaming: each command of a method that looks ahead (sag-gcn) waits for this many "
+                   "frames after its own (latency + FRAMES/fps; teleop --lookahead).")
 @click.option("--jobs", type=int, default=1, show_default=True,
               help="Worker processes, one (method, clip) per task; the table is the same as with 1.")
 @click.option("--ray", "ray_address", default=None, metavar="auto|HOST:PORT|local",
@@ -189,8 +192,8 @@ def print_table(table: dict) -> None:
 @no_limit_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @quiet_option
-def eval_cmd(robot_name, robot_paths, data, axes, methods, checkpoint, clips, seconds, threads, streaming, jobs,
-             ray_address, manifest_path, no_limit, as_json) -> None:
+def eval_cmd(robot_name, robot_paths, data, axes, methods, checkpoint, clips, seconds, threads, streaming, lookahead,
+             jobs, ray_address, manifest_path, no_limit, as_json) -> None:
     """Compare retargeting methods on the paper's metrics (MPJPE, Quat, VE, AE, finger angles)."""
     if manifest_path:
         summarise_manifest(manifest_path, as_json)
@@ -202,6 +205,9 @@ def eval_cmd(robot_name, robot_paths, data, axes, methods, checkpoint, clips, se
 
     if jobs < 1:
         raise InputError(f"--jobs: {jobs}; expected a whole number >= 1")
+    if lookahead < 0 or (lookahead and not streaming):
+        raise InputError(f"--lookahead: {lookahead}; expected a whole number >= 0, with --streaming (offline "
+                         f"already sees the whole clip)")
     if axes and not data:
         raise InputError(f"--axes {axes}: given without --data; expected it with the motion files it describes")
     torch.set_num_threads(threads)
@@ -217,9 +223,13 @@ def eval_cmd(robot_name, robot_paths, data, axes, methods, checkpoint, clips, se
     methods = list(methods) or get_registry().names("retarget_method")
     if checkpoint and len(set(methods) & set(trainable_methods())) > 1:
         raise InputError("--checkpoint: given with several learned methods; expected one --method with it")
+    ahead = [m for m in methods if lookahead and looks_ahead(m)]
     table = evaluate_methods(robot, motions, methods, checkpoint, limit=not no_limit, clean=clean, streaming=streaming,
-                             jobs=jobs, ray_address=ray_address, threads=threads)
+                             jobs=jobs, ray_address=ray_address, threads=threads,
+                             options={m: {"lookahead": lookahead} for m in ahead})
     mode = "streaming" if streaming else "offline"
+    if ahead:
+        mode += f", lookahead {lookahead} frames ({', '.join(ahead)})"
     if as_json:
         echo_json({"robot": robot.name, "data": source, "frames": int(sum(m.T for _, m in motions)),
                    "mode": mode, "methods": table})

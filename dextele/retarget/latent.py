@@ -34,6 +34,7 @@ refinement (v2) or latent optimisation with more iterations (``untrained_iters``
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import numpy as np
@@ -68,6 +69,9 @@ DEFAULTS = {
     "offline": "plan",      # gauss-newton, offline: "plan" the clip within the motion limits in the loss's metric,
                             # or "track" it frame by frame in the rate box, as streaming does
     "plan_iters": 2,        # gauss-newton, offline "plan": Gauss-Newton steps of the whole clip's cost
+    "lookahead": 0,         # gauss-newton, streaming: frames each command waits for (fixed lag): the window of
+                            # the frames after it planned as offline, from the last command; latency +lookahead/fps
+    "lookahead_iters": 50,  # gauss-newton, streaming with lookahead: the window solver's iterations per plan step
     # latent-adam (v1) and training-time options
     "iters": 300,           # offline latent iterations
     "lr": 0.1,              # Adam step on the latent (offline)
@@ -168,6 +172,14 @@ class LatentRetargeter(Retargeter):
             raise RetargetError(f"{self.name}: goal_prior: got {self.cfg['goal_prior']!r}; expected a number > 0")
         if not float(self.cfg["rate_box_scale"]) > 0:
             raise RetargetError(f"{self.name}: rate_box_scale: got {self.cfg['rate_box_scale']!r}; expected a number > 0")
+        for key in ("lookahead", "lookahead_iters"):
+            value = self.cfg[key]
+            if isinstance(value, bool) or not isinstance(value, int) or value < (0 if key == "lookahead" else 1):
+                raise RetargetError(f"{self.name}: {key}: got {value!r}; expected an integer >= "
+                                    f"{0 if key == 'lookahead' else 1}")
+        if self.cfg["lookahead"] and self.cfg["refine"] != "gauss-newton":
+            raise RetargetError(f"{self.name}: lookahead: got {self.cfg['lookahead']!r} with refine="
+                                f"{self.cfg['refine']!r}; expected lookahead 0 or refine='gauss-newton'")
         self.refiner = None
         if self.cfg["refine"] == "gauss-newton":
             from dextele.retarget.refine import GaussNewtonRefiner
@@ -269,19 +281,24 @@ class LatentRetargeter(Retargeter):
         bound, so the motion limiter passes it unchanged, except around frames where a part is missing: it
         holds those at the part's last command and solves again around them. Streaming cannot look ahead and
         keeps the box."""
-        limits = self.motion_limits
-        hold = hold_mask(motion, limits)
-        mu = float(self.cfg["prior"])
-        arms = [part for part in limits.parts if part.endswith("_arm")]
-        eye = np.eye(q.shape[1])
+        hold = hold_mask(motion, self.motion_limits)
         for _ in range(int(self.cfg["plan_iters"])):
-            st = self.refiner.state(np.clip(q, self.refiner.lo, self.refiner.hi), q_dec, params,
-                                    np.full(len(q), mu))
-            H, g = st["H"] + mu * eye, st["g"] + mu * (st["q"] - q_dec)
-            q = smooth_trajectory(q, limits, motion.fps, hold,
-                                  {part: (H[:, limits.parts[part], limits.parts[part]], g[:, limits.parts[part]])
-                                   for part in arms})
+            q = smooth_trajectory(q, self.motion_limits, motion.fps, hold,
+                                  self._arm_metric(*self._plan_weights(q, q_dec, params)))
         return q
+
+    def _plan_weights(self, q: np.ndarray, q_dec: np.ndarray, params: np.ndarray):
+        """``(H [T, N, N], g [T, N])``: the Gauss–Newton Hessian and gradient of each frame's cost at ``q``
+        [T, N] (its loss terms and the prior towards the decoded pose ``q_dec``; ``params`` [P, T] without
+        the previous frame), the plan's metric (:meth:`_plan`)."""
+        mu = float(self.cfg["prior"])
+        st = self.refiner.state(np.clip(q, self.refiner.lo, self.refiner.hi), q_dec, params, np.full(len(q), mu))
+        return st["H"] + mu * np.eye(q.shape[1]), st["g"] + mu * (st["q"] - q_dec)
+
+    def _arm_metric(self, H: np.ndarray, g: np.ndarray) -> dict:
+        """:func:`~dextele.retarget.limiter.smooth_trajectory`'s ``metric``: each arm's block of ``H``, ``g``."""
+        parts = self.motion_limits.parts
+        return {part: (H[:, sl, sl], g[:, sl]) for part, sl in parts.items() if part.endswith("_arm")}
 
     def _track_clip(self, q_dec: np.ndarray, params: np.ndarray, fps: float, rate_box: str | None = None) -> np.ndarray:
         """[T, N]: :meth:`_track_frame` over the frames of a clip, in order (``rate_box``: instead of the
@@ -467,18 +484,71 @@ class LatentRetargeter(Retargeter):
 
         if self.refiner is None:  # the latent-adam streaming path runs the modules eagerly: nothing to set up
             return
-        kept = getattr(self, "_track", None), getattr(self, "_lengths", None)
-        self._track = self._lengths = None  # the frame as a stream's first, with its own human lengths
+        names = ("_track", "_lengths", "_ahead", "_sent", "_warm")
+        kept = [getattr(self, name, None) for name in names]
+        # the frame as a stream's first, with its own human lengths; with a lookahead, its window flushed
+        self._track = self._lengths = self._sent = None
+        self._ahead, self._warm = collections.deque(), {}
         try:
             self.step(synthesize(0.1, 30.0, seed=0, noise=0.0).frame(0))
+            self.flush()
         finally:
-            self._track, self._lengths = kept
+            for name, value in zip(names, kept):
+                setattr(self, name, value)
 
     def reset(self) -> None:
         """Forget the previous frame (the next :meth:`step` starts from the encoder alone)."""
         self._z_prev = self._e_prev = self._prev = self._z = self._opt = None
         self._track = None
         self._lengths = HumanLengths()  # the stream's human arm/hand lengths (the offline scale, causally)
+        self._ahead = collections.deque()  # lookahead: the frames waiting for their command
+        self._sent = None  # lookahead: (command, velocity) of the last frame emitted
+        self._warm = {}  # lookahead: the window solver's last iterates (its warm start)
+
+    @property
+    def lag(self) -> int:
+        """Frames between a :meth:`step`'s frame and its command's (the ``lookahead`` option)."""
+        return int(self.cfg["lookahead"])
+
+    def flush(self) -> np.ndarray:
+        """The commands [k, N] of the frames still waiting for their lookahead at a stream's end, in order."""
+        out = [self._emit() for _ in range(len(self._ahead))]
+        return np.array(out).reshape(-1, self.kin.n)
+
+    def _ahead_step(self, frame, q: np.ndarray, q_dec: np.ndarray, params: np.ndarray, empty: bool) -> np.ndarray:
+        """Streaming with ``lookahead`` K: queue the frame's tracked pose ``q`` (tracked without the rate box,
+        as offline) and the plan's metric at it; once K frames follow the oldest, return its command
+        (:meth:`_emit`), before that a row of NaN (no command yet). ``empty``: no part in the frame (every
+        joint held)."""
+        if empty:  # every joint held: only the prior's weight, no gradient
+            H, g = float(self.cfg["prior"]) * np.eye(self.kin.n)[None], np.zeros((1, self.kin.n))
+        else:
+            H, g = self._plan_weights(q[None], q_dec[None], params[:, None])
+        self._ahead.append((q, q_dec, params, H[0], g[0], hold_mask(frame, self.motion_limits)[0], float(frame.fps)))
+        if len(self._ahead) <= self.lag:
+            return np.full(self.kin.n, np.nan)
+        return self._emit()
+
+    def _emit(self) -> np.ndarray:
+        """The oldest queued frame's command: the window of queued frames planned as :meth:`_plan` plans a
+        clip (the first step weighed at each frame's tracked pose, the next ones at the window's plan),
+        continuing from the last command sent (its pose and velocity fixed), with ``lookahead_iters``
+        iterations of the bounded solver per step. The command is within the motion limits from the last
+        one, so the causal limiter after it passes it unchanged."""
+        q, q_dec, params, H, g, hold, fps = (np.stack(a) for a in zip(*self._ahead))
+        params, fps = params.T, float(fps[-1])
+        start = self._sent
+        for i in range(int(self.cfg["plan_iters"])):
+            if i:
+                H, g = self._plan_weights(q, q_dec, params)
+            self._warm["shift"] = 0 if i else 1  # the last solve: the previous window's, or this one's
+            q = smooth_trajectory(q, self.motion_limits, fps, hold, self._arm_metric(H, g), start=start,
+                                  max_iters=int(self.cfg["lookahead_iters"]), warm=self._warm)
+        out = q[0]
+        # the first command of a stream at rest, as the motion limiter takes a first command
+        self._sent = (out, np.zeros_like(out) if start is None else (out - start[0]) * fps)
+        self._ahead.popleft()
+        return out
 
     def step(self, frame) -> np.ndarray:
         """Retarget one frame (a one-frame Motion), warm-started from the previous call; returns q [N]."""
@@ -495,10 +565,14 @@ class LatentRetargeter(Retargeter):
                 # at its last command by the motion limiter), so the frame is not decoded or refined, and the
                 # next frame with a part starts cold, as after reset() (docs/retargeting.md, "Missing data").
                 self._track = None
-                return self._held(self.robot.neutral[None], valid)[0]
+                q = self._held(self.robot.neutral[None], valid)[0]
+                return self._ahead_step(frame, q, q, params[:, 0], empty=True) if self.lag else q
             q_dec = self._decode_frame(human_graphs(frame))
-            q, self._track = self._track_frame(q_dec, params[:, 0], self._track, frame.fps)
-            return self._held(q[None], valid)[0]
+            # with a lookahead the window is planned within the limits (as offline), so no rate box
+            q, self._track = self._track_frame(q_dec, params[:, 0], self._track, frame.fps,
+                                               rate_box="none" if self.lag else None)
+            q = self._held(q[None], valid)[0]
+            return self._ahead_step(frame, q, q_dec, params[:, 0], empty=False) if self.lag else q
         tg = make_targets(frame, self.kin, lengths)
         encode, decode = self.encoder, lambda z: self.decoder(z, per_joint=True)
         e = None
@@ -545,6 +619,7 @@ class SAGGCNRetargeter(LatentRetargeter):
     """
 
     name = "sag-gcn"
+    looks_ahead = True
     architecture = (SAGEncoder, SAGDecoder)
     weights = SAG_WEIGHTS
     refine_weights = SAG_WEIGHTS | {"ee": 3000.0, "ori": 300.0, "norm": 30.0, "shoulder": 300.0, "elbow_pos": 1000.0}

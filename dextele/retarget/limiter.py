@@ -28,6 +28,8 @@ keeps the mean path instead of chasing the jitter.
 
 from __future__ import annotations
 
+import collections
+import functools
 import math
 from dataclasses import dataclass
 
@@ -216,13 +218,17 @@ class MotionLimiter:
 
 
 def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
-                      hold: np.ndarray | None = None, metric: dict | None = None) -> np.ndarray:
+                      hold: np.ndarray | None = None, metric: dict | None = None,
+                      start: tuple[np.ndarray, np.ndarray] | None = None, max_iters: int = 3000,
+                      warm: dict | None = None) -> np.ndarray:
     """Offline limiting: the trajectory nearest the method's (least squares) that respects every bound.
 
     Wrapping joints are unwrapped first; a held joint (its part missing, or a non-finite command) keeps its
     last command (its first one before any). :func:`least_deviation` then solves the bounded least-squares
     problem; one pass of the causal limiter, started at its first pose and velocity, makes the bounds exact
-    (it changes nothing where the solver has converged).
+    (it changes nothing where the solver has converged). With ``start`` the trajectory continues from a
+    command already sent (a window of a stream: :class:`~dextele.retarget.latent.LatentRetargeter`'s
+    ``lookahead``): the two frames before it are fixed, and the causal pass starts there.
 
     Args:
         targets: [T, N] the method's trajectory (NaN = no command).
@@ -232,30 +238,88 @@ def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
         metric: ``{part: (M [T, n, n], g [T, n] or None)}``: the deviation of that part's joints (a key of
             ``limits.parts``) weighed by ``M`` with the linear term ``g`` (:func:`least_deviation`) instead
             of joint by joint; a held frame's gradient is ignored.
+        start: ``(q, v)`` [N] each: the command and velocity before the first frame, or None (the trajectory
+            starts where the solution does).
+        max_iters: The solver's iteration cap (the causal pass makes the bounds exact after it).
+        warm: The solver's warm start for a small problem (:func:`least_deviation`), or None.
 
     Returns:
         [T, N] finite, within every bound.
     """
-    targets = unwrap(np.asarray(targets, dtype=float), limits)
+    targets = np.asarray(targets, dtype=float)
     if len(targets) == 0:
         return targets
+    n_pin = 0
+    if start is not None:  # the two commands before the window, fixed: its position and velocity
+        q0, v0 = (np.asarray(a, dtype=float).reshape(-1) for a in start)
+        targets = np.vstack([q0 - v0 / fps, q0, targets])
+        if hold is not None:
+            hold = np.vstack([np.zeros((2, targets.shape[1]), dtype=bool), hold])
+        n_pin = 2
+    targets = unwrap(targets, limits)
     held = ~np.isfinite(targets) if hold is None else (~np.isfinite(targets) | hold)
     filled = hold_filled(targets, held, limits.neutral)
+    pinned = filled[:n_pin]
     metric = metric or {}
-    x = np.empty_like(filled)
-    free = np.ones(filled.shape[1], dtype=bool)
-    for part, (M, g) in metric.items():
-        sl = limits.parts[part]
-        free[sl] = False
-        if g is not None:
-            g = np.where(held[:, sl], 0.0, g)
-        x[:, sl] = least_deviation(filled[:, sl], limits, fps, metric=M, gradient=g, joints=sl)
-    if free.any():
-        x[:, free] = least_deviation(filled[:, free], limits, fps, joints=free)
+    if metric and filled.size <= DENSE_SIZE:  # small (a stream's window): every joint in one solve
+        M, g = _joined_metric(metric, held[n_pin:], limits, fps)
+        if n_pin:  # the fixed frames weighed as the rest (their values are fixed by their bounds)
+            M = np.concatenate([np.broadcast_to(M.mean(0), (n_pin, *M.shape[1:])), M])
+            g = np.vstack([np.zeros((n_pin, g.shape[1])), g])
+        x = least_deviation(filled, limits, fps, metric=M, gradient=g, pinned=pinned, max_iters=max_iters,
+                            warm=warm)
+    else:
+        if n_pin:
+            metric = {part: (_pin_rows(M), None if g is None else np.vstack([np.zeros((n_pin, g.shape[1])), g]))
+                      for part, (M, g) in metric.items()}
+        x = np.empty_like(filled)
+        free = np.ones(filled.shape[1], dtype=bool)
+        for part, (M, g) in metric.items():
+            sl = limits.parts[part]
+            free[sl] = False
+            if g is not None:
+                g = np.where(held[:, sl], 0.0, g)
+            x[:, sl] = least_deviation(filled[:, sl], limits, fps, metric=M, gradient=g, joints=sl,
+                                       pinned=pinned[:, sl], max_iters=max_iters)
+        if free.any():
+            x[:, free] = least_deviation(filled[:, free], limits, fps, joints=free, pinned=pinned[:, free],
+                                         max_iters=max_iters)
     limiter = MotionLimiter(limits, fps)
+    if n_pin:  # from the command already sent
+        limiter.set_state(pinned[1], (pinned[1] - pinned[0]) * fps, last_target=pinned[1])
+        return limiter.run(x[n_pin:], wrap=False)
     # at the solution's first pose, moving as it does, so that a feasible solution passes unchanged
     limiter.set_state(x[0], (x[1] - x[0]) * fps if len(x) > 1 else None, last_target=x[0])
     return np.vstack([limiter.q[None], limiter.run(x[1:], wrap=False)])
+
+
+def _joined_metric(metric: dict, held: np.ndarray, limits: MotionLimits, fps: float):
+    """``(M [T, N, N], g [T, N])``: :func:`smooth_trajectory`'s per-part metrics as one block-diagonal metric
+    of all joints, each part's block scaled as :func:`least_deviation` scales a metric (mean diagonal 1 in
+    the scaled joints), the joints of the parts without one weighed alike (identity in the scaled joints).
+    The parts stay independent, so each one's optimum is that of its own solve."""
+    T, N = len(held), limits.n
+    scale = limits.max_acceleration / (fps * fps)
+    M_all = np.zeros((T, N, N))
+    g_all = np.zeros((T, N))
+    M_all[:, np.arange(N), np.arange(N)] = 1.0 / (scale * scale)
+    for part, (M, g) in metric.items():
+        sl = limits.parts[part]
+        s = scale[sl]
+        c = float(np.mean(np.trace(M * s[None, :, None] * s[None, None, :], axis1=1, axis2=2))) / len(s)
+        c = c if c > 0 else 1.0
+        M_all[:, sl, sl] = M / c
+        if g is not None:
+            g_all[:, sl] = np.where(held[:, sl], 0.0, g) / c
+    return M_all, g_all
+
+
+def _pin_rows(M: np.ndarray) -> np.ndarray:
+    """A metric [T, n, n] with two rows before it for fixed frames (a multiple of the identity of M's mean
+    scale; their values are fixed by their bounds, so the weight only keeps the solver's scaling)."""
+    n = M.shape[1]
+    pin = np.eye(n) * (np.trace(M, axis1=1, axis2=2).mean() / n)
+    return np.concatenate([np.broadcast_to(pin, (2, n, n)), M])
 
 
 def hold_filled(targets: np.ndarray, held: np.ndarray, neutral: np.ndarray) -> np.ndarray:
@@ -280,7 +344,8 @@ def hold_filled(targets: np.ndarray, held: np.ndarray, neutral: np.ndarray) -> n
 
 def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_iters: int = 3000,
                     tol: float = 1e-4, metric: np.ndarray | None = None, gradient: np.ndarray | None = None,
-                    joints: slice | np.ndarray = slice(None), settle: float = 1e-2) -> np.ndarray:
+                    joints: slice | np.ndarray = slice(None), settle: float = 1e-2,
+                    pinned: np.ndarray | None = None, warm: dict | None = None) -> np.ndarray:
     """``argmin_q Σ (q − targets)²`` subject to the position, velocity and acceleration bounds, per joint;
     with ``metric``, ``argmin_q Σ_t ½ (q_t − targets_t)ᵀ M_t (q_t − targets_t) + g_tᵀ (q_t − targets_t)``.
 
@@ -308,6 +373,11 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         joints: The joints of ``limits`` the N columns are (a slice or a boolean mask).
         settle: With ``metric``: the largest change of a joint in the last iteration, in acceleration steps,
             that counts as converged.
+        pinned: [m, N] the values of the first m frames, fixed (their bounds are those values), or None.
+        warm: For a small problem (a stream's window, solved with dense matrices): a dict the solver leaves
+            its iterates in, and starts from when they fit (the same frame and pinned counts), moved by
+            ``warm["shift"]`` frames (a window that advanced; 0: the same window, e.g. the next
+            Gauss–Newton step). None: a cold start.
 
     Returns:
         [T, N].
@@ -317,28 +387,32 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
 
     T, N = targets.shape
     lower, upper = limits.lower[joints], limits.upper[joints]
+    n_pin = 0 if pinned is None else len(pinned)
     if T < 3:
-        return np.clip(targets, lower, upper)
+        out = np.clip(targets, lower, upper)
+        out[:n_pin] = pinned
+        return out
     dt = 1.0 / fps
     scale = limits.max_acceleration[joints] * dt * dt  # per joint: |Δ²x| <= 1 after scaling
     v_bound = limits.max_velocity[joints] * dt / scale
     lo, hi = lower / scale, upper / scale
+    if n_pin:  # per frame: the pinned frames' bounds are their values
+        lo, hi = np.broadcast_to(lo, (T, N)).copy(), np.broadcast_to(hi, (T, N)).copy()
+        lo[:n_pin] = hi[:n_pin] = pinned / scale
     x_ref = targets / scale
+    if n_pin:
+        x_ref = x_ref.copy()
+        x_ref[:n_pin] = pinned / scale
     rho, relax = 10.0, 1.6
     d1 = np.full(T, 2.0)
     d1[[0, -1]] = 1.0
     d2 = np.full(T, 6.0)
     d2[[0, -1]] = 1.0
-    d2[[1, -2]] = 5.0
+    d2[[1, -2]] = 5.0 if T > 3 else 4.0  # DᵀD of the second difference; T = 3: [1, 4, 1]
     off1 = np.full(T - 1, -4.0)
     off1[[0, -1]] = -2.0
     if metric is None:
-        bands = np.zeros((3, T))  # upper banded form of I + rho (D1'D1 + D2'D2 + I)
-        bands[2] = 1.0 + rho * (1.0 + d1 + d2)
-        bands[1, 1:] = rho * (-1.0 + off1)
-        bands[0, 2:] = rho * 1.0
-        base = x_ref
-        columns = (T, N)  # every joint a right-hand side of the same system
+        base, M = x_ref, None
     else:
         # the metric in the scaled joints, normalised to a mean diagonal of 1 (so rho keeps its meaning)
         M = np.asarray(metric, dtype=float) * scale[None, :, None] * scale[None, None, :]
@@ -348,6 +422,16 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         base = np.einsum("tij,tj->ti", M, x_ref)
         if gradient is not None:
             base = base - np.asarray(gradient, dtype=float) * scale / c
+    if T * N <= DENSE_SIZE:
+        lo, hi = (lower / scale, upper / scale) if n_pin else (lo, hi)  # the pinned frames are constants there
+        return _dense_admm(M, base, x_ref, v_bound, lo, hi, rho, relax, max_iters, tol, settle, n_pin, warm) * scale
+    if M is None:
+        bands = np.zeros((3, T))  # upper banded form of I + rho (D1'D1 + D2'D2 + I)
+        bands[2] = 1.0 + rho * (1.0 + d1 + d2)
+        bands[1, 1:] = rho * (-1.0 + off1)
+        bands[0, 2:] = rho * 1.0
+        columns = (T, N)  # every joint a right-hand side of the same system
+    else:
         # upper banded form of blockdiag(M_t) + rho (D1'D1 + D2'D2 + I) ⊗ I_N, unknowns ordered frame-major
         u = 2 * N
         bands = np.zeros((u + 1, T * N))
@@ -396,6 +480,83 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
     return x * scale
 
 
+#: :func:`least_deviation` solves a problem of at most this many unknowns (frames x joints; a stream's
+#: window) with dense matrices: the same iterations, a few matrix products each instead of the banded
+#: solver's many small steps
+DENSE_SIZE = 400
+
+
+@functools.lru_cache(maxsize=32)
+def _dense_operator(T: int, N: int, n_pin: int):
+    """The constraint operator of :func:`_dense_admm` for T frames of N joints, the first ``n_pin`` fixed:
+    ``(A [rows, T N], free [T N] bool, rows bool: the constraints on some unknown, A_free, A_pinned,
+    A_freeᵀ A_free, the index of the free frames' N x N blocks in the unknowns' matrix)``."""
+    eye = np.eye(T)
+    A = np.vstack([np.kron(np.diff(eye, axis=0), np.eye(N)), np.kron(np.diff(eye, n=2, axis=0), np.eye(N)),
+                   np.eye(T * N)])
+    free = np.arange(T * N) >= n_pin * N
+    rows = np.abs(A[:, free]).sum(1) > 0
+    A_free, A_pin = A[rows][:, free], A[rows][:, ~free]
+    t, i, j = np.meshgrid(np.arange(T - n_pin), np.arange(N), np.arange(N), indexing="ij")
+    blocks = ((t * N + i).ravel(), (t * N + j).ravel())
+    for a in (A, free, rows, A_free, A_pin):
+        a.setflags(write=False)
+    return A, free, rows, A_free, A_pin, A_free.T @ A_free, blocks
+
+
+def _dense_admm(M, base, x_ref, v_bound, lo, hi, rho, relax, max_iters, tol, settle, n_pin: int = 0,
+                warm: dict | None = None) -> np.ndarray:
+    """:func:`least_deviation`'s ADMM for a small problem, in the scaled joints: the constraint operator
+    ``A = [D1; D2; I] ⊗ I_N`` and the inverse of ``P + rho AᵀA`` (``P``: ``blockdiag(M_t)``, or the identity
+    when ``M`` is None) as dense matrices; the same iterates and stopping rule as the banded solver. The
+    first ``n_pin`` frames are fixed at ``x_ref`` (constants, not unknowns: exact). ``warm``: see
+    :func:`least_deviation`."""
+    T, N = x_ref.shape
+    A_all, free, rows, A, A_pin, AtA, blocks = _dense_operator(T, N, n_pin)
+    n2 = (T - 2) * N
+    vb = np.broadcast_to(v_bound, (T - 1, N)).ravel()
+    low = np.concatenate([-vb, np.full(n2, -1.0), np.broadcast_to(lo, (T, N)).ravel()])[rows]
+    high = np.concatenate([vb, np.full(n2, 1.0), np.broadcast_to(hi, (T, N)).ravel()])[rows]
+    slack = np.concatenate([vb * tol, np.full(n2 + T * N, tol)])[rows]  # the stopping rule's tolerance per row
+    x_all = x_ref.ravel().copy()
+    offset = A_pin @ x_all[~free]
+    low, high = low - offset, high - offset
+    low_ok, high_ok = low - slack, high + slack
+    F = A.shape[1]
+    P = np.eye(F)
+    if M is not None:  # blockdiag(M_t) of the free frames (no pinned-free coupling)
+        P = np.zeros((F, F))
+        P[blocks] = M[n_pin:].ravel()
+    b = base.ravel()[free]
+    K = np.linalg.inv(P + rho * AtA)
+    x, u = x_all[free], np.zeros(len(low))
+    if warm and warm.get("x") is not None and warm["x"].shape == (T, N) and warm["n_pin"] == n_pin:
+        k = int(warm.get("shift", 0))  # the previous solve's window, k frames earlier
+        x_prev = np.vstack([warm["x"][k:], x_ref[T - k:]]).ravel()
+        parts = np.split(warm["u"], [(T - 1) * N, (2 * T - 3) * N])  # velocity, acceleration, position rows
+        u_prev = np.concatenate([np.vstack([p.reshape(-1, N)[k:], np.zeros((k, N))]).ravel() for p in parts])
+        x, u = x_prev[free], u_prev[rows]
+    z = A @ x
+    KAt = rho * (K @ A.T)
+    Kb = K @ b
+    for _ in range(max_iters):
+        x_before = x
+        x = Kb + KAt @ (z - u)
+        settled = M is None or np.abs(x - x_before).max() <= settle
+        Ax = A @ x
+        h = relax * Ax + (1 - relax) * z
+        z = np.clip(h + u, low, high)
+        u += h - z
+        if settled and (Ax >= low_ok).all() and (Ax <= high_ok).all():
+            break
+    x_all[free] = x
+    if warm is not None:
+        u_all = np.zeros(len(rows))
+        u_all[rows] = u
+        warm.update(x=x_all.reshape(T, N), u=u_all, n_pin=n_pin, shift=0)
+    return x_all.reshape(T, N)
+
+
 def unwrap(targets: np.ndarray, limits: MotionLimits) -> np.ndarray:
     """[T, N] with each wrapping joint moved to the equivalent nearest its previous finite value."""
     out = np.asarray(targets, dtype=float).copy()
@@ -427,7 +588,11 @@ class LimitedRetargeter(Retargeter):
     ``retarget`` limits the whole clip offline (:func:`smooth_trajectory`); ``step`` limits each frame
     causally. :meth:`reset` resets the method's streaming state but not the limiter's: the robot is still
     where the last command left it, so the next command ramps from there. The method's own output of the
-    last call stays in :attr:`last_unlimited` (for the safety metrics).
+    last call stays in :attr:`last_unlimited` (for the safety metrics; after :meth:`flush`, [k, N]).
+
+    A method with a ``lag`` (its command is for an earlier frame, :attr:`Retargeter.lag`) is limited with
+    that frame's missing parts; its "no command yet" rows (NaN) hold the robot at :attr:`start`, and pass
+    as NaN without a start (nothing commanded yet).
 
     Args:
         method: The retargeting method.
@@ -446,6 +611,12 @@ class LimitedRetargeter(Retargeter):
         self.start = None if start is None else np.asarray(start, dtype=float)
         self._stream: MotionLimiter | None = None
         self.last_unlimited: np.ndarray | None = None
+        self._holds: collections.deque = collections.deque()  # with a lag: the missing parts of waiting frames
+
+    @property
+    def lag(self) -> int:
+        """The method's :attr:`~dextele.retarget.base.Retargeter.lag` (0 for one that has none)."""
+        return int(getattr(self.method, "lag", 0) or 0)
 
     def __getattr__(self, attr):  # options and state of the wrapped method (checkpoint, model, ...)
         if attr == "method":
@@ -476,10 +647,31 @@ class LimitedRetargeter(Retargeter):
             self._stream = MotionLimiter(self.limits, frame.fps, self.start)
             if previous is not None:
                 self._stream.set_state(previous.q, previous.v)
-        return self._stream.step(raw, hold_mask(frame, self.limits)[0])
+        hold = hold_mask(frame, self.limits)[0]
+        if self.lag:  # the command is for the frame `lag` steps back: its parts
+            self._holds.append(hold)
+            if len(self._holds) <= self.lag:  # no command yet
+                return raw.copy() if self.start is None and not np.isfinite(self._stream.q).any() \
+                    else self._stream.step(raw, np.ones_like(hold))
+            hold = self._holds.popleft()
+        return self._stream.step(raw, hold)
+
+    def flush(self) -> np.ndarray:
+        """The method's last commands (:meth:`~dextele.retarget.base.Retargeter.flush`), limited; [k, N]."""
+        flush = getattr(self.method, "flush", None)
+        raw = np.asarray(flush() if flush is not None else np.empty((0, self.limits.n)), dtype=float)
+        raw = raw.reshape(-1, self.limits.n)
+        self.last_unlimited = raw
+        out = np.empty_like(raw)
+        for k, row in enumerate(raw):
+            hold = self._holds.popleft() if self._holds else None
+            out[k] = self._stream.step(row, hold)
+        self._holds.clear()
+        return out
 
     def reset(self) -> None:
         self.method.reset()
+        self._holds.clear()
 
     def warm_up(self) -> None:
         warm = getattr(self.method, "warm_up", None)

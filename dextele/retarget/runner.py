@@ -50,6 +50,10 @@ def run_method(rt, motion, stream: bool) -> tuple[np.ndarray, np.ndarray | None]
             q.append(rt.step(motion.frame(t)))
             raw.append(getattr(rt, "last_unlimited", None))
             advance()
+        lag = int(getattr(rt, "lag", 0) or 0)
+        if lag:  # a method that looks ahead: step t gave frame t - lag's command; the last ones come at the end
+            q = q[lag:] + list(rt.flush())
+            raw = raw[lag:] + list(getattr(rt, "last_unlimited", None) if isinstance(rt, LimitedRetargeter) else [])
         q = np.stack(q)
         raw = np.stack(raw) if isinstance(rt, LimitedRetargeter) else None
     else:
@@ -160,7 +164,7 @@ def eval_clip(key: str, name: str, motion, clean_motion, streaming: bool, keep: 
 
 def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict | None = None, limit: bool = True,
                      clean: dict | None = None, streaming: bool = False, jobs: int = 1,
-                     ray_address: str | None = None, threads: int = 1) -> dict:
+                     ray_address: str | None = None, threads: int = 1, options: dict | None = None) -> dict:
     """Frame-weighted mean metrics per method over clips ``[(name, Motion)]``, with the motion-safety columns.
 
     Every (method, clip) is an independent task (each clip starts the method afresh), so ``jobs`` worker
@@ -180,6 +184,7 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
         jobs: Worker processes (1: in this process).
         ray_address: Run the tasks on Ray instead (``auto``, ``HOST:PORT`` or ``local``).
         threads: torch threads per worker.
+        options: ``{method: {option: value}}``: a method's own options (e.g. ``{"sag-gcn": {"lookahead": 2}}``).
 
     Returns:
         ``{method: row}``; a row holds the paper's metrics of the commands, ``mpjpe_unlimited`` and
@@ -192,12 +197,13 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
     from dextele.retarget.api import make_retargeter, trainable_methods
 
     learned = trainable_methods()
-    setups = {m: method_setup(robot, m, checkpoint if m in learned else None, limit) for m in methods}
+    options = options or {}
+    setups = {m: method_setup(robot, m, checkpoint if m in learned else None, limit, options.get(m)) for m in methods}
     if jobs == 1 and ray_address is None:  # in this process, with the robot as given
         executor = make_executor(1)
         for method, setup in setups.items():
             register(setup, robot, make_retargeter(method, robot, checkpoint if method in learned else None,
-                                                   limit=limit))
+                                                   limit=limit, **options.get(method, {})))
     else:
         executor = make_executor(jobs, ray_address, init_worker, (list(setups.values()), threads))
     tasks = [(setups[m].key, name, motion, (clean or {}).get(name), streaming, trajectories is not None)
