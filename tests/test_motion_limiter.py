@@ -462,6 +462,28 @@ def test_a_trajectory_from_a_start_continues_within_the_limits():
         assert_within(out, lim)
 
 
+@pytest.mark.parametrize("fps", [30.0, 240.0])
+def test_windows_chained_from_their_own_commands_stay_within_the_limits(fps):
+    """A stream's windows (a lookahead): each planned from the last command sent, its first frame sent. Driven
+    against a position limit at speed, the sent commands brake in time and never exceed a velocity or
+    acceleration limit: the state carried between windows is the commands' own (a velocity the limiter
+    reclipped for braking, as it did at 240 frames/s, lets the next window overrun the limit and bounce)."""
+    lim = toy_limits()
+    rng = np.random.default_rng(5)
+    q, v = np.array([0.5, 0.0, 0.2]), np.array([1.9, 2.5, 0.55])  # heading for the upper limits
+    sent = [q - v / fps, q]
+    for _ in range(int(fps)):
+        targets = np.array([1.5, 6.0, 0.8]) + rng.normal(size=(4, 3)) * 0.05  # beyond them
+        out = smooth_trajectory(targets, lim, fps, start=(q, v), max_iters=20)
+        q, v = out[0], (out[0] - q) * fps
+        sent.append(q)
+    sent = np.array(sent)
+    counts = rate_violations(sent, lim, fps)
+    assert counts["velocity"] == 0 and counts["acceleration"] == 0, counts
+    assert_within(sent, lim, fps)
+    assert abs(sent[-1, 0] - 1.0) < 1e-3  # it got there
+
+
 def test_hold_filled_keeps_the_last_tracked_value():
     from dextele.retarget.limiter import hold_filled
 

@@ -147,16 +147,20 @@ class MotionLimiter:
         self.set_state(start)
 
     def set_state(self, q: np.ndarray | None, v: np.ndarray | None = None,
-                  last_target: np.ndarray | None = None) -> None:
+                  last_target: np.ndarray | None = None, brake: bool = True) -> None:
         """Set the robot's current command [N] and velocity [N] (default at rest); None: unknown (the next
         target is taken as it is, or the neutral pose where it is not finite). ``last_target`` [N] is the
         target of the step that led there (the next step's target velocity is measured from it); None:
-        none, the next target is taken as still."""
+        none, the next target is taken as still. ``v`` is clipped to a velocity it can still brake from
+        inside the position limits; ``brake=False`` takes it as it is (the state a limiter's own step left,
+        which its next step continues consistently)."""
         n = self.limits.n
         self.q = np.full(n, np.nan) if q is None else np.clip(np.asarray(q, dtype=float), self.limits.lower,
                                                               self.limits.upper)
         self.v = np.zeros(n)
-        if v is not None and q is not None:  # a velocity it can still brake from inside the limits
+        if v is not None and q is not None and not brake:
+            self.v = np.asarray(v, dtype=float).copy()
+        elif v is not None and q is not None:  # a velocity it can still brake from inside the limits
             lim, a = self.limits, self.limits.max_acceleration
             self.v = np.clip(np.asarray(v, dtype=float),
                              np.maximum(-lim.max_velocity, -braking_speed(self.q - lim.lower, a, self.dt)),
@@ -285,8 +289,8 @@ def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
             x[:, free] = least_deviation(filled[:, free], limits, fps, joints=free, pinned=pinned[:, free],
                                          max_iters=max_iters)
     limiter = MotionLimiter(limits, fps)
-    if n_pin:  # from the command already sent
-        limiter.set_state(pinned[1], (pinned[1] - pinned[0]) * fps, last_target=pinned[1])
+    if n_pin:  # from the command already sent, moving exactly as it does (limited, so it can brake)
+        limiter.set_state(pinned[1], (pinned[1] - pinned[0]) * fps, last_target=pinned[1], brake=False)
         return limiter.run(x[n_pin:], wrap=False)
     # at the solution's first pose, moving as it does, so that a feasible solution passes unchanged
     limiter.set_state(x[0], (x[1] - x[0]) * fps if len(x) > 1 else None, last_target=x[0])
