@@ -189,8 +189,10 @@ class LatentRetargeter(Retargeter):
         self.max_velocity = torch.as_tensor(robot.max_velocity, dtype=torch.float32)
         self.motion_limits = MotionLimits.from_robot(robot)
         k = float(self.cfg["rate_box_scale"])
-        self._box_limits = dataclasses.replace(self.motion_limits, max_velocity=k * self.motion_limits.max_velocity,
-                                               max_acceleration=k * self.motion_limits.max_acceleration)
+        self._box_limits = self._scaled_limits(k)
+        # streaming with a lookahead of K: a box of twice what the window's K + 1 frames reach (measured: K + 1
+        # cost yumi's Quat 5 %, no box lost rmc-da's arm at 240 frames/s; docs/retargeting.md)
+        self._reach_limits = self._scaled_limits(k * 2 * (1 + int(self.cfg["lookahead"])))
         self.slices = robot.descriptor.joint_slices()
         self._arm_mask = np.zeros(self.kin.n, dtype=bool)
         for part in ("left_arm", "right_arm"):
@@ -198,6 +200,11 @@ class LatentRetargeter(Retargeter):
         self.reset()
 
     # ---- helpers ------------------------------------------------------------------------------------
+    def _scaled_limits(self, k: float) -> MotionLimits:
+        """The motion limits with the velocity and acceleration bounds × ``k`` (a rate box)."""
+        lim = self.motion_limits
+        return dataclasses.replace(lim, max_velocity=k * lim.max_velocity, max_acceleration=k * lim.max_acceleration)
+
     def _present_joints(self, valid: dict) -> np.ndarray:
         """bool [N, ...]: the joints of the parts ``valid`` marks present (``{part: bool or [T] bool}``, from
         :meth:`~dextele.retarget.refine.GaussNewtonRefiner.part_valid` or :meth:`_target_valid`)."""
@@ -284,16 +291,16 @@ class LatentRetargeter(Retargeter):
         hold = hold_mask(motion, self.motion_limits)
         for _ in range(int(self.cfg["plan_iters"])):
             q = smooth_trajectory(q, self.motion_limits, motion.fps, hold,
-                                  self._arm_metric(*self._plan_weights(q, q_dec, params)))
+                                  self._arm_metric(*self._plan_weights(q, q_dec, params)[:2]))
         return q
 
     def _plan_weights(self, q: np.ndarray, q_dec: np.ndarray, params: np.ndarray):
-        """``(H [T, N, N], g [T, N])``: the Gauss–Newton Hessian and gradient of each frame's cost at ``q``
-        [T, N] (its loss terms and the prior towards the decoded pose ``q_dec``; ``params`` [P, T] without
-        the previous frame), the plan's metric (:meth:`_plan`)."""
+        """``(H [T, N, N], g [T, N], cost [T])``: the Gauss–Newton Hessian and gradient of each frame's cost at
+        ``q`` [T, N] (its loss terms and the prior towards the decoded pose ``q_dec``; ``params`` [P, T]
+        without the previous frame), the plan's metric (:meth:`_plan`), and the cost."""
         mu = float(self.cfg["prior"])
         st = self.refiner.state(np.clip(q, self.refiner.lo, self.refiner.hi), q_dec, params, np.full(len(q), mu))
-        return st["H"] + mu * np.eye(q.shape[1]), st["g"] + mu * (st["q"] - q_dec)
+        return st["H"] + mu * np.eye(q.shape[1]), st["g"] + mu * (st["q"] - q_dec), st["cost"]
 
     def _arm_metric(self, H: np.ndarray, g: np.ndarray) -> dict:
         """:func:`~dextele.retarget.limiter.smooth_trajectory`'s ``metric``: each arm's block of ``H``, ``g``."""
@@ -315,7 +322,8 @@ class LatentRetargeter(Retargeter):
                 advance(t % 64 + 1)
         return out
 
-    def _track_frame(self, q_dec: np.ndarray, params: np.ndarray, track, fps: float, rate_box: str | None = None):
+    def _track_frame(self, q_dec: np.ndarray, params: np.ndarray, track, fps: float, rate_box: str | None = None,
+                     reach: bool = False):
         """One frame of the Gauss–Newton tracker: ``(q [N], state for the next frame)``.
 
         ``params`` [P] is the frame's :meth:`~dextele.retarget.refine.GaussNewtonRefiner.pack` column without
@@ -327,11 +335,12 @@ class LatentRetargeter(Retargeter):
         With ``rate_box`` ("arms": the arm joints, "all": every joint) the joints of a part tracked in this
         and the previous frame stay in the box the robot can reach from the previous solution in one frame
         (:func:`~dextele.retarget.limiter.velocity_bounds`: the motion limiter's velocity, acceleration and
-        braking bounds, × ``rate_box_scale``). The refinement then spends the rate budget where the loss
-        gains most (the wrist orientation kept by the other joints) instead of the limiter clipping a
-        finished pose joint by joint. A part that (re)appears starts free. The box can hold the tracker in a
-        solution the human has left (another elbow or wrist branch): the decoded pose is also refined
-        outside the box, and taken when its cost is below ``rate_box_escape`` × the boxed one (a jump the
+        braking bounds, × ``rate_box_scale``; with ``reach``, × ``2 (lookahead + 1)`` more: twice what the
+        frames of a lookahead window reach, which :meth:`_emit` plans within the limits). The refinement then spends
+        the rate budget where the loss gains most (the wrist orientation kept by the other joints) instead of
+        the limiter clipping a finished pose joint by joint. A part that (re)appears starts free. The box
+        can hold the tracker in a solution the human has left (another elbow or wrist branch): the decoded
+        pose is also refined outside the box, and taken when its cost is below ``rate_box_escape`` × the boxed one (a jump the
         limiter then smooths; ``escape_mode="jump"``). By default (``"goal"``) the tracker does not jump: the
         better pose becomes the anchor of the boxed rows' prior in the next frame, with the stronger weight
         ``goal_prior``, so the arm moves towards it as fast as the box allows while the loss keeps the hand
@@ -361,7 +370,7 @@ class LatentRetargeter(Retargeter):
             if rate_box == "arms":  # the hands free: the limiter alone bounds them
                 boxed &= self._arm_mask
             dt, q_prev = 1.0 / float(fps), track["q"]
-            v_lo, v_hi = velocity_bounds(q_prev, track["v"], self._box_limits, dt)
+            v_lo, v_hi = velocity_bounds(q_prev, track["v"], self._reach_limits if reach else self._box_limits, dt)
             lo = np.where(boxed, np.clip(q_prev + v_lo * dt, ref.lo, ref.hi), ref.lo)
             hi = np.where(boxed, np.clip(q_prev + v_hi * dt, ref.lo, ref.hi), ref.hi)
         # rows: the previous solution and the decoded pose in the box, and (escape) the decoded pose outside it;
@@ -523,7 +532,7 @@ class LatentRetargeter(Retargeter):
         if empty:  # every joint held: only the prior's weight, no gradient
             H, g = float(self.cfg["prior"]) * np.eye(self.kin.n)[None], np.zeros((1, self.kin.n))
         else:
-            H, g = self._plan_weights(q[None], q_dec[None], params[:, None])
+            H, g, _ = self._plan_weights(q[None], q_dec[None], params[:, None])
         self._ahead.append((q, q_dec, params, H[0], g[0], hold_mask(frame, self.motion_limits)[0], float(frame.fps)))
         if len(self._ahead) <= self.lag:
             return np.full(self.kin.n, np.nan)
@@ -540,7 +549,7 @@ class LatentRetargeter(Retargeter):
         start = self._sent
         for i in range(int(self.cfg["plan_iters"])):
             if i:
-                H, g = self._plan_weights(q, q_dec, params)
+                H, g, _ = self._plan_weights(q, q_dec, params)
             self._warm["shift"] = 0 if i else 1  # the last solve: the previous window's, or this one's
             q = smooth_trajectory(q, self.motion_limits, fps, hold, self._arm_metric(H, g), start=start,
                                   max_iters=int(self.cfg["lookahead_iters"]), warm=self._warm)
@@ -568,9 +577,9 @@ class LatentRetargeter(Retargeter):
                 q = self._held(self.robot.neutral[None], valid)[0]
                 return self._ahead_step(frame, q, q, params[:, 0], empty=True) if self.lag else q
             q_dec = self._decode_frame(human_graphs(frame))
-            # with a lookahead the window is planned within the limits (as offline), so no rate box
-            q, self._track = self._track_frame(q_dec, params[:, 0], self._track, frame.fps,
-                                               rate_box="none" if self.lag else None)
+            # with a lookahead the window is planned within the limits, and the tracker's box is what the
+            # window's frames reach (docs/retargeting.md, "Streaming with a lookahead")
+            q, self._track = self._track_frame(q_dec, params[:, 0], self._track, frame.fps, reach=bool(self.lag))
             q = self._held(q[None], valid)[0]
             return self._ahead_step(frame, q, q_dec, params[:, 0], empty=False) if self.lag else q
         tg = make_targets(frame, self.kin, lengths)
