@@ -168,6 +168,11 @@ def teleop_cmd(video, camera, motion_path, scripted, robot, robot_paths, method,
     # workers for the same cores (2026-12-24, sag-gcn on a live 30 fps video: 27-49 of 348 frames dropped
     # with two threads, 16-20 with one; docs/capture-and-teleop.md).
     torch.set_num_threads(threads)
+    # numpy's BLAS too (a lookahead's window solve is small matrix algebra): with its default two threads
+    # the retarget stage took 20-23 ms p50 in the loop instead of 14 (sag-gcn --lookahead 3, 2026-12-25)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(threads, user_api="blas")  # for the process (the limiter restores only when asked)
     viewer = None
     if view:
         from dextele.robot import load_robot
