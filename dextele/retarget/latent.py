@@ -12,8 +12,10 @@ that jumped), a prior towards the decoded pose, the dynamics term against the pr
 keeps the arm joints within what the robot can reach in one frame (its velocity, acceleration and braking
 bounds: the rate box). Offline (``offline="plan"``, the default) tracks without the box, then plans the
 whole clip within the motion limits in the loss's metric (:meth:`LatentRetargeter._plan`), which a causal
-box cannot: it looks ahead. ``offline="track"`` runs the streaming tracker offline instead (the encoder on
-the whole clip at once, the zero-phase motion limiter after it).
+box cannot: it looks ahead. A stream may look ahead too (``lookahead=K``, a fixed lag of K frames): each
+command then waits for the K frames after it, and that window is planned the same way, from the last
+command sent (:meth:`LatentRetargeter._emit`). ``offline="track"`` runs the streaming tracker offline
+instead (the encoder on the whole clip at once, the zero-phase motion limiter after it).
 
 **v1 inference** (``refine="latent-adam"``, the paper's latent optimisation; NLO's default): encode → Adam
 on the latent → decode. Offline optimises the latent codes of a whole clip at once (in chunks of ``chunk``
@@ -286,21 +288,21 @@ class LatentRetargeter(Retargeter):
         up what the loss values least (on a redundant arm, its null space) and anticipates a fast move. The
         hands' joints are independent; their deviation is weighed joint by joint. The result is within every
         bound, so the motion limiter passes it unchanged, except around frames where a part is missing: it
-        holds those at the part's last command and solves again around them. Streaming cannot look ahead and
-        keeps the box."""
+        holds those at the part's last command and solves again around them. Streaming keeps the box; with a
+        ``lookahead`` it plans each window of frames the same way (:meth:`_emit`)."""
         hold = hold_mask(motion, self.motion_limits)
         for _ in range(int(self.cfg["plan_iters"])):
             q = smooth_trajectory(q, self.motion_limits, motion.fps, hold,
-                                  self._arm_metric(*self._plan_weights(q, q_dec, params)[:2]))
+                                  self._arm_metric(*self._plan_weights(q, q_dec, params)))
         return q
 
     def _plan_weights(self, q: np.ndarray, q_dec: np.ndarray, params: np.ndarray):
-        """``(H [T, N, N], g [T, N], cost [T])``: the Gauss–Newton Hessian and gradient of each frame's cost at
-        ``q`` [T, N] (its loss terms and the prior towards the decoded pose ``q_dec``; ``params`` [P, T]
-        without the previous frame), the plan's metric (:meth:`_plan`), and the cost."""
+        """``(H [T, N, N], g [T, N])``: the Gauss–Newton Hessian and gradient of each frame's cost at ``q``
+        [T, N] (its loss terms and the prior towards the decoded pose ``q_dec``; ``params`` [P, T] without
+        the previous frame), the plan's metric (:meth:`_plan`, :meth:`_emit`)."""
         mu = float(self.cfg["prior"])
         st = self.refiner.state(np.clip(q, self.refiner.lo, self.refiner.hi), q_dec, params, np.full(len(q), mu))
-        return st["H"] + mu * np.eye(q.shape[1]), st["g"] + mu * (st["q"] - q_dec), st["cost"]
+        return st["H"] + mu * np.eye(q.shape[1]), st["g"] + mu * (st["q"] - q_dec)
 
     def _arm_metric(self, H: np.ndarray, g: np.ndarray) -> dict:
         """:func:`~dextele.retarget.limiter.smooth_trajectory`'s ``metric``: each arm's block of ``H``, ``g``."""
@@ -336,12 +338,12 @@ class LatentRetargeter(Retargeter):
         and the previous frame stay in the box the robot can reach from the previous solution in one frame
         (:func:`~dextele.retarget.limiter.velocity_bounds`: the motion limiter's velocity, acceleration and
         braking bounds, × ``rate_box_scale``; with ``reach``, × ``2 (lookahead + 1)`` more: twice what the
-        frames of a lookahead window reach, which :meth:`_emit` plans within the limits). The refinement then spends
-        the rate budget where the loss gains most (the wrist orientation kept by the other joints) instead of
-        the limiter clipping a finished pose joint by joint. A part that (re)appears starts free. The box
-        can hold the tracker in a solution the human has left (another elbow or wrist branch): the decoded
-        pose is also refined outside the box, and taken when its cost is below ``rate_box_escape`` × the boxed one (a jump the
-        limiter then smooths; ``escape_mode="jump"``). By default (``"goal"``) the tracker does not jump: the
+        frames of a lookahead window reach, which :meth:`_emit` plans within the limits). The refinement
+        then spends the rate budget where the loss gains most (the wrist orientation kept by the other
+        joints) instead of the limiter clipping a finished pose joint by joint. A part that (re)appears starts
+        free. The box can hold the tracker in a solution the human has left (another elbow or wrist branch):
+        the decoded pose is also refined outside the box, and taken when its cost is below
+        ``rate_box_escape`` × the boxed one (a jump the limiter then smooths; ``escape_mode="jump"``). By default (``"goal"``) the tracker does not jump: the
         better pose becomes the anchor of the boxed rows' prior in the next frame, with the stronger weight
         ``goal_prior``, so the arm moves towards it as fast as the box allows while the loss keeps the hand
         on its targets (on a redundant arm the move is mostly in the null space). A jump left the causal
@@ -525,14 +527,14 @@ class LatentRetargeter(Retargeter):
         return np.array(out).reshape(-1, self.kin.n)
 
     def _ahead_step(self, frame, q: np.ndarray, q_dec: np.ndarray, params: np.ndarray, empty: bool) -> np.ndarray:
-        """Streaming with ``lookahead`` K: queue the frame's tracked pose ``q`` (tracked without the rate box,
-        as offline) and the plan's metric at it; once K frames follow the oldest, return its command
+        """Streaming with ``lookahead`` K: queue the frame's tracked pose ``q`` (tracked in the wider box of
+        :meth:`_track_frame`'s ``reach``) and the plan's metric at it; once K frames follow the oldest, return its command
         (:meth:`_emit`), before that a row of NaN (no command yet). ``empty``: no part in the frame (every
         joint held)."""
         if empty:  # every joint held: only the prior's weight, no gradient
             H, g = float(self.cfg["prior"]) * np.eye(self.kin.n)[None], np.zeros((1, self.kin.n))
         else:
-            H, g, _ = self._plan_weights(q[None], q_dec[None], params[:, None])
+            H, g = self._plan_weights(q[None], q_dec[None], params[:, None])
         self._ahead.append((q, q_dec, params, H[0], g[0], hold_mask(frame, self.motion_limits)[0], float(frame.fps)))
         if len(self._ahead) <= self.lag:
             return np.full(self.kin.n, np.nan)
@@ -549,7 +551,7 @@ class LatentRetargeter(Retargeter):
         start = self._sent
         for i in range(int(self.cfg["plan_iters"])):
             if i:
-                H, g, _ = self._plan_weights(q, q_dec, params)
+                H, g = self._plan_weights(q, q_dec, params)
             self._warm["shift"] = 0 if i else 1  # the last solve: the previous window's, or this one's
             q = smooth_trajectory(q, self.motion_limits, fps, hold, self._arm_metric(H, g), start=start,
                                   max_iters=int(self.cfg["lookahead_iters"]), warm=self._warm)

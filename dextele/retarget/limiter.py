@@ -267,7 +267,7 @@ def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
     metric = metric or {}
     if metric and filled.size <= DENSE_SIZE:  # small (a stream's window): every joint in one solve
         M, g = _joined_metric(metric, held[n_pin:], limits, fps)
-        if n_pin:  # the fixed frames weighed as the rest (their values are fixed by their bounds)
+        if n_pin:  # rows for the fixed frames (constants of the dense solve: their weight is not used)
             M = np.concatenate([np.broadcast_to(M.mean(0), (n_pin, *M.shape[1:])), M])
             g = np.vstack([np.zeros((n_pin, g.shape[1])), g])
         x = least_deviation(filled, limits, fps, metric=M, gradient=g, pinned=pinned, max_iters=max_iters,
@@ -493,7 +493,7 @@ DENSE_SIZE = 400
 @functools.lru_cache(maxsize=32)
 def _dense_operator(T: int, N: int, n_pin: int):
     """The constraint operator of :func:`_dense_admm` for T frames of N joints, the first ``n_pin`` fixed:
-    ``(A [rows, T N], free [T N] bool, rows bool: the constraints on some unknown, A_free, A_pinned,
+    ``(free [T N] bool, rows bool: the rows of A = [D1; D2; I] ⊗ I_N on some unknown, A_free, A_pinned,
     A_freeᵀ A_free, the index of the free frames' N x N blocks in the unknowns' matrix)``."""
     eye = np.eye(T)
     A = np.vstack([np.kron(np.diff(eye, axis=0), np.eye(N)), np.kron(np.diff(eye, n=2, axis=0), np.eye(N)),
@@ -503,9 +503,9 @@ def _dense_operator(T: int, N: int, n_pin: int):
     A_free, A_pin = A[rows][:, free], A[rows][:, ~free]
     t, i, j = np.meshgrid(np.arange(T - n_pin), np.arange(N), np.arange(N), indexing="ij")
     blocks = ((t * N + i).ravel(), (t * N + j).ravel())
-    for a in (A, free, rows, A_free, A_pin):
+    for a in (free, rows, A_free, A_pin):
         a.setflags(write=False)
-    return A, free, rows, A_free, A_pin, A_free.T @ A_free, blocks
+    return free, rows, A_free, A_pin, A_free.T @ A_free, blocks
 
 
 def _dense_admm(M, base, x_ref, v_bound, lo, hi, rho, relax, max_iters, tol, settle, n_pin: int = 0,
@@ -516,7 +516,7 @@ def _dense_admm(M, base, x_ref, v_bound, lo, hi, rho, relax, max_iters, tol, set
     first ``n_pin`` frames are fixed at ``x_ref`` (constants, not unknowns: exact). ``warm``: see
     :func:`least_deviation`."""
     T, N = x_ref.shape
-    A_all, free, rows, A, A_pin, AtA, blocks = _dense_operator(T, N, n_pin)
+    free, rows, A, A_pin, AtA, blocks = _dense_operator(T, N, n_pin)
     n2 = (T - 2) * N
     vb = np.broadcast_to(v_bound, (T - 1, N)).ravel()
     low = np.concatenate([-vb, np.full(n2, -1.0), np.broadcast_to(lo, (T, N)).ravel()])[rows]
