@@ -205,3 +205,30 @@ def test_the_live_loop_counts_latency_from_the_frame_a_command_is_for(twoarm):
     q = np.stack(recorder.q_command)
     expected = evaluate(clip.slice(0, clip.T - 2), kinematics_of(twoarm), q[2:])
     assert metrics["mpjpe"] == pytest.approx(expected["mpjpe"]) and metrics["quat"] == pytest.approx(expected["quat"])
+
+
+@pytest.mark.parametrize("args, match", [
+    (["eval", "--robot", "TWOARM", "--lookahead", "2"], "--lookahead: 2; expected a whole number >= 0, with --streaming"),
+    (["eval", "--robot", "TWOARM", "--streaming", "--lookahead", "-1"], "--lookahead: -1"),
+    (["eval", "--robot", "TWOARM", "--streaming", "--lookahead", "2", "--method", "nlo"],
+     "none of the methods .nlo. looks ahead"),
+    (["teleop", "--motion", "MOTION", "--robot", "TWOARM", "--method", "nlo", "--no-sim", "--lookahead", "2"],
+     "method 'nlo' does not look ahead"),
+    (["teleop", "--motion", "MOTION", "--robot", "TWOARM", "--no-sim", "--no-limit", "--lookahead", "2"],
+     "--no-limit: its first commands wait"),
+])
+def test_a_lookahead_the_command_cannot_use_is_refused(twoarm_dir, tmp_path, capsys, args, match):
+    """One line, exit status 2: offline already sees the clip, a method that does not look ahead, and a
+    live loop without the limiter (nothing would hold the robot while the first commands wait)."""
+    import re
+
+    from dextele.cli import main
+    from dextele.motion import save_motion
+
+    save_motion(synthesize(0.5, 30.0, seed=1), tmp_path / "m.npz")
+    args = [str(twoarm_dir) if a == "TWOARM" else str(tmp_path / "m.npz") if a == "MOTION" else a for a in args]
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and re.search(match, err), err
+    assert len(err.strip().splitlines()) == 1, err

@@ -400,12 +400,14 @@ def run_teleop(video=None, camera=None, motion_path=None, robot="yumi", robot_pa
         from dextele.retarget.api import looks_ahead
 
         name = method or default("retarget_method")
-        if scripted or retargeter is not None or not looks_ahead(name):
+        if scripted or retargeter is not None or not looks_ahead(name) or not limit:
             raise TeleopInputError(f"teleop: --lookahead {lookahead}: "
                                    + ("--scripted has no retargeting method" if scripted else
                                       "set it on the retargeter given" if retargeter is not None else
+                                      "--no-limit: its first commands wait, and only the limiter holds the "
+                                      "robot meanwhile" if not limit else
                                       f"method {name!r} does not look ahead") + "; expected a method that "
-                                   "does (sag-gcn)")
+                                   "does (sag-gcn), with the motion limiter")
         options["lookahead"] = lookahead
     if scripted:
         method_name = "scripted"

@@ -224,6 +224,9 @@ def eval_cmd(robot_name, robot_paths, data, axes, methods, checkpoint, clips, se
     if checkpoint and len(set(methods) & set(trainable_methods())) > 1:
         raise InputError("--checkpoint: given with several learned methods; expected one --method with it")
     ahead = [m for m in methods if lookahead and looks_ahead(m)]
+    if lookahead and not ahead:
+        raise InputError(f"--lookahead {lookahead}: none of the methods ({', '.join(methods)}) looks ahead; "
+                         f"expected one that does (sag-gcn)")
     table = evaluate_methods(robot, motions, methods, checkpoint, limit=not no_limit, clean=clean, streaming=streaming,
                              jobs=jobs, ray_address=ray_address, threads=threads,
                              options={m: {"lookahead": lookahead} for m in ahead})
