@@ -232,3 +232,15 @@ def test_a_lookahead_the_command_cannot_use_is_refused(twoarm_dir, tmp_path, cap
     err = capsys.readouterr().err
     assert exc.value.code == 2 and re.search(match, err), err
     assert len(err.strip().splitlines()) == 1, err
+
+
+def test_bench_times_each_lookahead_as_its_own_row(twoarm, monkeypatch):
+    """bench retarget --lookahead K: a row per method that looks ahead and per K, timed like the others
+    (streaming and offline); a method that does not look ahead gets none."""
+    from dextele.retarget.benchmark import bench_retarget
+
+    monkeypatch.setenv("DEXTELE_CODEGEN", "0")  # the interpreted refiner: nothing to compile here
+    res = bench_retarget(twoarm, ["sag-gcn", "nlo"], seconds=0.5, warmup=3, rounds=1, lookahead=(2,))
+    assert set(res["methods"]) == {"sag-gcn", "nlo", "sag-gcn/lookahead=2"}
+    for row in res["methods"].values():
+        assert 0 < row["stream_p50_ms"] <= row["stream_p95_ms"] and row["offline_frames_per_s"] > 0
