@@ -106,7 +106,10 @@ def bench_retarget_cmd(robot_name, robot_paths, methods, seconds, untrained, loo
 
     robot = load_robot(robot_name, robot_paths)
     methods = list(methods) or get_registry(robot_paths).names("retarget_method")
-    res = bench_retarget(robot, methods, seconds, untrained=untrained, lookahead=lookahead)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1, user_api="blas"):  # one core: numpy's BLAS too (a lookahead's window solve)
+        res = bench_retarget(robot, methods, seconds, untrained=untrained, lookahead=lookahead)
     baseline = default("retarget_baseline")
     base = res["methods"].get(baseline)
     for row in res["methods"].values():

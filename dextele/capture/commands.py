@@ -108,7 +108,8 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Checkpoint for the method.")
 @click.option("--lookahead", type=click.IntRange(min=0), default=0, show_default=True, metavar="FRAMES",
               help="Each command of a method that looks ahead (sag-gcn) waits for this many frames after its own: "
-                   "closer to the offline quality, latency + FRAMES/fps (docs/retargeting.md, 'Lookahead').")
+                   "closer to the offline quality, latency + FRAMES/fps (docs/retargeting.md, 'Streaming with "
+                   "a lookahead').")
 @click.option("--grasp-policy", default=None, help="Grasp policy for the hands (dextele plugins); adds an object.")
 @click.option("--vlm", default=None, help="VLM backend asked for the target force at first contact.")
 @click.option("--object", "object_name", default=None,
@@ -141,8 +142,8 @@ def capture_cmd(video, camera, output, landmarks_out, no_filter, min_cutoff, bet
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output (per-stage breakdown).")
 @quiet_option
 @verbose_option
-def teleop_cmd(video, camera, motion_path, scripted, robot, robot_paths, method, checkpoint, lookahead, grasp_policy, vlm,
-               object_name, hands, seed, no_sim, output, video_out, record_dir, task, realtime, loops, threads,
+def teleop_cmd(video, camera, motion_path, scripted, robot, robot_paths, method, checkpoint, lookahead, grasp_policy,
+               vlm, object_name, hands, seed, no_sim, output, video_out, record_dir, task, realtime, loops, threads,
                no_filter, min_cutoff, beta, capture_quality, split_mediapipe, max_frames, sequential, queue_size,
                no_limit, view, view_port, as_json) -> None:
     """Run the live loop: capture -> streaming retarget -> grasp policy -> simulated robot.
@@ -172,7 +173,7 @@ def teleop_cmd(video, camera, motion_path, scripted, robot, robot_paths, method,
     # the retarget stage took 20-23 ms p50 in the loop instead of 14 (sag-gcn --lookahead 3, 2026-12-25)
     from threadpoolctl import threadpool_limits
 
-    threadpool_limits(threads, user_api="blas")  # for the process (the limiter restores only when asked)
+    threadpool_limits(threads, user_api="blas")  # for the process (threadpoolctl restores it only when asked)
     viewer = None
     if view:
         from dextele.robot import load_robot

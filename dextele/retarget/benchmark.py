@@ -43,10 +43,7 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
     from dextele.retarget.api import make_retargeter
     from dextele.retarget.limiter import hold_mask
 
-    from threadpoolctl import threadpool_limits
-
     torch.set_num_threads(1)
-    blas_limit = threadpool_limits(1, user_api="blas")  # one core: numpy's BLAS too (a lookahead's window)
     clip = synthesize(seconds, fps, seed=seed, noise=0.002)
     frames = [clip.frame(t) for t in range(clip.T)]
     out = {"robot": robot.name, "frames": clip.T, "torch_threads": torch.get_num_threads(), "methods": {}}
@@ -95,5 +92,4 @@ def bench_retarget(robot, methods, seconds: float = 4.0, fps: float = 30.0, warm
                                  "limiter_p50_ms": float(np.percentile(lim_ms, 50)),
                                  "limiter_p95_ms": float(np.percentile(lim_ms, 95)),
                                  "offline_frames_per_s": clip.T / offline[label], "compiled": compiled[label]}
-    blas_limit.restore_original_limits()
     return out
