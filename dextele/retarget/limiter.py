@@ -400,21 +400,11 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
     scale = limits.max_acceleration[joints] * dt * dt  # per joint: |Δ²x| <= 1 after scaling
     v_bound = limits.max_velocity[joints] * dt / scale
     lo, hi = lower / scale, upper / scale
-    if n_pin:  # per frame: the pinned frames' bounds are their values
-        lo, hi = np.broadcast_to(lo, (T, N)).copy(), np.broadcast_to(hi, (T, N)).copy()
-        lo[:n_pin] = hi[:n_pin] = pinned / scale
     x_ref = targets / scale
     if n_pin:
         x_ref = x_ref.copy()
         x_ref[:n_pin] = pinned / scale
     rho, relax = 10.0, 1.6
-    d1 = np.full(T, 2.0)
-    d1[[0, -1]] = 1.0
-    d2 = np.full(T, 6.0)
-    d2[[0, -1]] = 1.0
-    d2[[1, -2]] = 5.0 if T > 3 else 4.0  # DᵀD of the second difference; T = 3: [1, 4, 1]
-    off1 = np.full(T - 1, -4.0)
-    off1[[0, -1]] = -2.0
     if metric is None:
         base, M = x_ref, None
     else:
@@ -426,9 +416,18 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         base = np.einsum("tij,tj->ti", M, x_ref)
         if gradient is not None:
             base = base - np.asarray(gradient, dtype=float) * scale / c
-    if T * N <= DENSE_SIZE:
-        lo, hi = (lower / scale, upper / scale) if n_pin else (lo, hi)  # the pinned frames are constants there
+    if T * N <= DENSE_SIZE:  # the pinned frames are constants there
         return _dense_admm(M, base, x_ref, v_bound, lo, hi, rho, relax, max_iters, tol, settle, n_pin, warm) * scale
+    if n_pin:  # per frame: the pinned frames' bounds are their values
+        lo, hi = np.broadcast_to(lo, (T, N)).copy(), np.broadcast_to(hi, (T, N)).copy()
+        lo[:n_pin] = hi[:n_pin] = pinned / scale
+    d1 = np.full(T, 2.0)
+    d1[[0, -1]] = 1.0
+    d2 = np.full(T, 6.0)
+    d2[[0, -1]] = 1.0
+    d2[[1, -2]] = 5.0 if T > 3 else 4.0  # DᵀD of the second difference; T = 3: [1, 4, 1]
+    off1 = np.full(T - 1, -4.0)
+    off1[[0, -1]] = -2.0
     if M is None:
         bands = np.zeros((3, T))  # upper banded form of I + rho (D1'D1 + D2'D2 + I)
         bands[2] = 1.0 + rho * (1.0 + d1 + d2)
