@@ -15,6 +15,31 @@ FIXTURES = Path(__file__).resolve().parent / "fixtures"
 
 
 @pytest.fixture(scope="session")
+def clip_cost():
+    """``clip_cost(rt, clip)`` -> ``total(q)``: the summed cost of a trajectory ``q`` [T, N] of ``clip`` in a
+    SAG-GCN retargeter's refinement metric (each frame's loss terms and the prior towards its decoded
+    pose)."""
+    import numpy as np
+    import torch
+
+    from dextele.retarget.graphs import human_graphs
+    from dextele.retarget.losses import make_targets
+
+    def make(rt, clip):
+        graphs = human_graphs(clip)
+        with torch.no_grad():
+            q_dec = rt.decoder(rt.encoder(graphs.arm, graphs.hand)).double().numpy()
+        params = rt.refiner.pack(make_targets(clip, rt.kin))
+
+        def total(q):
+            return float(rt.refiner.state(q, q_dec, params, np.full(len(q), rt.cfg["prior"]))["cost"].sum())
+
+        return total
+
+    return make
+
+
+@pytest.fixture(scope="session")
 def twoarm_dir() -> Path:
     """Folder of the small two-arm, two-hand test robot."""
     return FIXTURES / "twoarm"

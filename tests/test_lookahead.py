@@ -62,27 +62,17 @@ def test_commands_are_within_the_limits_so_the_limiter_passes_them(twoarm, tiny_
     np.testing.assert_allclose(q, raw, atol=1e-5)
 
 
-def test_lookahead_costs_less_than_the_causal_box_and_tends_to_the_offline_plan(twoarm, tiny_ckpt, fast_clip):
+def test_lookahead_costs_less_than_the_causal_box_and_tends_to_the_offline_plan(twoarm, tiny_ckpt, fast_clip,
+                                                                                  clip_cost):
     """On a clip faster than the robot, each frame's cost (its loss terms and the prior, in the refiner's
     metric) summed over the clip: the causal stream (rate box) > lookahead 3 > the offline plan, which sees
     the whole clip (measured: 176k, 133k, 86k)."""
-    from dextele.retarget.graphs import human_graphs
-    from dextele.retarget.losses import make_targets
-
     causal = SAGGCNRetargeter(twoarm, checkpoint=tiny_ckpt)
     ahead = SAGGCNRetargeter(twoarm, checkpoint=tiny_ckpt, lookahead=3)
     q_causal, _ = run_method(causal, fast_clip, stream=True)
     q_ahead, _ = run_method(ahead, fast_clip, stream=True)
     q_plan = SAGGCNRetargeter(twoarm, checkpoint=tiny_ckpt).retarget(fast_clip)
-    ref = causal.refiner
-    graphs = human_graphs(fast_clip)
-    with torch.no_grad():
-        q_dec = causal.decoder(causal.encoder(graphs.arm, graphs.hand)).double().numpy()
-    params = ref.pack(make_targets(fast_clip, causal.kin))
-
-    def total(q):
-        return float(ref.state(q, q_dec, params, np.full(len(q), causal.cfg["prior"]))["cost"].sum())
-
+    total = clip_cost(causal, fast_clip)
     assert total(q_plan) < total(q_ahead) < 0.9 * total(q_causal), (total(q_plan), total(q_ahead), total(q_causal))
 
 

@@ -322,13 +322,12 @@ def test_a_frame_without_any_part_is_held_without_being_solved(twoarm, tiny_ckpt
     np.testing.assert_array_equal(offline[10:15], np.stack(stream[10:15]))
 
 
-def test_offline_plan_is_feasible_and_costs_less_than_tracking(twoarm, tiny_ckpt):
+def test_offline_plan_is_feasible_and_costs_less_than_tracking(twoarm, tiny_ckpt, clip_cost):
     """offline="plan" (the default): the clip planned within the motion limits in the loss's metric is within
     every bound (the limiter passes it unchanged) and its total cost (loss + prior, every frame) is below the
     per-frame tracker's, which spends each frame's rate budget greedily, on a clip faster than the robot."""
     from dextele.retarget.api import make_retargeter
     from dextele.retarget.limiter import MotionLimits, rate_violations
-    from dextele.retarget.losses import make_targets
 
     path, _ = tiny_ckpt
     clip = synthesize(6.0, 10.0, seed=9, noise=0.002).replace(fps=30.0)  # the motion of 6 s played in 2 s
@@ -340,15 +339,7 @@ def test_offline_plan_is_feasible_and_costs_less_than_tracking(twoarm, tiny_ckpt
     v = rate_violations(plan, limits, clip.fps)
     assert v["velocity"] == 0 and v["acceleration"] == 0, v
     np.testing.assert_allclose(make_retargeter("sag-gcn", twoarm, checkpoint=path).retarget(clip), plan, atol=1e-9)
-    ref = planner.refiner
-    graphs = human_graphs(clip)
-    with torch.no_grad():
-        q_dec = planner.decoder(planner.encoder(graphs.arm, graphs.hand)).double().numpy()
-    params = ref.pack(make_targets(clip, planner.kin))
-
-    def total(q):
-        return float(ref.state(q, q_dec, params, np.full(len(q), planner.cfg["prior"]))["cost"].sum())
-
+    total = clip_cost(planner, clip)
     assert total(plan) < 0.8 * total(track), (total(plan), total(track))  # measured: 0.49
 
 
