@@ -149,10 +149,14 @@ class RetargetStage(Stage):
         self.retargeter = retargeter
         self.n_joints = n_joints
         self._sources: collections.deque = collections.deque()  # with a lag: the waiting frames' t_source
+        self._lag = 0
 
     def open(self) -> None:
+        from dextele.retarget.base import lag_of
+
         self.retargeter.reset()
         self._sources.clear()
+        self._lag = lag_of(self.retargeter)  # fixed for the session (a method option)
         warm = getattr(self.retargeter, "warm_up", None)  # before the source starts (Retargeter.warm_up)
         if warm is not None:
             warm()
@@ -163,7 +167,7 @@ class RetargetStage(Stage):
             raise RetargetError(f"retargeter {type(self.retargeter).__name__}.step returned shape {q.shape}; "
                                 f"expected ({self.n_joints},)")
         packet.data["q_retarget"] = q
-        lag = int(getattr(self.retargeter, "lag", 0) or 0)
+        lag = self._lag
         if lag:
             self._sources.append(packet.t_source)
             if len(self._sources) > lag:

@@ -106,3 +106,9 @@ class Retargeter(abc.ABC):
 
     def reset(self) -> None:
         """Forget streaming state (the next :meth:`step` starts cold)."""
+
+
+def lag_of(method) -> int:
+    """The :attr:`Retargeter.lag` of any streaming method (0 for one that does not say: a third party's
+    object with ``step`` and ``reset`` only)."""
+    return int(getattr(method, "lag", 0) or 0)

@@ -37,7 +37,7 @@ import numpy as np
 
 from dextele.errors import InputError, RetargetError
 from dextele.motion.format import Motion
-from dextele.retarget.base import Retargeter
+from dextele.retarget.base import Retargeter, lag_of
 
 TWO_PI = 2.0 * math.pi
 #: relative slack when counting a step as above a limit (float round-off of a command exactly at it)
@@ -619,7 +619,7 @@ class LimitedRetargeter(Retargeter):
     @property
     def lag(self) -> int:
         """The method's :attr:`~dextele.retarget.base.Retargeter.lag` (0 for one that has none)."""
-        return int(getattr(self.method, "lag", 0) or 0)
+        return lag_of(self.method)
 
     def __getattr__(self, attr):  # options and state of the wrapped method (checkpoint, model, ...)
         if attr == "method":

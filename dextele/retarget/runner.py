@@ -41,6 +41,7 @@ def load_clips(paths, condition: bool = True, axes: str | None = None) -> list[t
 def run_method(rt, motion, stream: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """``(q, unlimited)``: a retargeter's output for a clip, offline or frame by frame, and the method's own
     output before the motion limiter (None when ``rt`` is not limited)."""
+    from dextele.retarget.base import lag_of
     from dextele.retarget.limiter import LimitedRetargeter
 
     if stream:  # each clip a new session: the method's and the limiter's state forgotten
@@ -50,7 +51,7 @@ def run_method(rt, motion, stream: bool) -> tuple[np.ndarray, np.ndarray | None]
             q.append(rt.step(motion.frame(t)))
             raw.append(getattr(rt, "last_unlimited", None))
             advance()
-        lag = int(getattr(rt, "lag", 0) or 0)
+        lag = lag_of(rt)
         if lag:  # a method that looks ahead: step t gave frame t - lag's command; the last ones come at the end
             q = q[lag:] + list(rt.flush())
             raw = raw[lag:] + list(getattr(rt, "last_unlimited", None) if isinstance(rt, LimitedRetargeter) else [])
