@@ -203,3 +203,108 @@ def test_the_put_down_stops_where_the_object_touches_the_table(yumi):
     for k in range(30, 40):
         np.testing.assert_allclose(sent[k, left], targets[k, left] + (1 - (k - 29) / 10) * offset)
     np.testing.assert_array_equal(sent[-1, left], targets[-1, left])
+
+
+class _TouchedScene:
+    """What :class:`HandGrasp` reads of a scene, with the readings set by the test: one hand touching
+    its object (every gripping finger reads ``force_g``) at the angles commanded."""
+
+    def __init__(self, hand: GraspHand, obj):
+        from types import SimpleNamespace
+
+        self.hands = {"right": SimpleNamespace(hand=hand, obj=obj)}
+        self.theta = hand.preshape.copy()
+        self.force_g = 0.0
+        self.grip = hand.grip
+
+    def angles(self, side):
+        return self.theta.copy()
+
+    def read(self, side):
+        return self.theta.copy(), np.where(self.grip, self.force_g, 0.0)
+
+    def render_hand(self, side):
+        return np.zeros((8, 8, 3), np.uint8)
+
+    def hand_pose(self, side):
+        return np.zeros(3), np.eye(3)
+
+    def object_in_hand(self, side):
+        return np.zeros(3)
+
+
+def test_a_finger_brushing_the_object_with_the_hand_open_does_not_engage_the_policy(yumi):
+    """The policy takes over at a contact while the operator closes the hand, not at a finger that touches
+    the object on the way in with the hand still open (a grasp engaged then closes on the object wherever it
+    was brushed, and slid out of unitree-h1's hand in 2 of 10 scripted trials)."""
+    from dextele.grasp.hand import hand_of
+    from dextele.grasp.hand_control import ENGAGE_MIN_CLOSE_RAD, HandGrasp
+    from dextele.plugins import get_registry
+    from dextele.vlm.config import make_backend
+
+    hand = hand_of(yumi, "right")
+    scene = _TouchedScene(hand, load_catalog().get("water-bottle"))
+    policy = get_registry().create("grasp_policy", "mpc-rf", hand=hand.spec(0.025))
+    hg = HandGrasp(scene, "right", policy, make_backend("catalog"))
+    scene.force_g = 100.0                                   # well above the contact threshold
+    open_ = hand.preshape.copy()
+    for k in range(5):                                      # touching, the operator's hand open
+        command = hg.command(open_, k)
+        assert not hg.engaged
+        np.testing.assert_allclose(command, open_)     # the operator's command passes through
+    nearly = open_ + np.where(hand.grip, 0.8 * ENGAGE_MIN_CLOSE_RAD, 0.0)
+    hg.command(nearly, 5)
+    assert not hg.engaged
+    closing = open_ + np.where(hand.grip, ENGAGE_MIN_CLOSE_RAD + 0.01, 0.0)
+    hg.command(closing, 6)
+    assert hg.engaged and hg.verdict.first_contact_frame == 6
+    assert [e["event"] for e in hg.verdict.events] == ["first_contact"]
+
+
+def test_the_script_opens_the_fingers_before_it_turns_the_thumb_back(yumi, plans):
+    """The release mirrors the approach: the gripping fingers open to the pre-shape with the thumb still in
+    opposition, and the thumb turns back to the neutral pose only as the hand backs away (turned back at
+    the release, it levered a sponge into the index finger past its damage force)."""
+    from dextele.grasp.hand import hand_of
+    from dextele.grasp.robot_scene import hand_actuator_indices
+    from dextele.grasp.scripted import ScriptTiming, script
+
+    hand = hand_of(yumi, "right")
+    idx = hand_actuator_indices(hand)
+    lo, hi = hand.limits.T
+    posture = hand.open_pose(lo + 0.6 * (hi - lo))                  # the thumb turned in, the fingers closed
+    posture[hand.grip] = lo[hand.grip] + 0.6 * (hi - lo)[hand.grip]
+    ways = {"right": {name: yumi.neutral for name in ("hover", "pre", "grasp", "lift")}}
+    q, phases = script(yumi, {"right": plans["right"]}, {"right": posture}, 40.0, ScriptTiming(), ways)
+    grip, turn = idx[hand.grip], idx[~hand.grip]
+    assert len(turn)                                                  # the Inspire's thumb rotation
+    a, b = phases["release"]
+    np.testing.assert_allclose(q[a:b, turn], np.broadcast_to(posture[~hand.grip], (b - a, len(turn))))
+    np.testing.assert_allclose(q[b - 1, grip], hand.preshape[hand.grip])          # open at the release's end
+    assert np.all(np.diff(q[a - 1:b, grip], axis=0) <= 1e-12)                      # and only opening
+    a, b = phases["clear"]
+    np.testing.assert_allclose(q[a:b, turn], np.broadcast_to(posture[~hand.grip], (b - a, len(turn))))
+    a, b = phases["retreat"]
+    np.testing.assert_allclose(q[b - 1, idx], yumi.neutral[idx])                   # back at the neutral pose
+
+
+def test_grasp_scene_command_tables_each_hands_verdicts():
+    """``dextele grasp scene``: the seeded scripted session per object, both hands at once, a row per
+    object and hand whose counts are those of its verdicts; an unknown object is one line, exit 2."""
+    import json
+
+    from click.testing import CliRunner
+
+    from dextele.cli import cli
+
+    res = CliRunner().invoke(cli, ["grasp", "scene", "--robot", "yumi", "--objects", "beer-can", "--trials", "1",
+                                   "--jobs", "1", "--json", "--quiet"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.output)
+    assert report["robot"] == "yumi" and report["policy"] == "mpc-rf" and report["hands"] == ["left", "right"]
+    for side, row in report["objects"]["beer-can"].items():
+        assert row["trials"] == 1 and len(row["verdicts"]) == 1
+        assert row["success"] == row["verdicts"].count("held")   # "held" is held and not damaged
+        assert row["verdicts"] == ["held"] and row["placed"] == 1, (side, row)   # set down upright
+    res = CliRunner().invoke(cli, ["grasp", "scene", "--robot", "yumi", "--objects", "anvil", "--trials", "1"])
+    assert res.exit_code == 2 and "anvil" in res.output and len(res.output.strip().splitlines()) == 1, res.output

@@ -4,8 +4,10 @@
 (:mod:`dextele.grasp.scripted`), on a hand of :class:`dextele.grasp.robot_scene.RobotGraspScene`:
 
 * Before contact the operator's retargeted hand command passes through (clipped into the limits).
-* **First contact**: a gripping finger reads more than ``contact_g`` (as in ``dextele grasp sim``). The
-  hand's grasp camera image goes to the VLM backend, the target force it names (clamped by the safety
+* **First contact**: a gripping finger reads more than ``contact_g`` (as in ``dextele grasp sim``) while
+  the operator is closing the hand (the gripping fingers' mean command at least
+  :data:`ENGAGE_MIN_CLOSE_RAD` past the hand's pre-shape: a finger brushing the object on the way in,
+  the hand still open, is not a grasp). The hand's grasp camera image goes to the VLM backend, the target force it names (clamped by the safety
   filter) resets the policy, and from then on the policy's command replaces the operator's.
 * **Release**: the operator opens the hand (the mean command of the gripping fingers, once closed past
   :data:`RELEASE_MIN_CLOSE_RAD`, falls below :data:`RELEASE_FRACTION` of the most it was while engaged);
@@ -35,6 +37,7 @@ from dextele.grasp.trial import TrialConfig, peak_grip_force
 
 RELEASE_FRACTION = 0.5
 RELEASE_MIN_CLOSE_RAD = 0.2   # [rad] the operator must have closed this far (gripping-finger mean) to release
+ENGAGE_MIN_CLOSE_RAD = 0.05   # [rad] ... and this far past the pre-shape for a contact to engage the policy
 LIFT_START_M = 0.005     # [m] hand rise that starts the lift
 LIFT_MIN_M = 0.02        # [m] smallest hand rise that counts as a lift
 PLACED_TILT_DEG = 20.0   # [deg] an object standing within this tilt of vertical, ...
@@ -115,6 +118,7 @@ class HandGrasp:
         self.hand = policy.hand
         self.safety = SafetyFilter(self.hand, source=f"grasp policy {getattr(policy, 'name', type(policy).__name__)!r}")
         obj = scene.hands[side].obj
+        self._open_grip = float(scene.hands[side].hand.preshape[self.hand.grip].mean())
         self.verdict = GraspVerdict(side=side, object_id=object_id, slip_limit_mm=config.slip_mm,
                                     damage_force_g=float(obj.damage_force_g) if obj is not None else float("nan"))
         self.reset()
@@ -154,7 +158,8 @@ class HandGrasp:
                 v.events.append({"frame": frame, "side": self.side, "event": "release"})
         elif not touching:
             self._armed = True
-        if not self.engaged and self._armed and touching and self.scene.hands[self.side].obj is not None:
+        closing = grip - self._open_grip >= ENGAGE_MIN_CLOSE_RAD
+        if not self.engaged and self._armed and touching and closing and self.scene.hands[self.side].obj is not None:
             context = GraspContext(object_hint=self.scene.hands[self.side].obj.label,
                                    force_range_g=(10.0, self.safety.max_force_g),
                                    fallback_force_g=self.config.fallback_target_g)

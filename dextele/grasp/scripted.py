@@ -7,8 +7,10 @@ above it when the straight way would take a finger into the table. It turns the 
 its pre-shape (an Inspire's thumb rotating into opposition), approaches the object, turns it the rest of the
 way, closes the hand over ``close_s`` to the operator's grasp posture (drawn per trial, as in ``dextele grasp
 sim``: by itself it squeezes too hard or too softly), lifts ``lift_m``, holds, lowers the object until it
-touches its table (:class:`TouchDown`), opens the hand back to the neutral pose, waits for the fingers to clear
-the object and backs away.
+touches its table (:class:`TouchDown`), opens the gripping fingers back to the pre-shape (the thumb still in
+opposition: turned back with the object between the fingers, it levered a sponge into the index finger
+past its damage force), waits for the fingers to clear the object and backs away, turning the hand back to
+the neutral pose on the way.
 Arm waypoints are solved by damped least squares on the robot's kinematics
 (:class:`dextele.grasp.robot_scene.ArmIK`) and joined by minimum-jerk segments in joint space; every command
 then passes through the robot's motion limiter (:class:`dextele.retarget.limiter.MotionLimiter`), as in the
@@ -190,10 +192,12 @@ def script(robot, plans: dict[str, HandPlan], postures: dict[str, np.ndarray], f
                 q[a:b, hand] = thumb + s * (closed - thumb)
             elif phase in ("squeeze", "lift", "hold", "lower"):
                 q[a:b, hand] = closed
-            elif phase == "release":
-                q[a:b, hand] = rest + (closed - rest) * (1 - s)
-            else:
-                q[a:b, hand] = rest
+            elif phase == "release":  # the gripping fingers open; the thumb keeps its opposition ...
+                q[a:b, hand] = thumb + (closed - thumb) * (1 - s)
+            elif phase == "clear":
+                q[a:b, hand] = thumb
+            else:  # ... and turns back as the hand backs away (the approach's turn, reversed)
+                q[a:b, hand] = thumb + s * (rest - thumb)
     return q, phases
 
 
