@@ -281,7 +281,10 @@ class GaussNewtonRefiner:
         rows, act = np.nonzero(pen[:, :n_pairs] > 0)
         if not len(rows):
             return H, g, cost
-        frames, row_of = np.unique(rows, return_inverse=True)
+        # np.nonzero lists rows in order: each frame's touching pairs are one run of them
+        first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+        frames, bounds = rows[first], np.r_[first, len(rows)]
+        row_of = np.repeat(np.arange(len(frames)), np.diff(bounds))
         J = np.stack([self._cap_jacobians(q[b]) for b in frames])  # [F, C, 2, 3, N]
         ia, ja = self._pairs[act, 0], self._pairs[act, 1]
         st = pen[:, n_pairs:].reshape(B, n_pairs, 2)[rows, act]  # [A, 2]
@@ -296,8 +299,8 @@ class GaussNewtonRefiner:
         Jr = -(nrm[:, :, None] * (dc1 - dc2)).sum(1)  # [A, N]: d pen / d q
         r, w = pen[rows, act], self.w["col"]
         for u, b in enumerate(frames):  # (np.add.at is slower than these few products)
-            sel = row_of == u
-            H[b], g[b], cost[b] = w * Jr[sel].T @ Jr[sel], w * Jr[sel].T @ r[sel], w * (r[sel] ** 2).sum()
+            Ju, ru = Jr[bounds[u]:bounds[u + 1]], r[bounds[u]:bounds[u + 1]]
+            H[b], g[b], cost[b] = w * (Ju.T @ Ju), w * (Ju.T @ ru), w * (ru @ ru)
         return H, g, cost
 
     def _cap_jacobians(self, q: np.ndarray) -> np.ndarray:
