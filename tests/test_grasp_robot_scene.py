@@ -251,7 +251,7 @@ def test_a_finger_brushing_the_object_with_the_hand_open_does_not_engage_the_pol
     for k in range(5):                                      # touching, the operator's hand open
         command = hg.command(open_, k)
         assert not hg.engaged
-        np.testing.assert_allclose(command, open_)     # the operator's command passes through
+        np.testing.assert_allclose(command, open_)          # the operator's command passes through
     nearly = open_ + np.where(hand.grip, 0.8 * ENGAGE_MIN_CLOSE_RAD, 0.0)
     hg.command(nearly, 5)
     assert not hg.engaged

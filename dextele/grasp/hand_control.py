@@ -7,8 +7,9 @@
 * **First contact**: a gripping finger reads more than ``contact_g`` (as in ``dextele grasp sim``) while
   the operator is closing the hand (the gripping fingers' mean command at least
   :data:`ENGAGE_MIN_CLOSE_RAD` past the hand's pre-shape: a finger brushing the object on the way in,
-  the hand still open, is not a grasp). The hand's grasp camera image goes to the VLM backend, the target force it names (clamped by the safety
-  filter) resets the policy, and from then on the policy's command replaces the operator's.
+  the hand still open, is not a grasp). The hand's grasp camera image goes to the VLM backend, the
+  target force it names (clamped by the safety filter) resets the policy, and from then on the policy's
+  command replaces the operator's.
 * **Release**: the operator opens the hand (the mean command of the gripping fingers, once closed past
   :data:`RELEASE_MIN_CLOSE_RAD`, falls below :data:`RELEASE_FRACTION` of the most it was while engaged);
   from then on the hand only opens (each gripping finger's command is the smaller of the operator's and
