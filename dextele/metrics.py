@@ -130,7 +130,11 @@ def evaluate(motion: Motion, kin, q: np.ndarray, targets: RobotTargets | None = 
         targets: ``map_to_robot(motion, kin)`` when already computed.
 
     Returns:
-        ``{"mpjpe": m, "quat": rad, "ve": m/s, "ae": m/s², "finger": {finger: rad}, "frames": T}``.
+        ``{"mpjpe": m, "quat": rad, "ve": m/s, "ae": m/s², "finger": {finger: rad}, "frames": T, "counts":
+        {"mpjpe", "quat", "ve", "ae": n, "finger": {finger: n}}}``: ``counts`` holds how many samples each
+        mean is over (MPJPE and Quat: the (frame, side) pairs with the arm present; VE / AE: the pairs /
+        triples of such frames; a finger: the (frame, side) pairs with the hand present), so that means
+        over several clips weigh each clip by what it measured (:func:`dextele.retarget.runner.aggregate_rows`).
     """
     q = np.asarray(q, dtype=float)
     if q.ndim != 2 or q.shape != (motion.T, kin.n):
@@ -147,6 +151,7 @@ def evaluate(motion: Motion, kin, q: np.ndarray, targets: RobotTargets | None = 
         "quat": quat_error(np.concatenate([matrix_to_quat(robot["hand_rot"][s]) for s in SIDES]),
                            cat("hand_quat", targets.__dict__), cat("arm_valid", targets.__dict__)),
     }
+    n_arm = int(arm_valid.sum())  # the (frame, side) samples MPJPE and Quat average over
     ve, ae, nv, na = [], [], [], []
     for i, s in enumerate(SIDES):
         m = targets.arm_valid[s]
@@ -156,7 +161,7 @@ def evaluate(motion: Motion, kin, q: np.ndarray, targets: RobotTargets | None = 
         na.append(int((m[2:] & m[1:-1] & m[:-2]).sum()))
     result["ve"] = _weighted(ve, nv)
     result["ae"] = _weighted(ae, na)
-    fingers = {}
+    fingers, finger_counts = {}, {}
     for f in FINGERS:
         errs, counts = [], []
         for s in SIDES:
@@ -170,8 +175,10 @@ def evaluate(motion: Motion, kin, q: np.ndarray, targets: RobotTargets | None = 
             counts.append(int(hv.sum()))
         if errs:
             fingers[f] = _weighted(errs, counts)
+            finger_counts[f] = sum(counts)
     result["finger"] = fingers
     result["frames"] = motion.T
+    result["counts"] = {"mpjpe": n_arm, "quat": n_arm, "ve": sum(nv), "ae": sum(na), "finger": finger_counts}
     return result
 
 

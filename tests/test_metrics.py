@@ -125,6 +125,45 @@ def test_evaluate_known_errors(kin):
     assert metrics.evaluate(motion, kin, q_bad)["mpjpe"] > 0.01
 
 
+def test_counts_are_the_samples_each_mean_is_over(kin):
+    """``counts``: MPJPE and Quat average over the (frame, side) pairs with the arm present, VE over pairs and
+    AE over triples of such frames, a finger over the (frame, side) pairs with the hand present (hand-counted
+    on a 20-frame clip whose right arm is missing in frames 0-9 and left hand in frames 5-6)."""
+    q = _trajectory(kin, seed=3)
+    motion = _motion_from_robot(kin, q)
+    rp, rquat, lh = motion.right_arm_pos.copy(), motion.right_arm_quat.copy(), motion.left_hand_pos.copy()
+    rp[:10], rquat[:10], lh[5:7] = np.nan, np.nan, np.nan
+    res = metrics.evaluate(motion.replace(right_arm_pos=rp, right_arm_quat=rquat, left_hand_pos=lh), kin, q)
+    # arms: left 20 frames, right 10
+    assert res["counts"]["mpjpe"] == res["counts"]["quat"] == 20 + 10
+    assert res["counts"]["ve"] == 19 + 9 and res["counts"]["ae"] == 18 + 8
+    # hands: left 18 frames, right 20 (a hand counts without its arm)
+    assert res["counts"]["finger"] == {"thumb": 18 + 20, "index": 18 + 20}
+    assert res["frames"] == 20
+
+
+def test_a_mean_over_clips_weighs_each_clip_by_what_it_measured():
+    """A table's mean over clips weighs a clip's MPJPE by its arm samples, its finger error by its hand
+    samples, and the limiter's lag by its frames: a clip that sees the arms in 16 of its 621 frames weighs 16 in
+    MPJPE, not 621 (as every column was weighed before). Without counts (a manifest of an earlier version)
+    every column is weighed by frames."""
+    from dextele.retarget.runner import aggregate_rows, column_weights
+
+    sf = {"steps": 0, "raw_velocity_violations": 0, "raw_acceleration_violations": 0, "velocity_violations": 0,
+          "acceleration_violations": 0, "binds_pct": 0.0, "raw_max_jump": 0.0, "max_jump": 0.0}
+    flat_a = {"mpjpe": 0.4, "mpjpe_unlimited": 0.1, "thumb": 0.2, "lag_frames": 2.0}
+    flat_b = {"mpjpe": 0.02, "mpjpe_unlimited": 0.02, "thumb": 0.1, "lag_frames": 0.0}
+    metrics_a = {"counts": {"mpjpe": 16, "quat": 16, "ve": 10, "ae": 5, "finger": {"thumb": 600}}}
+    metrics_b = {"counts": {"mpjpe": 200, "quat": 200, "ve": 198, "ae": 196, "finger": {"thumb": 200}}}
+    row = aggregate_rows([(flat_a, sf, column_weights(metrics_a, 621)), (flat_b, sf, column_weights(metrics_b, 100))])
+    assert row["mpjpe"] == pytest.approx((0.4 * 16 + 0.02 * 200) / 216)
+    assert row["mpjpe_unlimited"] == pytest.approx((0.1 * 16 + 0.02 * 200) / 216)   # weighed as MPJPE
+    assert row["thumb"] == pytest.approx((0.2 * 600 + 0.1 * 200) / 800) == row["finger_mean"]
+    assert row["lag_frames"] == pytest.approx(2.0 * 621 / 721)
+    old = aggregate_rows([(flat_a, sf, column_weights({}, 621)), (flat_b, sf, 100)])
+    assert old["mpjpe"] == pytest.approx((0.4 * 621 + 0.02 * 100) / 721)
+
+
 def test_mapping_anchors_and_scales(kin):
     T = 3
     human = np.zeros((T, 3, 3))

@@ -62,10 +62,10 @@ def read_manifest(path: os.PathLike | str) -> list[dict]:
 
 
 def summarise(rows: list[dict]) -> dict:
-    """``{robot: {method: table row}}``: the frame-weighted metrics of the ``ok`` rows
+    """``{robot: {method: table row}}``: the metrics of the ``ok`` rows, each clip weighed by what it measured
     (:func:`dextele.retarget.runner.aggregate_rows`), ``clips``, ``failed``, ``frames``, ``wall_s`` and
     ``frames_per_s`` (frames over the summed worker seconds)."""
-    from dextele.retarget.runner import aggregate_rows, flat_metrics
+    from dextele.retarget.runner import aggregate_rows, column_weights, flat_metrics
 
     groups: dict[str, dict[str, list[dict]]] = {}
     for row in rows:
@@ -74,7 +74,8 @@ def summarise(rows: list[dict]) -> dict:
     for robot, methods in groups.items():
         for method, group in methods.items():
             ok = [r for r in group if r["status"] == "ok"]
-            items = [(flat_metrics(r["metrics"]), r["metrics"]["safety"], int(r["frames"])) for r in ok]
+            items = [(flat_metrics(r["metrics"]), r["metrics"]["safety"], column_weights(r["metrics"], int(r["frames"])))
+                     for r in ok]
             limited = all(r["metrics"]["safety"].get("limited", True) for r in ok)
             table_row = aggregate_rows(items, limited) if items else {}
             frames = sum(int(r["frames"]) for r in ok)

@@ -85,7 +85,7 @@ def trajectory_metrics(motion, robot, q: np.ndarray, raw: np.ndarray | None, tar
 
 
 # --------------------------------------------------------------------------------------------------
-# per-clip rows and their frame-weighted aggregate (eval, eval --manifest, batch)
+# per-clip rows and their aggregate, each clip weighed by what it measured (eval, eval --manifest, batch)
 # --------------------------------------------------------------------------------------------------
 FINGER_COLUMNS = ("thumb", "index", "middle", "ring", "pinky")
 SAFETY_COUNTS = ("steps", "raw_velocity_violations", "raw_acceleration_violations", "velocity_violations",
@@ -93,24 +93,40 @@ SAFETY_COUNTS = ("steps", "raw_velocity_violations", "raw_acceleration_violation
 
 
 def flat_metrics(metrics: dict, extra: dict | None = None) -> dict:
-    """The frame-weighted columns of one clip's :func:`trajectory_metrics`: MPJPE, Quat, VE, AE, one per
+    """The columns of one clip's :func:`trajectory_metrics` that a table averages over clips: MPJPE, Quat, VE, AE, one per
     finger (``extra`` columns next), then the limiter's lag and the commands' jerk."""
     sf = metrics["safety"]
     return ({k: metrics[k] for k in ("mpjpe", "quat", "ve", "ae")} | dict(metrics["finger"]) | (extra or {})
             | {"lag_frames": sf["lag_frames"], "jerk": sf["jerk"]})
 
 
-def aggregate_rows(items: list[tuple[dict, dict, int]], limit: bool = True) -> dict:
-    """One table row from per-clip ``(flat columns, safety report, frames)``: the columns weighted by
-    frames (NaN and None skipped), ``finger_mean``, the summed violation counts, ``binds_pct`` over all
+def column_weights(metrics: dict, frames: int) -> dict:
+    """What each of :func:`flat_metrics`' columns of one clip weighs in a mean over clips: the number of
+    samples its mean is over (``metrics["counts"]`` of :func:`dextele.metrics.evaluate`; the ``_unlimited``
+    and ``_clean`` variants of a metric as the metric), ``frames`` for the limiter's lag and jerk and for
+    metrics written without counts (a manifest of an earlier version). A clip whose arms are seen in 16 of
+    its 621 frames then weighs 16 in MPJPE, not 621."""
+    counts = metrics.get("counts") or {}
+    out = {k: counts[k] for k in ("mpjpe", "quat", "ve", "ae") if k in counts}
+    out |= dict(counts.get("finger") or {})
+    return {"*": frames} | out
+
+
+def aggregate_rows(items: list[tuple[dict, dict, int | dict]], limit: bool = True) -> dict:
+    """One table row from per-clip ``(flat columns, safety report, weights)``: each column's mean over the
+    clips weighted by what it measured in each (``weights``: :func:`column_weights`, or the clip's frames for
+    every column; NaN and None skipped), ``finger_mean``, the summed violation counts, ``binds_pct`` over all
     joint steps and the largest jumps."""
     sums, weights = {}, {}
     safety = {k: 0 for k in SAFETY_COUNTS} | {"binds": 0.0, "raw_max_jump": 0.0, "max_jump": 0.0}
-    for flat, sf, frames in items:
+    for flat, sf, clip_weights in items:
+        if not isinstance(clip_weights, dict):
+            clip_weights = {"*": clip_weights}
         for k, v in flat.items():
-            if v is not None and np.isfinite(v):
-                sums[k] = sums.get(k, 0.0) + v * frames
-                weights[k] = weights.get(k, 0) + frames
+            w = clip_weights.get(k, clip_weights.get(k.split("_")[0], clip_weights["*"]))
+            if v is not None and np.isfinite(v) and w > 0:
+                sums[k] = sums.get(k, 0.0) + v * w
+                weights[k] = weights.get(k, 0) + w
         for k in SAFETY_COUNTS:
             safety[k] += sf[k]
         safety["binds"] += sf["binds_pct"] / 100.0 * sf["steps"]
@@ -160,13 +176,15 @@ def eval_clip(key: str, name: str, motion, clean_motion, streaming: bool, keep: 
     if keep:
         traj = Trajectory(robot=robot.name, method=rt.name, fps=float(motion.fps),
                           joint_names=robot.descriptor.actuated_joints, q=q, metrics=m)
-    return {"flat": flat, "safety": m["safety"], "frames": motion.T, "seconds": seconds, "trajectory": traj}
+    return {"flat": flat, "safety": m["safety"], "frames": motion.T, "weights": column_weights(m, motion.T),
+            "seconds": seconds, "trajectory": traj}
 
 
 def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict | None = None, limit: bool = True,
                      clean: dict | None = None, streaming: bool = False, jobs: int = 1,
                      ray_address: str | None = None, threads: int = 1, options: dict | None = None) -> dict:
-    """Frame-weighted mean metrics per method over clips ``[(name, Motion)]``, with the motion-safety columns.
+    """Mean metrics per method over clips ``[(name, Motion)]`` (each clip weighed by the samples it measured,
+    :func:`column_weights`), with the motion-safety columns.
 
     Every (method, clip) is an independent task (each clip starts the method afresh), so ``jobs`` worker
     processes (or a Ray cluster, ``ray_address``) give the same table as one, timings aside.
@@ -216,7 +234,7 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
     table = {}
     for k, method in enumerate(methods):
         done = results[k * len(clips):(k + 1) * len(clips)]
-        row = aggregate_rows([(r["flat"], r["safety"], r["frames"]) for r in done], limit)
+        row = aggregate_rows([(r["flat"], r["safety"], r["weights"]) for r in done], limit)
         seconds = sum(r["seconds"] for r in done)
         row["frames_per_s"] = sum(r["frames"] for r in done) / seconds if seconds > 0 else float("nan")
         row["mode"] = "streaming" if streaming else "offline"
