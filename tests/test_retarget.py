@@ -387,7 +387,8 @@ def test_refined_arms_stay_within_one_frames_reach(twoarm, tiny_ckpt, rate_box, 
 
 def test_gauss_newton_options_are_checked(twoarm):
     for bad in ({"rate_box": "legs"}, {"gn_starts": "all"}, {"refine": "lbfgs"}, {"rate_box_scale": 0},
-                {"escape_mode": "teleport"}, {"goal_prior": 0}, {"offline": "smooth"}, {"plan_iters": 0}):
+                {"escape_mode": "teleport"}, {"goal_prior": 0}, {"offline": "smooth"}, {"plan_iters": 0},
+                {"cold_starts": "random"}):
         with pytest.raises(RetargetError, match=list(bad)[0]):
             SAGGCNRetargeter(twoarm, checkpoint=False, **bad)
     with pytest.raises(RetargetError, match="refine_weights"):  # NLO's terms are not the refiner's
@@ -517,3 +518,27 @@ def test_goal_escape_pulls_the_boxed_rows_towards_the_better_pose(twoarm):
     jump = SAGGCNRetargeter(twoarm, checkpoint=False, escape_mode="jump")
     qj, tj = jump._track_frame(q_dec[1], params[:, 1], track, clip.fps)
     assert tj["goal"] is None and np.abs(qj - far)[rt._arm_mask].max() > np.abs(q1 - far)[rt._arm_mask].max()
+
+
+def test_a_cold_start_also_starts_from_the_neutral_pose(twoarm):
+    """A frame with no previous solution (the first, or after a frame with no part) is refined from the decoded
+    pose and from the neutral pose, the prior towards the decoded pose in both, and the cheaper result taken
+    (cold_starts="both"): a decoded pose in another branch of the arm, against a joint limit, no longer
+    holds the tracker there. With "decoded" only the decoded pose is refined."""
+    rt = SAGGCNRetargeter(twoarm, checkpoint=False)
+    clip = synthesize(1.0, 30.0, seed=4)
+    ref = rt.refiner
+    p = ref.pack(make_targets(clip, rt.kin))[:, 0]
+    bad = twoarm.neutral.copy()
+    bad[rt._arm_mask] = np.where(np.arange(rt._arm_mask.sum()) % 2, twoarm.limits[rt._arm_mask, 1],
+                                 twoarm.limits[rt._arm_mask, 0])  # every arm joint against a limit
+    iters = rt.cfg["gn_cold_iters"]
+    single = {}
+    for name, start in (("decoded", bad), ("neutral", twoarm.neutral)):
+        q, cost = ref.refine(bad[None], p[:, None], iters, q_start=start[None])
+        single[name] = (q[0], float(cost[0]))
+    assert single["neutral"][1] < single["decoded"][1]          # the case the second start is for
+    q_both, _ = rt._track_frame(bad, p, None, clip.fps)
+    np.testing.assert_allclose(q_both, single["neutral"][0], atol=1e-9)
+    q_one, _ = SAGGCNRetargeter(twoarm, checkpoint=False, cold_starts="decoded")._track_frame(bad, p, None, clip.fps)
+    np.testing.assert_allclose(q_one, single["decoded"][0], atol=1e-9)

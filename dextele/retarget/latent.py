@@ -59,6 +59,7 @@ DEFAULTS = {
     "gn_max_iters": 6,      # gauss-newton: go on after gn_iters steps, up to this many, while a step gains > gn_tol
     "gn_tol": 0.2,          # gauss-newton: the relative cost gain that counts as progress
     "gn_cold_iters": 10,    # gauss-newton: steps on a frame without a previous solution (first frame, after reset)
+    "cold_starts": "both",  # gauss-newton: such a frame refined from the decoded and the neutral pose ("decoded": one)
     "prior": 1.0,           # gauss-newton: pull towards the decoded pose [1/rad^2]
     "gn_weights": {},       # gauss-newton: loss-term weights overriding the method's
     "gn_starts": "both",    # gauss-newton: refine both starts, previous solution and decoded pose ("best": the better)
@@ -168,6 +169,8 @@ class LatentRetargeter(Retargeter):
         if self.cfg["refine"] == "gauss-newton" and not self.refine_weights:
             raise RetargetError(f"{self.name}: refine: 'gauss-newton' needs the method's refine_weights (it has "
                                 f"none); expected refine='latent-adam'")
+        if self.cfg["cold_starts"] not in ("both", "decoded"):
+            raise RetargetError(f"{self.name}: cold_starts: got {self.cfg['cold_starts']!r}; expected 'both' or 'decoded'")
         if self.cfg["escape_mode"] not in ("goal", "jump"):
             raise RetargetError(f"{self.name}: escape_mode: got {self.cfg['escape_mode']!r}; expected 'goal' or 'jump'")
         if not float(self.cfg["goal_prior"]) > 0:
@@ -354,7 +357,12 @@ class LatentRetargeter(Retargeter):
         anticipate (zero phase) where a causal box cannot."""
         ref, p = self.refiner, params.copy()
         if track is None:
-            q, cost = ref.refine(q_dec[None], p[:, None], self.cfg["gn_cold_iters"])
+            # a cold start from the decoded pose and from the neutral pose (the prior towards the decoded pose
+            # in both): the network's answer can sit in another branch of the arm than the human's, against a
+            # joint limit, and a tracker started there stays there for seconds
+            starts = np.stack([q_dec, self.robot.neutral]) if self.cfg["cold_starts"] == "both" else q_dec[None]
+            q, cost = ref.refine(np.repeat(q_dec[None], len(starts), 0), np.repeat(p[:, None], len(starts), 1),
+                                 self.cfg["gn_cold_iters"], q_start=starts)
             k = int(np.argmin(cost))
             # at rest, as the motion limiter assumes of a first command
             return q[k], {"q": q[k], "v": np.zeros(self.kin.n), "tracked": self._tracked_joints(params),
