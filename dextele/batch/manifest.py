@@ -74,8 +74,8 @@ def summarise(rows: list[dict]) -> dict:
     for robot, methods in groups.items():
         for method, group in methods.items():
             ok = [r for r in group if r["status"] == "ok"]
-            items = [(flat_metrics(r["metrics"]), r["metrics"]["safety"], column_weights(r["metrics"], int(r["frames"])))
-                     for r in ok]
+            items = [(flat_metrics(r["metrics"]), r["metrics"]["safety"],
+                      column_weights(r["metrics"], int(r["frames"]))) for r in ok]
             limited = all(r["metrics"]["safety"].get("limited", True) for r in ok)
             table_row = aggregate_rows(items, limited) if items else {}
             frames = sum(int(r["frames"]) for r in ok)

@@ -170,7 +170,8 @@ class LatentRetargeter(Retargeter):
             raise RetargetError(f"{self.name}: refine: 'gauss-newton' needs the method's refine_weights (it has "
                                 f"none); expected refine='latent-adam'")
         if self.cfg["cold_starts"] not in ("both", "decoded"):
-            raise RetargetError(f"{self.name}: cold_starts: got {self.cfg['cold_starts']!r}; expected 'both' or 'decoded'")
+            raise RetargetError(f"{self.name}: cold_starts: got {self.cfg['cold_starts']!r}; expected 'both' or "
+                                f"'decoded'")
         if self.cfg["escape_mode"] not in ("goal", "jump"):
             raise RetargetError(f"{self.name}: escape_mode: got {self.cfg['escape_mode']!r}; expected 'goal' or 'jump'")
         if not float(self.cfg["goal_prior"]) > 0:

@@ -93,8 +93,8 @@ SAFETY_COUNTS = ("steps", "raw_velocity_violations", "raw_acceleration_violation
 
 
 def flat_metrics(metrics: dict, extra: dict | None = None) -> dict:
-    """The columns of one clip's :func:`trajectory_metrics` that a table averages over clips: MPJPE, Quat, VE, AE, one per
-    finger (``extra`` columns next), then the limiter's lag and the commands' jerk."""
+    """The columns of one clip's :func:`trajectory_metrics` that a table averages over clips: MPJPE, Quat, VE,
+    AE, one per finger (``extra`` columns next), then the limiter's lag and the commands' jerk."""
     sf = metrics["safety"]
     return ({k: metrics[k] for k in ("mpjpe", "quat", "ve", "ae")} | dict(metrics["finger"]) | (extra or {})
             | {"lag_frames": sf["lag_frames"], "jerk": sf["jerk"]})
