@@ -59,7 +59,6 @@ def test_finger_angle_error():
 def _motion_from_robot(kin, q):
     """A human clip whose mapped targets are exactly the robot's FK along q (scales are 1)."""
     robot = metrics.robot_points(kin, q)
-    T = len(q)
     fields = {}
     for side in ("left", "right"):
         arm = robot["arm_pos"][side]
