@@ -310,12 +310,18 @@ def _joined_metric(metric: dict, held: np.ndarray, limits: MotionLimits, fps: fl
     for part, (M, g) in metric.items():
         sl = limits.parts[part]
         s = scale[sl]
-        c = float(np.mean(np.trace(M * s[None, :, None] * s[None, None, :], axis1=1, axis2=2))) / len(s)
-        c = c if c > 0 else 1.0
+        c = _mean_diagonal(M * s[None, :, None] * s[None, None, :])
         M_all[:, sl, sl] = M / c
         if g is not None:
             g_all[:, sl] = np.where(held[:, sl], 0.0, g) / c
     return M_all, g_all
+
+
+def _mean_diagonal(M: np.ndarray) -> float:
+    """The mean diagonal entry of a metric [T, n, n] in the scaled joints (1 when it is not positive): what
+    :func:`least_deviation` divides a metric by, so that its ADMM penalty ``rho`` keeps its meaning."""
+    c = float(np.mean(np.trace(M, axis1=1, axis2=2))) / M.shape[1]
+    return c if c > 0 else 1.0
 
 
 def _pin_rows(M: np.ndarray) -> np.ndarray:
@@ -410,8 +416,7 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
     else:
         # the metric in the scaled joints, normalised to a mean diagonal of 1 (so rho keeps its meaning)
         M = np.asarray(metric, dtype=float) * scale[None, :, None] * scale[None, None, :]
-        c = float(np.mean(np.trace(M, axis1=1, axis2=2))) / N
-        c = c if c > 0 else 1.0
+        c = _mean_diagonal(M)
         M = M / c
         base = np.einsum("tij,tj->ti", M, x_ref)
         if gradient is not None:
