@@ -524,8 +524,9 @@ def test_a_cold_start_also_starts_from_the_neutral_pose(twoarm):
     """A frame with no previous solution (the first, or after a frame with no part) is refined from the decoded
     pose and from the neutral pose, the prior towards the decoded pose in both, and the cheaper result taken
     (cold_starts="both"): a decoded pose in another branch of the arm, against a joint limit, no longer
-    holds the tracker there. With "decoded" only the decoded pose is refined."""
-    rt = SAGGCNRetargeter(twoarm, checkpoint=False)
+    holds the tracker there. With "decoded" only the decoded pose is refined. (No random restarts here: the
+    next test has them.)"""
+    rt = SAGGCNRetargeter(twoarm, checkpoint=False, cold_restarts=0)
     clip = synthesize(1.0, 30.0, seed=4)
     ref = rt.refiner
     p = ref.pack(make_targets(clip, rt.kin))[:, 0]
@@ -540,5 +541,44 @@ def test_a_cold_start_also_starts_from_the_neutral_pose(twoarm):
     assert single["neutral"][1] < single["decoded"][1]          # the case the second start is for
     q_both, _ = rt._track_frame(bad, p, None, clip.fps)
     np.testing.assert_allclose(q_both, single["neutral"][0], atol=1e-9)
-    q_one, _ = SAGGCNRetargeter(twoarm, checkpoint=False, cold_starts="decoded")._track_frame(bad, p, None, clip.fps)
+    q_one, _ = SAGGCNRetargeter(twoarm, checkpoint=False, cold_starts="decoded", cold_restarts=0)._track_frame(
+        bad, p, None, clip.fps)
     np.testing.assert_allclose(q_one, single["decoded"][0], atol=1e-9)
+
+
+def test_a_cold_start_also_tries_random_arm_poses_judged_by_the_loss_alone(twoarm):
+    """cold_restarts: the seeded random arm poses are refined without the prior and each arm takes the row
+    whose own terms cost least (the hands stay at the decoded pose); that pose is a third start, refined with
+    the prior like the others, and the cheapest of the three is the frame's answer."""
+    rt = SAGGCNRetargeter(twoarm, checkpoint=False, cold_restarts=6)
+    clip = synthesize(1.0, 30.0, seed=4)
+    ref = rt.refiner
+    p = ref.pack(make_targets(clip, rt.kin))[:, 0]
+    q_dec = twoarm.neutral.copy()
+    q_dec[rt._arm_mask] = twoarm.limits[rt._arm_mask, 0]  # every arm joint against its lower limit
+    # an arm's own cost does not see the other arm
+    other = q_dec.copy()
+    other[rt.slices["right_arm"]] = twoarm.neutral[rt.slices["right_arm"]]
+    left = ref.evaluate(np.stack([q_dec, other]), np.repeat(ref.arm_only(p, 0)[:, None], 2, 1))[2]
+    assert left[0] == pytest.approx(left[1], rel=1e-12, abs=1e-12) and left[0] > 0
+    task = rt._task_start(q_dec, p)
+    hands = ~rt._arm_mask
+    np.testing.assert_array_equal(task[hands], q_dec[hands])
+    rows = np.where(rt._arm_mask, rt._cold_random, q_dec)
+    q_rows, _ = ref.refine(rows, np.repeat(p[:, None], len(rows), 1), rt.cfg["gn_cold_iters"], prior=np.zeros(len(rows)))
+    for side, part in enumerate(("left_arm", "right_arm")):
+        only = ref.arm_only(p, side)
+        mine = ref.evaluate(task[None], only[:, None])[2][0]
+        theirs = ref.evaluate(q_rows, np.repeat(only[:, None], len(rows), 1))[2]
+        assert mine <= theirs.min() + 1e-12   # the best row for this arm
+    costs = []
+    for start in (q_dec, twoarm.neutral, task):
+        q, cost = ref.refine(q_dec[None], p[:, None], rt.cfg["gn_cold_iters"], q_start=start[None])
+        costs.append((float(cost[0]), q[0]))
+    q_cold, _ = rt._track_frame(q_dec, p, None, clip.fps)
+    np.testing.assert_allclose(q_cold, min(costs, key=lambda c: c[0])[1], atol=1e-9)
+    # the same answer every time, whatever came before
+    q_again, _ = rt._track_frame(q_dec, p, None, clip.fps)
+    np.testing.assert_array_equal(q_cold, q_again)
+    with pytest.raises(RetargetError, match="cold_restarts: got -1"):
+        SAGGCNRetargeter(twoarm, checkpoint=False, cold_restarts=-1)

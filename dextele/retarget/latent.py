@@ -60,6 +60,8 @@ DEFAULTS = {
     "gn_tol": 0.2,          # gauss-newton: the relative cost gain that counts as progress
     "gn_cold_iters": 10,    # gauss-newton: steps on a frame without a previous solution (first frame, after reset)
     "cold_starts": "both",  # gauss-newton: such a frame refined from the decoded and the neutral pose ("decoded": one)
+    "cold_restarts": 8,     # gauss-newton: and from the best of this many seeded random arm poses, each refined
+                            # by the loss alone and judged per arm (0: none)
     "prior": 1.0,           # gauss-newton: pull towards the decoded pose [1/rad^2]
     "gn_weights": {},       # gauss-newton: loss-term weights overriding the method's
     "gn_starts": "both",    # gauss-newton: refine both starts, previous solution and decoded pose ("best": the better)
@@ -172,6 +174,9 @@ class LatentRetargeter(Retargeter):
         if self.cfg["cold_starts"] not in ("both", "decoded"):
             raise RetargetError(f"{self.name}: cold_starts: got {self.cfg['cold_starts']!r}; expected 'both' or "
                                 f"'decoded'")
+        restarts = self.cfg["cold_restarts"]
+        if isinstance(restarts, bool) or not isinstance(restarts, int) or restarts < 0:
+            raise RetargetError(f"{self.name}: cold_restarts: got {restarts!r}; expected an integer >= 0")
         if self.cfg["escape_mode"] not in ("goal", "jump"):
             raise RetargetError(f"{self.name}: escape_mode: got {self.cfg['escape_mode']!r}; expected 'goal' or 'jump'")
         if not float(self.cfg["goal_prior"]) > 0:
@@ -203,6 +208,10 @@ class LatentRetargeter(Retargeter):
         self._arm_mask = np.zeros(self.kin.n, dtype=bool)
         for part in ("left_arm", "right_arm"):
             self._arm_mask[self.slices[part]] = True
+        # the cold start's random arm poses: the same every time (seed 0), so a cold frame's answer does not
+        # depend on what came before it
+        lim = robot.limits
+        self._cold_random = np.random.default_rng(0).uniform(lim[:, 0], lim[:, 1], (restarts, self.kin.n))
         self.reset()
 
     # ---- helpers ------------------------------------------------------------------------------------
@@ -361,7 +370,10 @@ class LatentRetargeter(Retargeter):
             # a cold start from the decoded pose and from the neutral pose (the prior towards the decoded pose
             # in both): the network's answer can sit in another branch of the arm than the human's, against a
             # joint limit, and a tracker started there stays there for seconds
-            starts = np.stack([q_dec, self.robot.neutral]) if self.cfg["cold_starts"] == "both" else q_dec[None]
+            starts = [q_dec, self.robot.neutral] if self.cfg["cold_starts"] == "both" else [q_dec]
+            if len(self._cold_random) and self._tracked_joints(params)[self._arm_mask].any():
+                starts.append(self._task_start(q_dec, p))
+            starts = np.stack(starts)
             q, cost = ref.refine(np.repeat(q_dec[None], len(starts), 0), np.repeat(p[:, None], len(starts), 1),
                                  self.cfg["gn_cold_iters"], q_start=starts)
             k = int(np.argmin(cost))
@@ -415,6 +427,23 @@ class LatentRetargeter(Retargeter):
         arm = ref.last_arm[k]
         v = np.where(boxed, (q[k] - track["q"]) * float(fps), 0.0)  # a free joint: at rest, as after a hold
         return q[k], {"q": q[k], "v": v, "tracked": tracked, "prev": ref.prev_columns(arm, params), "goal": goal}
+
+    def _task_start(self, q_dec: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """[N]: a cold start found as :class:`~dextele.retarget.ik.IKRetargeter` finds its own. The seeded random
+        arm poses (the hands at the decoded pose) are refined by the loss alone, without the prior towards the
+        decoded pose; each arm then takes the pose of lowest cost of its own terms. On an arm whose decoded and
+        neutral poses both lie in another branch than the human's (unitree-h1's upper-arm and wrist rolls
+        about π off on a walk), only such a start leads out of it; the prior then judges it against the other
+        starts, so it is taken only where it is cheaper (docs/retargeting.md)."""
+        ref = self.refiner
+        rows = np.where(self._arm_mask, self._cold_random, q_dec)
+        n = len(rows)
+        q, _ = ref.refine(rows, np.repeat(params[:, None], n, 1), self.cfg["gn_cold_iters"], prior=np.zeros(n))
+        out = q_dec.copy()
+        for side, part in enumerate(("left_arm", "right_arm")):
+            cost = ref.evaluate(q, np.repeat(ref.arm_only(params, side)[:, None], n, 1))[2]
+            out[self.slices[part]] = q[int(np.argmin(cost)), self.slices[part]]
+        return out
 
     def _tracked_joints(self, params: np.ndarray) -> np.ndarray:
         """[N] bool: joints of the parts present in a frame (its :meth:`~GaussNewtonRefiner.pack` column

@@ -359,6 +359,15 @@ class GaussNewtonRefiner:
         arm, fingers = params[self._layout["arm_valid"]] > 0, params[self._layout["finger_valid"]] > 0
         return {"left_arm": arm[0], "right_arm": arm[1], "left_hand": fingers[0], "right_hand": fingers[1]}
 
+    def arm_only(self, params: np.ndarray, side: int) -> np.ndarray:
+        """A copy of the parameter vectors ``params`` [P] or [P, B] with only arm ``side``'s terms (0 left, 1
+        right): the other arm and both hands marked missing, so that a cost is that arm's alone."""
+        out = np.array(params, dtype=float, copy=True)
+        av, fv = self._layout["arm_valid"], self._layout["finger_valid"]
+        out[av.start + 1 - side] = 0.0
+        out[fv] = 0.0
+        return out
+
     def prev_columns(self, arm: np.ndarray, params: np.ndarray) -> np.ndarray:
         """The :attr:`prev_slice` entries for the frame after one whose robot arm points are ``arm``
         [2, 3, 3] and whose parameter vector is ``params`` [P]: its elbow/wrist, their targets, validity."""
