@@ -141,6 +141,30 @@ def test_refine_descends_and_stays_within_limits(setup):
     assert np.all(costs[-1] < 0.75 * costs[0]) and costs[-1].sum() < 0.4 * costs[0].sum()  # a real descent
 
 
+def test_a_prior_per_joint(setup):
+    """``prior`` may be one weight per row and joint [B, N]: the cost adds ``Σ_j μ_j (q_j − q0_j)²`` (checked by
+    hand), a constant one is the per-row one, and a joint with a much larger weight stays nearer its anchor."""
+    robot, kin, loss, clip, tg = setup
+    ref = GaussNewtonRefiner(loss, kin, SAG_WEIGHTS, prior=0.1)
+    rng = np.random.default_rng(8)
+    q0 = np.stack([_random_q(robot, rng) for _ in range(2)])
+    q = np.stack([_random_q(robot, rng) for _ in range(2)])
+    params = ref.pack(tg[:2])
+    mu = rng.uniform(0.1, 2.0, q.shape)
+    data = ref.evaluate(q, params)[2]
+    np.testing.assert_allclose(ref.state(q, q0, params, mu)["cost"], data + (mu * (q - q0) ** 2).sum(1), rtol=1e-12)
+    rows = np.array([0.3, 0.7])
+    q_row, c_row = ref.refine(q0, params, 4, q_start=q, prior=rows)
+    q_joint, c_joint = ref.refine(q0, params, 4, q_start=q, prior=np.repeat(rows[:, None], kin.n, 1))
+    np.testing.assert_allclose(q_joint, q_row, atol=1e-12)
+    np.testing.assert_allclose(c_joint, c_row, rtol=1e-12)
+    heavy = np.full(q.shape, 0.01)
+    heavy[:, 0] = 1e4
+    q_heavy, _ = ref.refine(q0, params, 6, q_start=q, prior=heavy)
+    q_light, _ = ref.refine(q0, params, 6, q_start=q, prior=np.full(q.shape, 0.01))
+    assert np.all(np.abs(q_heavy[:, 0] - q0[:, 0]) < np.abs(q_light[:, 0] - q0[:, 0]))
+
+
 def test_adaptive_steps_go_on_while_a_step_gains_more_than_tol(setup):
     """``max_iters``/``tol``: after ``iters`` steps the refinement goes on while the last step removed more
     than ``tol`` of some row's cost, and stops at the first step that did not (the same poses as that many

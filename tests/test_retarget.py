@@ -546,6 +546,45 @@ def test_a_cold_start_also_starts_from_the_neutral_pose(twoarm):
     np.testing.assert_allclose(q_one, single["decoded"][0], atol=1e-9)
 
 
+def test_the_prior_fades_on_an_arm_far_from_its_decoded_pose(twoarm):
+    """prior_scale s: an arm's joints are pulled with prior / (1 + d² / s²), d the arm's distance from the
+    decoded pose; the hands keep the prior; s = 0 is the constant prior. The tracker uses the previous
+    solution's distance, the same weights for every row."""
+    rt = SAGGCNRetargeter(twoarm, checkpoint=False, prior=2.0, prior_scale=0.5)
+    sl = rt.slices
+    q_dec = twoarm.neutral.copy()
+    q = q_dec.copy()
+    q[sl["left_arm"]] += 0.3
+    q[sl["right_hand"]] += 1.0   # a hand: no fading
+    q = np.clip(q, twoarm.limits[:, 0], twoarm.limits[:, 1])
+    mu = rt._prior_weights(q[None], q_dec[None])[0]
+    d2 = float(((q - q_dec)[sl["left_arm"]] ** 2).sum())
+    assert d2 > 0.1
+    np.testing.assert_allclose(mu[sl["left_arm"]], 2.0 / (1.0 + d2 / 0.25))
+    np.testing.assert_allclose(mu[sl["right_arm"]], 2.0)
+    np.testing.assert_allclose(mu[sl["left_hand"]], 2.0)
+    np.testing.assert_allclose(mu[sl["right_hand"]], 2.0)
+    flat = SAGGCNRetargeter(twoarm, checkpoint=False, prior=2.0, prior_scale=0)
+    np.testing.assert_allclose(flat._prior_weights(q[None], q_dec[None]), 2.0)
+    with pytest.raises(RetargetError, match="prior_scale: got -1"):
+        SAGGCNRetargeter(twoarm, checkpoint=False, prior_scale=-1)
+    # the plan's metric: the data terms' Hessian plus these weights on the diagonal
+    clip = synthesize(1.0, 30.0, seed=4)
+    p = rt.refiner.pack(make_targets(clip, rt.kin))[:, :1]
+    H, g = rt._plan_weights(q[None], q_dec[None], p)
+    st = rt.refiner.state(q[None], q_dec[None], p, np.zeros((1, rt.kin.n)))
+    np.testing.assert_allclose(H[0], st["H"][0] + np.diag(mu), rtol=1e-12)
+    np.testing.assert_allclose(g[0], st["g"][0] + mu * (q - q_dec), rtol=1e-12, atol=1e-15)
+    # the tracker fades it from the previous solution's distance, unless a plan follows (planned)
+    _, track = rt._track_frame(q_dec, p[:, 0], None, clip.fps)
+    track = {**track, "q": q}
+    q_fade = rt._track_frame(q_dec, p[:, 0], track, clip.fps, rate_box="none")[0]  # no box: free to move
+    q_flat = flat._track_frame(q_dec, p[:, 0], track, clip.fps, rate_box="none")[0]
+    q_planned = rt._track_frame(q_dec, p[:, 0], track, clip.fps, rate_box="none", planned=True)[0]
+    assert np.abs(q_fade - q_flat).max() > 1e-6
+    np.testing.assert_allclose(q_planned, q_flat, atol=1e-12)
+
+
 def test_a_cold_start_also_tries_random_arm_poses_judged_by_the_loss_alone(twoarm):
     """cold_restarts: the seeded random arm poses are refined without the prior and each arm takes the row
     whose own terms cost least (the hands stay at the decoded pose); that pose is a third start, refined with

@@ -63,6 +63,8 @@ DEFAULTS = {
     "cold_restarts": 8,     # gauss-newton: and from the best of this many seeded random arm poses, each refined
                             # by the loss alone and judged per arm (0: none)
     "prior": 1.0,           # gauss-newton: pull towards the decoded pose [1/rad^2]
+    "prior_scale": 1.5,     # gauss-newton: an arm's pull fades with its distance d [rad] from the decoded pose,
+                            # x 1 / (1 + d^2 / prior_scale^2), e.g. in another branch of the arm (0: constant)
     "gn_weights": {},       # gauss-newton: loss-term weights overriding the method's
     "gn_starts": "both",    # gauss-newton: refine both starts, previous solution and decoded pose ("best": the better)
     "rate_box_scale": 1.0,  # gauss-newton: the box's velocity and acceleration bounds x this
@@ -174,6 +176,8 @@ class LatentRetargeter(Retargeter):
         if self.cfg["cold_starts"] not in ("both", "decoded"):
             raise RetargetError(f"{self.name}: cold_starts: got {self.cfg['cold_starts']!r}; expected 'both' or "
                                 f"'decoded'")
+        if isinstance(self.cfg["prior_scale"], bool) or not float(self.cfg["prior_scale"]) >= 0:
+            raise RetargetError(f"{self.name}: prior_scale: got {self.cfg['prior_scale']!r}; expected a number >= 0")
         restarts = self.cfg["cold_restarts"]
         if isinstance(restarts, bool) or not isinstance(restarts, int) or restarts < 0:
             raise RetargetError(f"{self.name}: cold_restarts: got {restarts!r}; expected an integer >= 0")
@@ -283,7 +287,7 @@ class LatentRetargeter(Retargeter):
         q_dec = torch.cat(q_dec).double().numpy()
         params = self.refiner.pack(tg)
         plan = self.cfg["offline"] == "plan"
-        q = self._held(self._track_clip(q_dec, params, motion.fps, rate_box="none" if plan else None),
+        q = self._held(self._track_clip(q_dec, params, motion.fps, rate_box="none" if plan else None, planned=plan),
                        self.refiner.part_valid(params))
         return self._plan(q, q_dec, params, motion) if plan else q
 
@@ -313,24 +317,42 @@ class LatentRetargeter(Retargeter):
         """``(H [T, N, N], g [T, N])``: the Gauss–Newton Hessian and gradient of each frame's cost at ``q``
         [T, N] (its loss terms and the prior towards the decoded pose ``q_dec``; ``params`` [P, T] without
         the previous frame), the plan's metric (:meth:`_plan`, :meth:`_emit`)."""
-        mu = float(self.cfg["prior"])
-        st = self.refiner.state(np.clip(q, self.refiner.lo, self.refiner.hi), q_dec, params, np.full(len(q), mu))
-        return st["H"] + mu * np.eye(q.shape[1]), st["g"] + mu * (st["q"] - q_dec)
+        q = np.clip(q, self.refiner.lo, self.refiner.hi)
+        mu = self._prior_weights(q, q_dec)
+        st = self.refiner.state(q, q_dec, params, mu)
+        return st["H"] + mu[:, :, None] * np.eye(q.shape[1]), st["g"] + mu * (st["q"] - q_dec)
+
+    def _prior_weights(self, q: np.ndarray, q_dec: np.ndarray) -> np.ndarray:
+        """[B, N]: the prior's weight per joint for poses ``q`` [B, N] against the decoded ``q_dec`` [B, N].
+        ``prior`` on the hands; on an arm ``prior / (1 + d² / prior_scale²)``, ``d`` the arm's distance from
+        its decoded pose [rad]. The prior picks, among poses of nearly equal loss, the one next to the
+        network's; an arm that the loss holds far from it (in another branch: unitree-h1's left arm is
+        2.9 rad from its decoded pose on a walk, about 0.5 on the held-out clips) would only be pulled off
+        its targets by it (docs/retargeting.md, "A prior that fades")."""
+        mu = np.full(q.shape, float(self.cfg["prior"]))
+        scale = float(self.cfg["prior_scale"])
+        if scale > 0:
+            for part in ("left_arm", "right_arm"):
+                sl = self.slices[part]
+                d2 = ((q[:, sl] - q_dec[:, sl]) ** 2).sum(1)
+                mu[:, sl] /= (1.0 + d2 / scale ** 2)[:, None]
+        return mu
 
     def _arm_metric(self, H: np.ndarray, g: np.ndarray) -> dict:
         """:func:`~dextele.retarget.limiter.smooth_trajectory`'s ``metric``: each arm's block of ``H``, ``g``."""
         parts = self.motion_limits.parts
         return {part: (H[:, sl, sl], g[:, sl]) for part, sl in parts.items() if part.endswith("_arm")}
 
-    def _track_clip(self, q_dec: np.ndarray, params: np.ndarray, fps: float, rate_box: str | None = None) -> np.ndarray:
+    def _track_clip(self, q_dec: np.ndarray, params: np.ndarray, fps: float, rate_box: str | None = None,
+                    planned: bool = False) -> np.ndarray:
         """[T, N]: :meth:`_track_frame` over the frames of a clip, in order (``rate_box``: instead of the
-        option's); a frame with no part present is skipped as :meth:`step` skips it."""
+        option's; ``planned`` as there); a frame with no part present is skipped as :meth:`step` skips it."""
         out = np.empty_like(q_dec)
         track = None
         present = self._tracked_joints(params).any(axis=0)  # [T]: some part in the frame
         for t in range(len(q_dec)):
             if present[t]:
-                out[t], track = self._track_frame(q_dec[t], params[:, t], track, fps, rate_box)
+                out[t], track = self._track_frame(q_dec[t], params[:, t], track, fps, rate_box, planned=planned)
             else:  # as step() does: nothing to track, every joint held, the next frame cold
                 out[t], track = self.robot.neutral, None
             if t % 64 == 63 or t == len(q_dec) - 1:
@@ -338,7 +360,7 @@ class LatentRetargeter(Retargeter):
         return out
 
     def _track_frame(self, q_dec: np.ndarray, params: np.ndarray, track, fps: float, rate_box: str | None = None,
-                     reach: bool = False):
+                     reach: bool = False, planned: bool = False):
         """One frame of the Gauss–Newton tracker: ``(q [N], state for the next frame)``.
 
         ``params`` [P] is the frame's :meth:`~dextele.retarget.refine.GaussNewtonRefiner.pack` column without
@@ -364,7 +386,11 @@ class LatentRetargeter(Retargeter):
         up to twice the offline value; with the goal the two agree within a few percent
         (docs/retargeting.md). The hands are left to the limiter by default: their joints are independent,
         so clipping them after the fact costs nothing in the hand frame, and the offline limiter can
-        anticipate (zero phase) where a causal box cannot."""
+        anticipate (zero phase) where a causal box cannot.
+
+        The prior's pull on an arm fades with the previous solution's distance from this frame's decoded pose
+        (:meth:`_prior_weights`), unless ``planned``: the frame is planned afterwards (offline ``"plan"``, a
+        lookahead), whose metric fades it. A cold start keeps the constant prior."""
         ref, p = self.refiner, params.copy()
         if track is None:
             # a cold start from the decoded pose and from the neutral pose (the prior towards the decoded pose
@@ -406,7 +432,13 @@ class LatentRetargeter(Retargeter):
         n = len(rows)
         q0, pp = np.repeat(q_dec, n, 0), np.repeat(p, n, axis=1)
         goal = track.get("goal") if self.cfg["escape_mode"] == "goal" else None
-        mu = np.full(n, self.cfg["prior"])
+        # the prior's weights from the previous solution's distance to this frame's decoded pose (one set for
+        # every row, so that their costs compare); where a plan follows, the plan's metric fades it instead
+        # (faded here as well, the lookahead's Quat rose 4 % on yumi and rmc-da; docs/retargeting.md)
+        if planned:
+            mu = np.full((n, self.kin.n), float(self.cfg["prior"]))
+        else:
+            mu = np.repeat(self._prior_weights(track["q"][None], q_dec), n, 0)
         if goal is not None and boxed.any():  # the boxed rows drift towards the better pose found last frame
             q0[:2], mu[:2] = goal, self.cfg["goal_prior"]
         first = ref.state(starts, q0, pp, mu)
@@ -619,7 +651,8 @@ class LatentRetargeter(Retargeter):
             q_dec = self._decode_frame(human_graphs(frame))
             # with a lookahead the window is planned within the limits, and the tracker's box is what the
             # window's frames reach (docs/retargeting.md, "Streaming with a lookahead")
-            q, self._track = self._track_frame(q_dec, params[:, 0], self._track, frame.fps, reach=bool(self.lag))
+            q, self._track = self._track_frame(q_dec, params[:, 0], self._track, frame.fps, reach=bool(self.lag),
+                                               planned=bool(self.lag))
             q = self._held(q[None], valid)[0]
             return self._ahead_step(frame, q, q_dec, params[:, 0], empty=False) if self.lag else q
         tg = make_targets(frame, self.kin, lengths)

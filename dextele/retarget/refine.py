@@ -7,10 +7,10 @@ latent code per clip, one per streaming frame) reached a similar optimum at ~7 f
 worse one in streaming; a Gauss–Newton step uses the least-squares structure of every term, so a few steps
 suffice (docs/retargeting.md has the measurements).
 
-Per frame the cost is ``Σ_k w_k ‖r_k(q)‖² + μ ‖q − q_dec‖²``: the loss terms as residuals ``r_k`` with the
-method's weights, per valid side, and a prior ``μ`` towards the decoded pose ``q_dec``. The prior keeps the
-network's answer where the loss does not decide: on a redundant arm (7-DOF YuMi) it picks, among poses of
-equal loss, the one next to the network's. Residuals (a missing arm or hand drops its terms; the finger
+Per frame the cost is ``Σ_k w_k ‖r_k(q)‖² + Σ_j μ_j (q_j − q_dec,j)²``: the loss terms as residuals ``r_k``
+with the method's weights, per valid side, and a prior ``μ`` towards the decoded pose ``q_dec`` (one weight,
+or one per joint). The prior keeps the network's answer where the loss does not decide: on a redundant arm
+(7-DOF YuMi) it picks, among poses of equal loss, the one next to the network's. Residuals (a missing arm or hand drops its terms; the finger
 terms need the hand points only):
 
 * ``ee``: ``p_wrist − p̂_wrist``; ``ori``: the nine entries of ``R_hand − R̂_hand``;
@@ -54,6 +54,12 @@ def _casadi():
     import casadi
 
     return casadi
+
+
+def _per_joint(prior, shape: tuple) -> np.ndarray:
+    """A prior weight given as a number, per row [B] or per row and joint [B, N], as [B, N]."""
+    mu = np.asarray(prior, dtype=float)
+    return np.broadcast_to(mu[:, None] if mu.ndim == 1 else mu, shape)
 
 
 def _rodrigues(ca, axis: np.ndarray, theta):
@@ -418,11 +424,11 @@ class GaussNewtonRefiner:
                 they must lie within ``lo``/``hi``).
             lo, hi: Bounds [N] or [B, N] within the joint limits (default the joint limits), e.g. what the
                 robot can reach in one frame.
-            prior: The pull towards ``q0`` per row [B] (default ``prior`` of the constructor); the same as
-                the ``start`` state's.
+            prior: The pull towards ``q0`` per row [B] or per row and joint [B, N] (default ``prior`` of the
+                constructor); the same as the ``start`` state's.
         """
         q0 = np.asarray(q0, dtype=float)
-        mu = np.broadcast_to(self.prior if prior is None else np.asarray(prior, dtype=float), (len(q0),))
+        mu = _per_joint(self.prior if prior is None else prior, q0.shape)
         lo = self.lo if lo is None else lo
         hi = self.hi if hi is None else hi
         if start is None:
@@ -437,8 +443,8 @@ class GaussNewtonRefiner:
             if it >= iters and not progress:
                 break
             qb = best["q"]
-            H = best["H"] + (mu + lam)[:, None, None] * eye
-            g = best["g"] + mu[:, None] * (qb - q0)
+            H = best["H"] + lam[:, None, None] * eye + mu[:, :, None] * eye
+            g = best["g"] + mu * (qb - q0)
             held = ((qb <= lo + 1e-9) & (g > 0)) | ((qb >= hi - 1e-9) & (g < 0))
             if held.any():
                 free = (~held).astype(float)
@@ -457,8 +463,8 @@ class GaussNewtonRefiner:
 
     def state(self, q: np.ndarray, q0: np.ndarray, params: np.ndarray, prior: np.ndarray | None = None) -> dict:
         """Poses ``q`` [B, N] (within the limits) evaluated: ``{"q", "H", "g", "cost", "arm"}`` (cost with the
-        prior towards ``q0``, weight ``prior`` per row [B] or the constructor's)."""
+        prior towards ``q0``, weight ``prior`` per row [B], per row and joint [B, N], or the constructor's)."""
         H, g, c, arm = self.evaluate(q, params)
         dq = q - q0
-        mu = self.prior if prior is None else np.asarray(prior, dtype=float)
-        return {"q": q.copy(), "H": H, "g": g, "cost": c + mu * (dq * dq).sum(1), "arm": arm}
+        mu = _per_joint(self.prior if prior is None else prior, q.shape)
+        return {"q": q.copy(), "H": H, "g": g, "cost": c + (mu * dq * dq).sum(1), "arm": arm}
