@@ -585,6 +585,30 @@ def test_the_prior_fades_on_an_arm_far_from_its_decoded_pose(twoarm):
     np.testing.assert_allclose(q_planned, q_flat, atol=1e-12)
 
 
+def test_accel_weight_pulls_boxed_joints_towards_the_constant_velocity_prediction(twoarm):
+    """accel_weight w: a boxed joint's acceleration a = (q − q_prev − v dt) / dt² adds w a² to the frame's
+    cost, so a large w holds the boxed arms at q_prev + v dt; it leaves an unboxed frame alone."""
+    clip = synthesize(1.0, 30.0, seed=6)
+    base = SAGGCNRetargeter(twoarm, checkpoint=False, accel_weight=0)
+    p = base.refiner.pack(make_targets(clip, base.kin))
+    q_dec = np.tile(twoarm.neutral, (2, 1))
+    _, track = base._track_frame(q_dec[0], p[:, 0], None, clip.fps)
+    arm = base._arm_mask
+    v = np.where(arm, 0.05, 0.0)  # moving at 0.05 rad/s: well inside every bound
+    track = {**track, "v": v, "tracked": np.ones(base.kin.n, dtype=bool)}
+    pred = track["q"] + v / clip.fps
+    free = base._track_frame(q_dec[1], p[:, 1], track, clip.fps)[0]
+    stiff = SAGGCNRetargeter(twoarm, checkpoint=False, accel_weight=1e3)._track_frame(q_dec[1], p[:, 1], track,
+                                                                                    clip.fps)[0]
+    assert np.abs(free - pred)[arm].max() > 1e-4            # the loss moves the arms off the prediction
+    np.testing.assert_allclose(stiff[arm], pred[arm], atol=1e-6)
+    unboxed = [r._track_frame(q_dec[1], p[:, 1], track, clip.fps, rate_box="none")[0]
+               for r in (base, SAGGCNRetargeter(twoarm, checkpoint=False, accel_weight=1e3))]
+    np.testing.assert_array_equal(unboxed[0], unboxed[1])
+    with pytest.raises(RetargetError, match="accel_weight: got -1"):
+        SAGGCNRetargeter(twoarm, checkpoint=False, accel_weight=-1)
+
+
 def test_a_cold_start_also_tries_random_arm_poses_judged_by_the_loss_alone(twoarm):
     """cold_restarts: the seeded random arm poses are refined without the prior and each arm takes the row
     whose own terms cost least (the hands stay at the decoded pose); that pose is a third start, refined with

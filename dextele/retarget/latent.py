@@ -72,6 +72,8 @@ DEFAULTS = {
     "escape_mode": "goal",  # gauss-newton: "goal": stay in the box and pull towards that pose (the prior's anchor,
                             # weight goal_prior) while it is better; "jump": take it (the limiter smooths the jump)
     "goal_prior": 10.0,     # gauss-newton, escape_mode "goal": the pull towards that pose [1/rad^2]
+    "accel_weight": 1e-8,   # gauss-newton, rate box: each boxed joint's acceleration a, weighed a^2 [s^4/rad^2] in
+                            # the frame's cost; damps the arm's chatter at high frame rates (0: none)
     "rate_box": "arms",     # gauss-newton: joints kept within one frame's velocity/acceleration reach ("all", "none")
     "offline": "plan",      # gauss-newton, offline: "plan" the clip within the motion limits in the loss's metric,
                             # or "track" it frame by frame in the rate box, as streaming does
@@ -183,6 +185,8 @@ class LatentRetargeter(Retargeter):
             raise RetargetError(f"{self.name}: cold_restarts: got {restarts!r}; expected an integer >= 0")
         if self.cfg["escape_mode"] not in ("goal", "jump"):
             raise RetargetError(f"{self.name}: escape_mode: got {self.cfg['escape_mode']!r}; expected 'goal' or 'jump'")
+        if isinstance(self.cfg["accel_weight"], bool) or not float(self.cfg["accel_weight"]) >= 0:
+            raise RetargetError(f"{self.name}: accel_weight: got {self.cfg['accel_weight']!r}; expected a number >= 0")
         if not float(self.cfg["goal_prior"]) > 0:
             raise RetargetError(f"{self.name}: goal_prior: got {self.cfg['goal_prior']!r}; expected a number > 0")
         if not float(self.cfg["rate_box_scale"]) > 0:
@@ -441,6 +445,14 @@ class LatentRetargeter(Retargeter):
             mu = np.repeat(self._prior_weights(track["q"][None], q_dec), n, 0)
         if goal is not None and boxed.any():  # the boxed rows drift towards the better pose found last frame
             q0[:2], mu[:2] = goal, self.cfg["goal_prior"]
+        kappa = float(self.cfg["accel_weight"]) * float(fps) ** 4  # a = (q − q_prev − v dt) / dt²
+        if kappa > 0 and boxed.any():
+            # the boxed rows' joints also pulled towards the constant-velocity prediction: with the prior, one
+            # quadratic with the weighted mean of both anchors (the escape row is left free)
+            pred = track["q"] + track["v"] / float(fps)
+            m = np.where(boxed, kappa, 0.0)
+            q0[:2] = (mu[:2] * q0[:2] + m * pred) / (mu[:2] + m)
+            mu[:2] = mu[:2] + m
         first = ref.state(starts, q0, pp, mu)
         if self.cfg["gn_starts"] == "best":  # only the better boxed start (and the escape row) refined
             keep = [int(np.argmin(first["cost"][:2]))] + rows[2:]
