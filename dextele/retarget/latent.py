@@ -394,7 +394,9 @@ class LatentRetargeter(Retargeter):
 
         The prior's pull on an arm fades with the previous solution's distance from this frame's decoded pose
         (:meth:`_prior_weights`), unless ``planned``: the frame is planned afterwards (offline ``"plan"``, a
-        lookahead), whose metric fades it. A cold start keeps the constant prior."""
+        lookahead), whose metric fades it. A cold start keeps the constant prior. The boxed rows also weigh each
+        boxed joint's acceleration (``accel_weight``): a pull towards the constant-velocity prediction, which
+        damps the arms' chatter at a high frame rate."""
         ref, p = self.refiner, params.copy()
         if track is None:
             # a cold start from the decoded pose and from the neutral pose (the prior towards the decoded pose
