@@ -628,7 +628,8 @@ def test_a_cold_start_also_tries_random_arm_poses_judged_by_the_loss_alone(twoar
     hands = ~rt._arm_mask
     np.testing.assert_array_equal(task[hands], q_dec[hands])
     rows = np.where(rt._arm_mask, rt._cold_random, q_dec)
-    q_rows, _ = ref.refine(rows, np.repeat(p[:, None], len(rows), 1), rt.cfg["gn_cold_iters"], prior=np.zeros(len(rows)))
+    q_rows, _ = ref.refine(rows, np.repeat(p[:, None], len(rows), 1), rt.cfg["gn_cold_iters"],
+                           prior=np.zeros(len(rows)))
     for side, part in enumerate(("left_arm", "right_arm")):
         only = ref.arm_only(p, side)
         mine = ref.evaluate(task[None], only[:, None])[2][0]

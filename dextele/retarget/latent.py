@@ -73,7 +73,7 @@ DEFAULTS = {
                             # weight goal_prior) while it is better; "jump": take it (the limiter smooths the jump)
     "goal_prior": 10.0,     # gauss-newton, escape_mode "goal": the pull towards that pose [1/rad^2]
     "accel_weight": 1e-8,   # gauss-newton, rate box: each boxed joint's acceleration a, weighed a^2 [s^4/rad^2] in
-                            # the frame's cost; damps the arm's chatter at high frame rates (0: none)
+                            # the frame's cost; damps the arms' chatter at high frame rates (0: none)
     "rate_box": "arms",     # gauss-newton: joints kept within one frame's velocity/acceleration reach ("all", "none")
     "offline": "plan",      # gauss-newton, offline: "plan" the clip within the motion limits in the loss's metric,
                             # or "track" it frame by frame in the rate box, as streaming does

@@ -10,8 +10,8 @@ suffice (docs/retargeting.md has the measurements).
 Per frame the cost is ``Σ_k w_k ‖r_k(q)‖² + Σ_j μ_j (q_j − q_dec,j)²``: the loss terms as residuals ``r_k``
 with the method's weights, per valid side, and a prior ``μ`` towards the decoded pose ``q_dec`` (one weight,
 or one per joint). The prior keeps the network's answer where the loss does not decide: on a redundant arm
-(7-DOF YuMi) it picks, among poses of equal loss, the one next to the network's. Residuals (a missing arm or hand drops its terms; the finger
-terms need the hand points only):
+(7-DOF YuMi) it picks, among poses of equal loss, the one next to the network's. Residuals (a missing arm or
+hand drops its terms; the finger terms need the hand points only):
 
 * ``ee``: ``p_wrist − p̂_wrist``; ``ori``: the nine entries of ``R_hand − R̂_hand``;
 * ``norm``: the arm-plane normal ``n(s, e, w) − n̂``; ``shoulder``: ``p_shoulder − p̂_shoulder``; ``elbow_pos``:
