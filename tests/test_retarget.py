@@ -630,7 +630,7 @@ def test_a_cold_start_also_tries_random_arm_poses_judged_by_the_loss_alone(twoar
     rows = np.where(rt._arm_mask, rt._cold_random, q_dec)
     q_rows, _ = ref.refine(rows, np.repeat(p[:, None], len(rows), 1), rt.cfg["gn_cold_iters"],
                            prior=np.zeros(len(rows)))
-    for side, part in enumerate(("left_arm", "right_arm")):
+    for side in (0, 1):
         only = ref.arm_only(p, side)
         mine = ref.evaluate(task[None], only[:, None])[2][0]
         theirs = ref.evaluate(q_rows, np.repeat(only[:, None], len(rows), 1))[2]
@@ -641,7 +641,7 @@ def test_a_cold_start_also_tries_random_arm_poses_judged_by_the_loss_alone(twoar
         costs.append((float(cost[0]), q[0]))
     q_cold, _ = rt._track_frame(q_dec, p, None, clip.fps)
     np.testing.assert_allclose(q_cold, min(costs, key=lambda c: c[0])[1], atol=1e-9)
-    # the same answer every time, whatever came before
+    # the same answer every time (the random poses are drawn once, seeded)
     q_again, _ = rt._track_frame(q_dec, p, None, clip.fps)
     np.testing.assert_array_equal(q_cold, q_again)
     with pytest.raises(RetargetError, match="cold_restarts: got -1"):
