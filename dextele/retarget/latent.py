@@ -398,25 +398,25 @@ class LatentRetargeter(Retargeter):
         boxed joint's acceleration (``accel_weight``): a pull towards the constant-velocity prediction, which
         damps the arms' chatter at a high frame rate."""
         ref, p = self.refiner, params.copy()
+        tracked = self._tracked_joints(params)
         if track is None:
             # a cold start from the decoded pose and from the neutral pose (the prior towards the decoded pose
             # in both): the network's answer can sit in another branch of the arm than the human's, against a
             # joint limit, and a tracker started there stays there for seconds
             starts = [q_dec, self.robot.neutral] if self.cfg["cold_starts"] == "both" else [q_dec]
-            if len(self._cold_random) and self._tracked_joints(params)[self._arm_mask].any():
+            if len(self._cold_random) and tracked[self._arm_mask].any():
                 starts.append(self._task_start(q_dec, p))
             starts = np.stack(starts)
             q, cost = ref.refine(np.repeat(q_dec[None], len(starts), 0), np.repeat(p[:, None], len(starts), 1),
                                  self.cfg["gn_cold_iters"], q_start=starts)
             k = int(np.argmin(cost))
             # at rest, as the motion limiter assumes of a first command
-            return q[k], {"q": q[k], "v": np.zeros(self.kin.n), "tracked": self._tracked_joints(params),
+            return q[k], {"q": q[k], "v": np.zeros(self.kin.n), "tracked": tracked,
                           "prev": ref.prev_columns(ref.last_arm[k], params)}
         p[ref.prev_slice] = track["prev"]
         p = p[:, None]
         q_dec = q_dec[None]
         lo, hi = ref.lo, ref.hi
-        tracked = self._tracked_joints(params)
         boxed = np.zeros(self.kin.n, dtype=bool)
         rate_box = self.cfg["rate_box"] if rate_box is None else rate_box
         if rate_box != "none":

@@ -443,7 +443,7 @@ class GaussNewtonRefiner:
             if it >= iters and not progress:
                 break
             qb = best["q"]
-            H = best["H"] + lam[:, None, None] * eye + mu[:, :, None] * eye
+            H = best["H"] + (mu + lam[:, None])[:, :, None] * eye
             g = best["g"] + mu * (qb - q0)
             held = ((qb <= lo + 1e-9) & (g > 0)) | ((qb >= hi - 1e-9) & (g < 0))
             if held.any():
