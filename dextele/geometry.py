@@ -72,8 +72,20 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     Returns:
         [..., 3, 3] rotation matrices (NaN for a non-finite or zero quaternion).
     """
-    return _convert(np.asarray(q, dtype=float), 1, (3, 3), lambda x: _rotation().from_quat(x).as_matrix(),
+    return _convert(np.asarray(q, dtype=float), 1, (3, 3), _unit_quat_matrix,
                     valid=lambda x: np.einsum("...i,...i->...", x, x) > 0)
+
+
+def _unit_quat_matrix(q: np.ndarray) -> np.ndarray:
+    """[M, 3, 3] rotation matrices of the non-zero quaternions ``q`` [M, 4] (``x, y, z, w``), normalised here:
+    SciPy's ``Rotation.from_quat(q).as_matrix()`` written out, the same numbers to rounding, a sixth of its time
+    on the two quaternions of a streaming frame (146 -> 25 us; its object costs more than the arithmetic)."""
+    q = q / np.sqrt(np.einsum("...i,...i->...", q, q))[:, None]
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    xx, yy, zz, xy, xz, yz, wx, wy, wz = x * x, y * y, z * z, x * y, x * z, y * z, w * x, w * y, w * z
+    return np.stack([1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
+                     2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+                     2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)], axis=-1).reshape(-1, 3, 3)
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:

@@ -23,6 +23,17 @@ def test_quaternions_are_x_y_z_w():
     assert np.allclose(matrix_to_quat(quat_to_matrix([0, 0, -S, -S])), [0, 0, S, S], atol=1e-15)  # w >= 0
 
 
+def test_quaternion_matrices_match_scipy_and_pinocchio_on_random_quaternions():
+    from scipy.spatial.transform import Rotation
+
+    q = np.random.default_rng(3).normal(size=(200, 4)) * np.random.default_rng(4).uniform(0.1, 10, (200, 1))
+    R = quat_to_matrix(q)
+    assert np.allclose(R, Rotation.from_quat(q).as_matrix(), atol=1e-14)
+    assert np.allclose(R @ np.swapaxes(R, 1, 2), np.eye(3), atol=1e-14) and np.allclose(np.linalg.det(R), 1.0)
+    w, x, y, z = q[7, [3, 0, 1, 2]] / np.linalg.norm(q[7])
+    assert np.allclose(R[7], pin.Quaternion(w, x, y, z).toRotationMatrix(), atol=1e-14)
+
+
 def test_batches_keep_their_shape_and_missing_items_are_nan():
     rng = np.random.default_rng(0)
     q = rng.normal(size=(2, 3, 4))
