@@ -123,6 +123,24 @@ def test_elbow_position_term_is_the_weighted_squared_elbow_distance(setup):
     assert cost[0] == pytest.approx(expected, rel=1e-6)
 
 
+def test_orientation_scale_weighs_each_arms_orientation_term(setup):
+    """``scale_orientation(params, [a, b])``: the left hand's orientation term × a², the right's × b², the
+    other terms unchanged (the residual is scaled); :meth:`pack` gives 1; the input is not modified."""
+    robot, kin, loss, clip, tg = setup
+    ref = GaussNewtonRefiner(loss, kin, SAG_WEIGHTS, prior=0.0)
+    ori = GaussNewtonRefiner(loss, kin, {"ori": SAG_WEIGHTS["ori"]}, prior=0.0)
+    q = _random_q(robot, np.random.default_rng(7))[None]
+    p = ref.pack(tg[2:3])
+    before = p.copy()
+    one = ref.evaluate(q, p)[2][0]
+    left_only, right_only = ori.evaluate(q, ori.arm_only(p, 0))[2][0], ori.evaluate(q, ori.arm_only(p, 1))[2][0]
+    assert left_only > 0 and right_only > 0
+    scaled = ref.evaluate(q, ref.scale_orientation(p, [0.5, 2.0]))[2][0]
+    assert scaled == pytest.approx(one + (0.25 - 1) * left_only + (4 - 1) * right_only, rel=1e-9)
+    np.testing.assert_array_equal(p, before)
+    assert ref.evaluate(q, ref.scale_orientation(p, [1.0, 1.0]))[2][0] == one
+
+
 def test_refine_descends_and_stays_within_limits(setup):
     robot, kin, loss, clip, tg = setup
     ref = GaussNewtonRefiner(loss, kin, SAG_WEIGHTS, prior=0.1)

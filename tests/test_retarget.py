@@ -520,6 +520,44 @@ def test_goal_escape_pulls_the_boxed_rows_towards_the_better_pose(twoarm):
     assert tj["goal"] is None and np.abs(qj - far)[rt._arm_mask].max() > np.abs(q1 - far)[rt._arm_mask].max()
 
 
+def test_after_a_frame_the_box_held_back_orientation_weighs_less(twoarm, monkeypatch):
+    """A frame whose boxed solution costs more than bound_cost × the free one (the robot cannot follow) marks
+    its boxed arms; in the next frame their hand-orientation weight is × bound_ori, in every row. A frame
+    after one that was not held back is refined as with bound_ori = 1."""
+    clip = synthesize(2.0, 30.0, seed=3)
+    half = SAGGCNRetargeter(twoarm, checkpoint=False, bound_ori=0.5)
+    full = SAGGCNRetargeter(twoarm, checkpoint=False, bound_ori=1.0)
+    params = half.refiner.pack(make_targets(clip, half.kin))
+    seen = []
+    refine = half.refiner.refine
+    monkeypatch.setattr(half.refiner, "refine", lambda q0, p, *a, **k: seen.append(p.copy()) or refine(q0, p, *a, **k))
+    scale = half.refiner._layout["ori_scale"]
+    q_dec = np.tile(twoarm.neutral, (clip.T, 1))
+    q, track = half._track_frame(q_dec[0], params[:, 0], None, clip.fps)
+    assert not track.get("bound", np.zeros(2, bool)).any()  # a cold frame holds nothing back
+    arm = half._arm_mask
+    far = q.copy()
+    far[arm] = np.clip(far[arm] + 1.0, twoarm.limits[arm, 0], twoarm.limits[arm, 1])
+    held = {**track, "q": far, "v": np.zeros_like(far)}  # the arms left far from their targets
+    _, t1 = half._track_frame(q_dec[1], params[:, 1], held, clip.fps)
+    assert t1["bound"].all()
+    np.testing.assert_array_equal(seen[-1][scale], 1.0)  # that frame itself: full weight
+    half._track_frame(q_dec[2], params[:, 2], t1, clip.fps)
+    np.testing.assert_array_equal(seen[-1][scale], 0.5)  # the next: every row, both arms
+    one_side = {**t1, "bound": np.array([False, True])}
+    half._track_frame(q_dec[2], params[:, 2], one_side, clip.fps)
+    np.testing.assert_array_equal(seen[-1][scale], [[1.0] * seen[-1].shape[1], [0.5] * seen[-1].shape[1]])
+    free = {**t1, "bound": np.zeros(2, dtype=bool)}
+    a, b = (r._track_frame(q_dec[2], params[:, 2], free, clip.fps)[0] for r in (half, full))
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(seen[-1][scale], 1.0)
+    _, t_free = half._track_frame(q_dec[1], params[:, 1], track, clip.fps)  # near its targets: not held back
+    assert not t_free["bound"].any()
+    for key, value in (("bound_ori", 0), ("bound_cost", 0.5)):
+        with pytest.raises(RetargetError, match=f"{key}: got {value}"):
+            SAGGCNRetargeter(twoarm, checkpoint=False, **{key: value})
+
+
 def test_a_cold_start_also_starts_from_the_neutral_pose(twoarm):
     """A frame with no previous solution (the first, or after a frame with no part) is refined from the decoded
     pose and from the neutral pose, the prior towards the decoded pose in both, and the cheaper result taken

@@ -74,6 +74,9 @@ DEFAULTS = {
     "goal_prior": 10.0,     # gauss-newton, escape_mode "goal": the pull towards that pose [1/rad^2]
     "accel_weight": 1e-8,   # gauss-newton, rate box: each boxed joint's acceleration a, weighed a^2 [s^4/rad^2] in
                             # the frame's cost; damps the arms' chatter at high frame rates (0: none)
+    "bound_ori": 0.5,       # gauss-newton, rate box: the hand-orientation weight x this in a frame after one the
+                            # box held back (the robot cannot follow the person: the wrist's position first)
+    "bound_cost": 1.1,      # gauss-newton, rate box: held back = the boxed solution costs > this x the free one
     "rate_box": "arms",     # gauss-newton: joints kept within one frame's velocity/acceleration reach ("all", "none")
     "offline": "plan",      # gauss-newton, offline: "plan" the clip within the motion limits in the loss's metric,
                             # or "track" it frame by frame in the rate box, as streaming does
@@ -187,6 +190,10 @@ class LatentRetargeter(Retargeter):
             raise RetargetError(f"{self.name}: escape_mode: got {self.cfg['escape_mode']!r}; expected 'goal' or 'jump'")
         if isinstance(self.cfg["accel_weight"], bool) or not float(self.cfg["accel_weight"]) >= 0:
             raise RetargetError(f"{self.name}: accel_weight: got {self.cfg['accel_weight']!r}; expected a number >= 0")
+        if isinstance(self.cfg["bound_ori"], bool) or not float(self.cfg["bound_ori"]) > 0:
+            raise RetargetError(f"{self.name}: bound_ori: got {self.cfg['bound_ori']!r}; expected a number > 0")
+        if isinstance(self.cfg["bound_cost"], bool) or not float(self.cfg["bound_cost"]) >= 1:
+            raise RetargetError(f"{self.name}: bound_cost: got {self.cfg['bound_cost']!r}; expected a number >= 1")
         if not float(self.cfg["goal_prior"]) > 0:
             raise RetargetError(f"{self.name}: goal_prior: got {self.cfg['goal_prior']!r}; expected a number > 0")
         if not float(self.cfg["rate_box_scale"]) > 0:
@@ -396,7 +403,11 @@ class LatentRetargeter(Retargeter):
         (:meth:`_prior_weights`), unless ``planned``: the frame is planned afterwards (offline ``"plan"``, a
         lookahead), whose metric fades it. A cold start keeps the constant prior. The boxed rows also weigh each
         boxed joint's acceleration (``accel_weight``): a pull towards the constant-velocity prediction, which
-        damps the arms' chatter at a high frame rate."""
+        damps the arms' chatter at a high frame rate. A frame the box held back (its boxed solution costs more
+        than ``bound_cost`` × the free one: the person moves faster than the robot's arms can) weighs the hand
+        orientation of its boxed arms × ``bound_ori`` in the next frame, in every row (not where a plan follows:
+        the plan's metric keeps the full weight): the lagging arm spends
+        its rate budget on the wrist's position first (docs/retargeting.md, "When the arms cannot follow")."""
         ref, p = self.refiner, params.copy()
         tracked = self._tracked_joints(params)
         if track is None:
@@ -414,6 +425,9 @@ class LatentRetargeter(Retargeter):
             return q[k], {"q": q[k], "v": np.zeros(self.kin.n), "tracked": tracked,
                           "prev": ref.prev_columns(ref.last_arm[k], params)}
         p[ref.prev_slice] = track["prev"]
+        bound = track.get("bound")
+        if bound is not None and bound.any() and float(self.cfg["bound_ori"]) != 1.0 and not planned:
+            p = ref.scale_orientation(p, np.where(bound, float(self.cfg["bound_ori"]), 1.0))
         p = p[:, None]
         q_dec = q_dec[None]
         lo, hi = ref.lo, ref.hi
@@ -472,7 +486,11 @@ class LatentRetargeter(Retargeter):
                 k, boxed = len(q) - 1, np.zeros_like(boxed)
         arm = ref.last_arm[k]
         v = np.where(boxed, (q[k] - track["q"]) * float(fps), 0.0)  # a free joint: at rest, as after a hold
-        return q[k], {"q": q[k], "v": v, "tracked": tracked, "prev": ref.prev_columns(arm, params), "goal": goal}
+        # the box held the arms back: the boxed solution costs more than bound_cost x the free one
+        held_back = escape > 0 and boxed.any() and cost[k] > float(self.cfg["bound_cost"]) * cost[-1]
+        bound = np.array([held_back and boxed[self.slices[part]].any() for part in ("left_arm", "right_arm")])
+        return q[k], {"q": q[k], "v": v, "tracked": tracked, "prev": ref.prev_columns(arm, params), "goal": goal,
+                      "bound": bound}
 
     def _task_start(self, q_dec: np.ndarray, params: np.ndarray) -> np.ndarray:
         """[N]: a cold start found as :class:`~dextele.retarget.ik.IKRetargeter` finds its own. The seeded random

@@ -174,7 +174,7 @@ class GaussNewtonRefiner:
         q = ca.SX.sym("q", self.n)
         # parameters of one frame, in the order of :meth:`pack`; the previous frame's entries come last
         sizes = {"arm": 18, "arm_valid": 2, "hand_rot": 18, "finger_dir": 6 * F, "finger_angle": 2 * F,
-                 "finger_valid": 2, "prev_arm": 12, "prev_hat": 12, "prev_valid": 2}
+                 "finger_valid": 2, "ori_scale": 2, "prev_arm": 12, "prev_hat": 12, "prev_valid": 2}
         ends = np.cumsum(list(sizes.values()))
         self._layout = {name: slice(int(e) - size, int(e)) for (name, size), e in zip(sizes.items(), ends)}
         self.prev_slice = slice(self._layout["prev_arm"].start, int(ends[-1]))  # the previous frame's entries
@@ -210,7 +210,7 @@ class GaussNewtonRefiner:
                 res.append(sq["ee"] * av * (wr - tgt[2]))
             if sq["ori"]:
                 Rt = ca.reshape(P["hand_rot"][s * 9:(s + 1) * 9], 3, 3).T  # row-major target
-                res.append(sq["ori"] * av * ca.reshape(R_h - Rt, 9, 1))
+                res.append(sq["ori"] * av * P["ori_scale"][s] * ca.reshape(R_h - Rt, 9, 1))
             if sq["norm"]:
                 res.append(sq["norm"] * av * (_plane_normal(ca, sh, el, wr) - _plane_normal(ca, *tgt)))
             if sq["shoulder"]:
@@ -355,8 +355,15 @@ class GaussNewtonRefiner:
             return (x.detach().double().numpy() if hasattr(x, "detach") else np.asarray(x, float)).reshape(B, -1)
 
         cols = [f(tg.arm), f(tg.arm_valid), f(tg.hand_rot), f(tg.finger_dir), f(tg.finger_angle),
-                f(tg.finger_valid), np.zeros((B, self.prev_slice.stop - self.prev_slice.start))]
+                f(tg.finger_valid), np.ones((B, 2)), np.zeros((B, self.prev_slice.stop - self.prev_slice.start))]
         return np.concatenate(cols, axis=1).T
+
+    def scale_orientation(self, params: np.ndarray, scale) -> np.ndarray:
+        """A copy of the parameter vectors ``params`` [P] or [P, B] with each arm's hand-orientation weight ×
+        ``scale`` [2] (left, right; :meth:`pack` gives 1)."""
+        out = np.array(params, dtype=float, copy=True)
+        out[self._layout["ori_scale"]] = np.asarray(scale, dtype=float).reshape((2,) + (1,) * (out.ndim - 1))
+        return out
 
     def part_valid(self, params: np.ndarray) -> dict[str, np.ndarray]:
         """Which parts frames have, from their parameter vectors [P] or columns [P, T]: ``{"left_arm",
