@@ -406,8 +406,8 @@ class LatentRetargeter(Retargeter):
         damps the arms' chatter at a high frame rate. A frame the box held back (its boxed solution costs more
         than ``bound_cost`` × the free one: the person moves faster than the robot's arms can) weighs the hand
         orientation of its boxed arms × ``bound_ori`` in the next frame, in every row (not where a plan follows:
-        the plan's metric keeps the full weight): the lagging arm spends
-        its rate budget on the wrist's position first (docs/retargeting.md, "When the arms cannot follow")."""
+        the plan's metric keeps the full weight): the lagging arm spends its rate budget on the wrist's
+        position first (docs/retargeting.md, "When the arms cannot follow")."""
         ref, p = self.refiner, params.copy()
         tracked = self._tracked_joints(params)
         if track is None:
@@ -425,9 +425,9 @@ class LatentRetargeter(Retargeter):
             return q[k], {"q": q[k], "v": np.zeros(self.kin.n), "tracked": tracked,
                           "prev": ref.prev_columns(ref.last_arm[k], params)}
         p[ref.prev_slice] = track["prev"]
-        bound = track.get("bound")
-        if bound is not None and bound.any() and float(self.cfg["bound_ori"]) != 1.0 and not planned:
-            p = ref.scale_orientation(p, np.where(bound, float(self.cfg["bound_ori"]), 1.0))
+        lagging = track.get("bound")  # the arms the box held back in the previous frame
+        if lagging is not None and lagging.any() and float(self.cfg["bound_ori"]) != 1.0 and not planned:
+            p = ref.scale_orientation(p, np.where(lagging, float(self.cfg["bound_ori"]), 1.0))
         p = p[:, None]
         q_dec = q_dec[None]
         lo, hi = ref.lo, ref.hi

@@ -13,7 +13,8 @@ or one per joint). The prior keeps the network's answer where the loss does not 
 (7-DOF YuMi) it picks, among poses of equal loss, the one next to the network's. Residuals (a missing arm or
 hand drops its terms; the finger terms need the hand points only):
 
-* ``ee``: ``p_wrist − p̂_wrist``; ``ori``: the nine entries of ``R_hand − R̂_hand``;
+* ``ee``: ``p_wrist − p̂_wrist``; ``ori``: the nine entries of ``R_hand − R̂_hand``, × a per-arm scale
+  that is a parameter of the frame (:meth:`GaussNewtonRefiner.scale_orientation`; 1 by default);
 * ``norm``: the arm-plane normal ``n(s, e, w) − n̂``; ``shoulder``: ``p_shoulder − p̂_shoulder``; ``elbow_pos``:
   ``p_elbow − p̂_elbow`` (the metric's third point; not a training-loss term); ``elbow``: the upper-arm
   direction ``(e − s)/‖e − s‖`` against the human's (zero weight unless given);
