@@ -181,19 +181,17 @@ class LatentRetargeter(Retargeter):
         if self.cfg["cold_starts"] not in ("both", "decoded"):
             raise RetargetError(f"{self.name}: cold_starts: got {self.cfg['cold_starts']!r}; expected 'both' or "
                                 f"'decoded'")
-        if isinstance(self.cfg["prior_scale"], bool) or not float(self.cfg["prior_scale"]) >= 0:
-            raise RetargetError(f"{self.name}: prior_scale: got {self.cfg['prior_scale']!r}; expected a number >= 0")
         restarts = self.cfg["cold_restarts"]
         if isinstance(restarts, bool) or not isinstance(restarts, int) or restarts < 0:
             raise RetargetError(f"{self.name}: cold_restarts: got {restarts!r}; expected an integer >= 0")
         if self.cfg["escape_mode"] not in ("goal", "jump"):
             raise RetargetError(f"{self.name}: escape_mode: got {self.cfg['escape_mode']!r}; expected 'goal' or 'jump'")
-        if isinstance(self.cfg["accel_weight"], bool) or not float(self.cfg["accel_weight"]) >= 0:
-            raise RetargetError(f"{self.name}: accel_weight: got {self.cfg['accel_weight']!r}; expected a number >= 0")
-        if isinstance(self.cfg["bound_ori"], bool) or not float(self.cfg["bound_ori"]) > 0:
-            raise RetargetError(f"{self.name}: bound_ori: got {self.cfg['bound_ori']!r}; expected a number > 0")
-        if isinstance(self.cfg["bound_cost"], bool) or not float(self.cfg["bound_cost"]) >= 1:
-            raise RetargetError(f"{self.name}: bound_cost: got {self.cfg['bound_cost']!r}; expected a number >= 1")
+        # numbers with a lower bound (">": strictly above it); a bool is not a number here
+        for key, low, op in (("prior_scale", 0, ">="), ("accel_weight", 0, ">="), ("bound_ori", 0, ">"),
+                             ("bound_cost", 1, ">=")):
+            value = self.cfg[key]
+            if isinstance(value, bool) or not (float(value) > low if op == ">" else float(value) >= low):
+                raise RetargetError(f"{self.name}: {key}: got {value!r}; expected a number {op} {low}")
         if not float(self.cfg["goal_prior"]) > 0:
             raise RetargetError(f"{self.name}: goal_prior: got {self.cfg['goal_prior']!r}; expected a number > 0")
         if not float(self.cfg["rate_box_scale"]) > 0:
