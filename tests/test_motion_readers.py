@@ -181,6 +181,72 @@ def test_bvh_reader(tmp_path):
     np.testing.assert_allclose(R[:, 0], [0, 0, -1], atol=1e-9)
 
 
+def _mirror(name: str) -> str:
+    """The right arm's name of a left arm joint (``Left`` -> ``Right``, a trailing ``_l`` -> ``_r``)."""
+    return name[:-2] + "_r" if name.endswith("_l") else name.replace("Left", "Right")
+
+
+def _chain_bvh(path, arm: list[tuple[str, float]], prefix: str = ""):
+    """A one-frame T-pose BVH: a chest 40 cm above the hips and two mirrored arm chains ``[(left name,
+    length along x [cm]), ...]`` (:func:`_mirror` names the right one), every channel 0."""
+    lines, depth = ["HIERARCHY", "ROOT Hips", "{", " OFFSET 0 0 0",
+                    " CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation",
+                    " JOINT Chest", " {", "  OFFSET 0 40 0", "  CHANNELS 3 Zrotation Xrotation Yrotation"], 2
+    for sign in (1, -1):
+        for name, length in arm:
+            pad = " " * depth
+            lines += [f"{pad}JOINT {prefix}{name if sign > 0 else _mirror(name)}", pad + "{",
+                      f"{pad} OFFSET {sign * length} 0 0", f"{pad} CHANNELS 3 Zrotation Xrotation Yrotation"]
+            depth += 1
+        pad = " " * depth
+        lines += [pad + "End Site", pad + "{", f"{pad} OFFSET {sign * 18} 0 0", pad + "}"]
+        for _ in arm:
+            depth -= 1
+            lines.append(" " * depth + "}")
+    lines += [" }", "}", "MOTION", "Frames: 1", "Frame Time: 0.01"]
+    path.write_text("\n".join(lines) + "\n" + " ".join(["0"] * (6 + 3 * (1 + 2 * len(arm)))) + "\n")
+
+
+@pytest.mark.parametrize("arm, prefix, names", [
+    # Mixamo: LeftShoulder is the clavicle above LeftArm; a twist joint between shoulder and elbow
+    ([("LeftShoulder", 8), ("LeftArm", 12), ("LeftArmRoll", 15), ("LeftForeArm", 15), ("LeftHand", 25)],
+     "mixamorig:", ["LeftArm", "LeftForeArm", "LeftHand"]),
+    # Xsens MVN: LeftShoulder (clavicle), LeftUpperArm, LeftForeArm, LeftHand
+    ([("LeftShoulder", 8), ("LeftUpperArm", 12), ("LeftForeArm", 30), ("LeftHand", 25)], "",
+     ["LeftUpperArm", "LeftForeArm", "LeftHand"]),
+    # a collar above a joint named LeftShoulder: that one is the shoulder
+    ([("LeftCollar", 8), ("LeftShoulder", 12), ("LeftElbow", 30), ("LeftWrist", 25)], "",
+     ["LeftShoulder", "LeftElbow", "LeftWrist"]),
+    # Unreal style: the side at the end, lower case
+    ([("clavicle_l", 8), ("upperarm_l", 12), ("lowerarm_l", 30), ("hand_l", 25)], "",
+     ["upperarm_l", "lowerarm_l", "hand_l"]),
+])
+def test_bvh_shoulder_is_the_joint_above_the_elbow(tmp_path, arm, prefix, names):
+    path = tmp_path / "arm.bvh"
+    _chain_bvh(path, arm, prefix)
+    m = read_bvh(path)
+    assert m.meta["joints"]["left"] == [prefix + n for n in names]
+    assert m.meta["joints"]["right"] == [prefix + _mirror(n) for n in names]
+    reach = dict(zip([n for n, _ in arm], np.cumsum([length for _, length in arm]) / 100))  # from the chest [m]
+    # torso frame: origin at the shoulders' midpoint, y towards the left shoulder; a T-pose arm lies along y
+    np.testing.assert_allclose(m.left_arm_pos[0], [[0, reach[n], 0] for n in names], atol=1e-9)
+    np.testing.assert_allclose(m.right_arm_pos[0], -m.left_arm_pos[0], atol=1e-9)
+
+
+def test_bvh_arm_joint_errors(tmp_path):
+    path = tmp_path / "a.bvh"
+    _chain_bvh(path, [("LeftArm", 12), ("LeftKnee", 30), ("LeftHand", 25)])
+    with pytest.raises(MotionError, match=r"a.bvh: left elbow joint: none of leftelbow, leftforearm, .*joints: Hips"):
+        read_bvh(path)
+    # a wrist name exists, but not below the elbow
+    _chain_bvh(path, [("LeftHand", 12), ("LeftForeArm", 30), ("LeftFinger", 25)])
+    with pytest.raises(MotionError, match=r"a.bvh: left shoulder joint: none of .* above LeftForeArm"):
+        read_bvh(path)
+    _chain_bvh(path, [("LeftArm", 12), ("LeftForeArm", 30), ("LeftFinger", 25)])
+    with pytest.raises(MotionError, match=r"a.bvh: left wrist joint: none of leftwrist, lefthand, .* below LeftForeArm"):
+        read_bvh(path)
+
+
 def test_hand_joints_and_dispatch(tmp_path):
     ref = synthesize(1, 30, seed=2)
     cam = (ref.right_hand_pos - ref.right_hand_pos[:1, :1]) @ TORSO_TO_MP.T

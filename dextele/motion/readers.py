@@ -293,14 +293,56 @@ def mediapipe_to_motion(d: Mapping[str, np.ndarray], source: str, max_gap: int =
 # --------------------------------------------------------------------------------------------------
 # BVH
 # --------------------------------------------------------------------------------------------------
-BVH_ARM_NAMES = {"left": ("LeftShoulder", "LeftElbow", "LeftWrist"),
-                 "right": ("RightShoulder", "RightElbow", "RightWrist")}
-_BVH_ALIASES = {"LeftShoulder": ("LeftShoulder", "LeftArm", "LeftUpperArm", "l_shoulder"),
-                "LeftElbow": ("LeftElbow", "LeftForeArm", "LeftLowerArm", "l_elbow"),
-                "LeftWrist": ("LeftWrist", "LeftHand", "l_wrist"),
-                "RightShoulder": ("RightShoulder", "RightArm", "RightUpperArm", "r_shoulder"),
-                "RightElbow": ("RightElbow", "RightForeArm", "RightLowerArm", "r_elbow"),
-                "RightWrist": ("RightWrist", "RightHand", "r_wrist")}
+#: joint names of each arm point (compared without case and without a ``namespace:`` prefix such as Mixamo's
+#: ``mixamorig:``); ``{side}``/``{s}`` stand for Left/Right and l/r
+_BVH_ALIASES = {"shoulder": ("{side}Shoulder", "{side}Arm", "{side}UpperArm", "{s}_shoulder", "upperarm_{s}"),
+                "elbow": ("{side}Elbow", "{side}ForeArm", "{side}LowerArm", "{s}_elbow", "lowerarm_{s}",
+                          "forearm_{s}"),
+                "wrist": ("{side}Wrist", "{side}Hand", "{s}_wrist", "hand_{s}")}
+
+
+def _bvh_arm_joints(names: list[str], parents: list[int], path: Path) -> dict[str, list[int]]:
+    """Indices of each side's shoulder, elbow and wrist joints in a BVH hierarchy.
+
+    The elbow is the first of its names found; the shoulder is the nearest joint above the elbow with a
+    shoulder name, the wrist the nearest below it with a wrist name. Names alone are ambiguous: in Mixamo,
+    CMU and Xsens MVN skeletons ``LeftShoulder`` is the clavicle, above ``LeftArm``/``LeftUpperArm``, whose
+    joint is the shoulder; in others (``LeftCollar`` → ``LeftShoulder``) it is the shoulder itself. A twist
+    joint between (``LeftArmRoll``) is skipped."""
+    key = [n.rsplit(":", 1)[-1].lower() for n in names]
+
+    def chain(j: int, up: bool) -> list[int]:  # the joints above j, nearest first; or below it, breadth first
+        if up:
+            out = []
+            while parents[j] >= 0:
+                j = parents[j]
+                out.append(j)
+            return out
+        out, level = [], [j]
+        while level:
+            level = [c for c in range(len(names)) if parents[c] in level]
+            out += level
+        return out
+
+    joints = {}
+    for side in SIDES:
+        alias = {point: [a.format(side=side.capitalize(), s=side[0]).lower() for a in options]
+                 for point, options in _BVH_ALIASES.items()}
+        elbows = [key.index(a) for a in alias["elbow"] if a in key]
+        if not elbows:
+            raise MotionError(f"{path}: {side} elbow joint: none of {', '.join(alias['elbow'])} in the hierarchy; "
+                              f"joints: {', '.join(names)}")
+        elbow = elbows[0]
+        found = []
+        for point, up in (("shoulder", True), ("wrist", False)):
+            near = [j for j in chain(elbow, up) if key[j] in alias[point]]
+            if not near:
+                raise MotionError(f"{path}: {side} {point} joint: none of {', '.join(alias[point])} "
+                                  f"{'above' if up else 'below'} {names[elbow]} in the hierarchy; joints: "
+                                  f"{', '.join(names)}")
+            found.append(near[0])
+        joints[side] = [found[0], elbow, found[1]]
+    return joints
 
 
 def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y",
@@ -310,8 +352,11 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y",
     The skeleton's rest pose is assumed to be a T-pose with the palms down and the source axes with
     ``up_axis`` up; the torso frame per frame: y = left shoulder − right shoulder, z = the source up
     (orthogonalised), origin at the shoulder midpoint. The hand orientation comes from the wrist joint's
-    rotation (rest: fingers along the arm, palm down). Joint names: Xsens/Mixamo style (``LeftShoulder`` or
-    ``LeftArm``, ``LeftElbow``/``LeftForeArm``, ``LeftWrist``/``LeftHand``).
+    rotation (rest: fingers along the arm, palm down). Joint names (:func:`_bvh_arm_joints`): Xsens, Mixamo
+    (``mixamorig:`` or any ``namespace:`` prefix), CMU, Unreal or SMPL style: ``LeftArm``/``LeftUpperArm``/
+    ``LeftShoulder``/``upperarm_l``/``L_Shoulder``, ``LeftForeArm``/``LeftElbow``/``lowerarm_l``/``L_Elbow``,
+    ``LeftHand``/``LeftWrist``/``hand_l``/``L_Wrist``, any case; where ``LeftShoulder`` is the clavicle above
+    ``LeftArm``, the shoulder is ``LeftArm``.
 
     ``axes`` (``--axes``) replaces ``up_axis``: the joint positions and rotations are re-expressed in DexTele's
     axes (:mod:`dextele.motion.axes`) and z is up. As the torso faces where the shoulders say, only the up axis
@@ -332,16 +377,10 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y",
     check_coordinates(pos, str(path), "joint positions")
     if axes is not None:
         pos, rot, up_axis = points_to_torso_axes(pos, axes), rotations_to_torso_axes(rot, axes), "z"
-    idx = {}
-    for key, aliases in _BVH_ALIASES.items():
-        found = [names.index(a) for a in aliases if a in names]
-        if not found:
-            raise MotionError(f"{path}: joint {key}: not in the hierarchy (tried {', '.join(aliases)}); "
-                              f"joints: {', '.join(names)}")
-        idx[key] = found[0]
+    joints = _bvh_arm_joints(names, parents, path)
     up = np.zeros(3)
     up["xyz".index(up_axis)] = 1.0
-    ls, rs = pos[:, idx["LeftShoulder"]], pos[:, idx["RightShoulder"]]
+    ls, rs = pos[:, joints["left"][0]], pos[:, joints["right"][0]]
     R = _torso_rotation(ls, rs, np.broadcast_to(up, ls.shape))
     mid = (ls + rs) / 2
     left_b = unit_vector(np.median(ls - rs, axis=0))  # the source's "left" at rest
@@ -349,15 +388,15 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y",
     arm, hand, R_hand = {}, {}, {}
     T = len(pos)
     for side in SIDES:
-        ids = [idx[n] for n in BVH_ARM_NAMES[side]]
+        ids = joints[side]
         arm[side] = _to_torso(pos[:, ids], mid, R)
         along = left_b if side == "left" else -left_b  # fingers point away from the body at rest
         z_rest = -up if side == "left" else up  # left hand z palmar (down), right hand z dorsal (up)
         R_rest = np.stack([along, fwd_b, z_rest], axis=-1)
-        R_world_hand = rot[:, idx[BVH_ARM_NAMES[side][2]]] @ R_rest
+        R_world_hand = rot[:, ids[2]] @ R_rest
         R_hand[side] = np.einsum("tji,tjk->tik", R, R_world_hand)
         hand[side] = np.full((T, 21, 3), np.nan)
-    meta = {"source": "bvh", "file": str(path), "unit_m": unit, "joints": {s: list(BVH_ARM_NAMES[s]) for s in SIDES},
+    meta = {"source": "bvh", "file": str(path), "unit_m": unit, "joints": {s: [names[j] for j in joints[s]] for s in SIDES},
             "up": up_axis if axes is None else f"axes {axes_text(axes)}"}
     return _assemble(fps, meta, arm, hand, R_hand)
 
