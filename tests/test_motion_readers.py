@@ -186,17 +186,19 @@ def _mirror(name: str) -> str:
     return name[:-2] + "_r" if name.endswith("_l") else name.replace("Left", "Right")
 
 
-def _chain_bvh(path, arm: list[tuple[str, float]], prefix: str = ""):
-    """A one-frame T-pose BVH: a chest 40 cm above the hips and two mirrored arm chains ``[(left name,
-    length along x [cm]), ...]`` (:func:`_mirror` names the right one), every channel 0."""
+def _chain_bvh(path, arm: list, prefix: str = "", root: tuple = (0,) * 6):
+    """A one-frame BVH: a chest 40 cm above the hips and two arm chains mirrored in x, ``[(left name, length
+    along x [cm] or an offset [x, y, z]), ...]`` (:func:`_mirror` names the right one); the root's channels
+    ``root`` (x, y, z position, then z, x, y rotation [deg]), every other channel 0 (the rest pose)."""
     lines, depth = ["HIERARCHY", "ROOT Hips", "{", " OFFSET 0 0 0",
                     " CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation",
                     " JOINT Chest", " {", "  OFFSET 0 40 0", "  CHANNELS 3 Zrotation Xrotation Yrotation"], 2
     for sign in (1, -1):
-        for name, length in arm:
+        for name, offset in arm:
+            x, y, z = (offset, 0, 0) if np.isscalar(offset) else offset
             pad = " " * depth
             lines += [f"{pad}JOINT {prefix}{name if sign > 0 else _mirror(name)}", pad + "{",
-                      f"{pad} OFFSET {sign * length} 0 0", f"{pad} CHANNELS 3 Zrotation Xrotation Yrotation"]
+                      f"{pad} OFFSET {sign * x} {y} {z}", f"{pad} CHANNELS 3 Zrotation Xrotation Yrotation"]
             depth += 1
         pad = " " * depth
         lines += [pad + "End Site", pad + "{", f"{pad} OFFSET {sign * 18} 0 0", pad + "}"]
@@ -204,7 +206,8 @@ def _chain_bvh(path, arm: list[tuple[str, float]], prefix: str = ""):
             depth -= 1
             lines.append(" " * depth + "}")
     lines += [" }", "}", "MOTION", "Frames: 1", "Frame Time: 0.01"]
-    path.write_text("\n".join(lines) + "\n" + " ".join(["0"] * (6 + 3 * (1 + 2 * len(arm)))) + "\n")
+    values = [str(v) for v in root] + ["0"] * (3 * (1 + 2 * len(arm)))
+    path.write_text("\n".join(lines) + "\n" + " ".join(values) + "\n")
 
 
 @pytest.mark.parametrize("arm, prefix, names", [
@@ -231,6 +234,28 @@ def test_bvh_shoulder_is_the_joint_above_the_elbow(tmp_path, arm, prefix, names)
     # torso frame: origin at the shoulders' midpoint, y towards the left shoulder; a T-pose arm lies along y
     np.testing.assert_allclose(m.left_arm_pos[0], [[0, reach[n], 0] for n in names], atol=1e-9)
     np.testing.assert_allclose(m.right_arm_pos[0], -m.left_arm_pos[0], atol=1e-9)
+
+
+def test_bvh_hand_frame_from_the_rest_pose(tmp_path):
+    path = tmp_path / "arm.bvh"
+    t_pose = [("LeftArm", 12), ("LeftForeArm", 30), ("LeftHand", 25)]
+    _chain_bvh(path, t_pose)
+    R_t = quat_to_matrix(read_bvh(path).left_arm_quat[0, 2])
+    np.testing.assert_allclose(R_t, np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1]]).T, atol=1e-9)  # palm down
+    # the person turned 90 degrees about the up axis: the same hand frame in the torso frame
+    _chain_bvh(path, t_pose, root=(0, 0, 0, 0, 0, 90))
+    np.testing.assert_allclose(quat_to_matrix(read_bvh(path).left_arm_quat[0, 2]), R_t, atol=1e-9)
+    # an A-pose rest (the arms 45 degrees down), at rest: the fingers continue the forearm, down and out, and
+    # the palm faces the body and down
+    c = np.sqrt(0.5)
+    _chain_bvh(path, [("LeftArm", 12), ("LeftForeArm", [30 * c, -30 * c, 0]), ("LeftHand", [25 * c, -25 * c, 0])])
+    m = read_bvh(path)
+    R = quat_to_matrix(m.left_arm_quat[0, 2])
+    forearm = m.left_arm_pos[0, 2] - m.left_arm_pos[0, 1]
+    np.testing.assert_allclose(R[:, 0], forearm / np.linalg.norm(forearm), atol=1e-9)
+    np.testing.assert_allclose(R[:, 0], [0, c, -c], atol=1e-9)  # torso frame: y left, z up
+    np.testing.assert_allclose(R[:, 2], [0, -c, -c], atol=1e-9)  # palmar: towards the body and down
+    np.testing.assert_allclose(R[:, 1], [1, 0, 0], atol=1e-9)  # the index side forward, as in the T-pose
 
 
 def test_bvh_arm_joint_errors(tmp_path):

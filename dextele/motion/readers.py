@@ -349,10 +349,11 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y",
              axes: np.ndarray | None = None) -> Motion:
     """Read arm joints from a BVH file (hands missing).
 
-    The skeleton's rest pose is assumed to be a T-pose with the palms down and the source axes with
-    ``up_axis`` up; the torso frame per frame: y = left shoulder − right shoulder, z = the source up
-    (orthogonalised), origin at the shoulder midpoint. The hand orientation comes from the wrist joint's
-    rotation (rest: fingers along the arm, palm down). Joint names (:func:`_bvh_arm_joints`): Xsens, Mixamo
+    The source axes have ``up_axis`` up; the torso frame per frame: y = left shoulder − right shoulder, z =
+    the source up (orthogonalised), origin at the shoulder midpoint. The hand orientation comes from the
+    wrist joint's rotation and the skeleton's rest pose (every channel 0): at rest the fingers continue the
+    forearm and the palm faces down as far as the arm allows (:func:`_bvh_rest_hand`: palms down in a
+    T-pose, towards the body in an A-pose), whichever way the person faces in the frames. Joint names (:func:`_bvh_arm_joints`): Xsens, Mixamo
     (``mixamorig:`` or any ``namespace:`` prefix), CMU, Unreal or SMPL style: ``LeftArm``/``LeftUpperArm``/
     ``LeftShoulder``/``upperarm_l``/``L_Shoulder``, ``LeftForeArm``/``LeftElbow``/``lowerarm_l``/``L_Elbow``,
     ``LeftHand``/``LeftWrist``/``hand_l``/``L_Wrist``, any case; where ``LeftShoulder`` is the clavicle above
@@ -383,22 +384,38 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y",
     ls, rs = pos[:, joints["left"][0]], pos[:, joints["right"][0]]
     R = _torso_rotation(ls, rs, np.broadcast_to(up, ls.shape))
     mid = (ls + rs) / 2
-    left_b = unit_vector(np.median(ls - rs, axis=0))  # the source's "left" at rest
-    fwd_b = np.cross(left_b, up)
+    # the rest pose (every channel 0), in whose axes the joints' local frames lie
+    rest = _bvh_fk(parents, offsets, channels, np.zeros((1, motion.shape[1])))[0][0]
+    if axes is not None:
+        rest = points_to_torso_axes(rest, axes)
     arm, hand, R_hand = {}, {}, {}
     T = len(pos)
     for side in SIDES:
         ids = joints[side]
         arm[side] = _to_torso(pos[:, ids], mid, R)
-        along = left_b if side == "left" else -left_b  # fingers point away from the body at rest
-        z_rest = -up if side == "left" else up  # left hand z palmar (down), right hand z dorsal (up)
-        R_rest = np.stack([along, fwd_b, z_rest], axis=-1)
-        R_world_hand = rot[:, ids[2]] @ R_rest
+        R_world_hand = rot[:, ids[2]] @ _bvh_rest_hand(rest, joints, side, up)
         R_hand[side] = np.einsum("tji,tjk->tik", R, R_world_hand)
         hand[side] = np.full((T, 21, 3), np.nan)
     meta = {"source": "bvh", "file": str(path), "unit_m": unit, "joints": {s: [names[j] for j in joints[s]] for s in SIDES},
             "up": up_axis if axes is None else f"axes {axes_text(axes)}"}
     return _assemble(fps, meta, arm, hand, R_hand)
+
+
+def _bvh_rest_hand(rest: np.ndarray, joints: dict, side: str, up: np.ndarray) -> np.ndarray:
+    """[3, 3] the hand frame in the rest pose's axes (the wrist joint's local frame): x along the rest forearm
+    (the fingers continue it), z the source's down (left hand: palmar) or up (right hand: dorsal) made
+    orthogonal to it. A T-pose rest gives the palms down; an A-pose rest, palms towards the body. A forearm
+    of zero length, or along the up axis, at rest falls back to a T-pose's: x away from the body along the
+    shoulders."""
+    z = -up if side == "left" else up
+    x = rest[joints[side][2]] - rest[joints[side][1]]
+    n = np.linalg.norm(x)
+    z_perp = z - (z @ x) * x / n ** 2 if n > 0 else z
+    if n == 0 or np.linalg.norm(z_perp) < 0.1:
+        x = rest[joints[side][0]] - rest[joints["right" if side == "left" else "left"][0]]
+        x, z_perp = x - (x @ up) * up, z
+    x, z = unit_vector(x), unit_vector(z_perp)
+    return np.stack([x, np.cross(z, x), z], axis=-1)
 
 
 def _parse_bvh(path: Path):
