@@ -101,6 +101,17 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
                     lambda x: _rotation().from_matrix(x).as_quat(canonical=True))
 
 
+def canonical_quat(q: np.ndarray) -> np.ndarray:
+    """The same rotations as quaternions ``q`` [..., 4] (``x, y, z, w``) with the sign :func:`matrix_to_quat`
+    gives (SciPy's canonical form): ``w > 0``, or where ``w = 0`` the first non-zero of ``x, y, z`` positive.
+    ``q`` and ``−q`` are one rotation; a consumer of the numbers themselves (a network's input) needs one of
+    them. NaN stays NaN."""
+    q = np.asarray(q, dtype=float)
+    order = q[..., [3, 0, 1, 2]]
+    first = np.take_along_axis(order, np.argmax(order != 0, axis=-1)[..., None], axis=-1)
+    return np.where(first < 0, -q, q)
+
+
 def axis_angle_to_matrix(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotations about unit axes.
 

@@ -8,7 +8,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from dextele.geometry import (axis_angle_to_matrix, matrix_to_quat, matrix_to_rpy, quat_angle, quat_to_matrix,
+from dextele.geometry import (axis_angle_to_matrix, canonical_quat, matrix_to_quat, matrix_to_rpy, quat_angle, quat_to_matrix,
                               rot_x, rot_y, rot_z, rotation_angle, rpy_to_matrix)
 
 S = np.sqrt(0.5)
@@ -113,3 +113,18 @@ def test_cross_is_numpys_to_the_bit():
     assert np.array_equal(cross(a, b), np.cross(a, b))
     assert np.array_equal(cross(b[0], b[1]), np.cross(b[0], b[1]))
     np.testing.assert_array_equal(cross(np.eye(3)[0], np.eye(3)[1]), [0.0, 0.0, 1.0])  # x × y = z
+
+
+def test_canonical_quaternions_have_the_sign_matrix_to_quat_gives():
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(500, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    c = canonical_quat(q)
+    np.testing.assert_allclose(c, matrix_to_quat(quat_to_matrix(q)), atol=1e-12)
+    np.testing.assert_array_equal(canonical_quat(-q), c)
+    assert (c[:, 3] > 0).all()
+    # w = 0: the first non-zero of x, y, z positive; NaN stays NaN; the shape is kept
+    edge = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -0.6, 0.0], [-0.6, 0.8, 0.0, 0.0], [np.nan] * 4])
+    out = canonical_quat(edge.reshape(2, 2, 4)).reshape(4, 4)
+    np.testing.assert_array_equal(out[:3], [[0, 1, 0, 0], [0, 0, 0.6, 0], [0.6, -0.8, 0, 0]])
+    assert np.isnan(out[3]).all()

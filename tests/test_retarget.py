@@ -281,6 +281,25 @@ def test_streaming_is_the_offline_tracking_path(twoarm, tiny_ckpt, clip):
     np.testing.assert_allclose(rt.step(clip.frame(0)), stream[0])  # a reset starts cold again
 
 
+def test_a_quaternions_sign_does_not_change_the_commands(twoarm, tiny_ckpt, clip):
+    """q and -q are one rotation (a valid motion file may hold either): the network sees one sign
+    (canonical_quat), so offline and streaming commands are the same to the bit, here with every other frame's
+    quaternions negated."""
+    import dataclasses
+
+    path, _ = tiny_ckpt
+    sign = np.where(np.arange(clip.T) % 2, -1.0, 1.0)[:, None, None]
+    flipped = dataclasses.replace(clip, left_arm_quat=clip.left_arm_quat * sign,
+                                  right_arm_quat=clip.right_arm_quat * sign)
+    assert not np.array_equal(flipped.left_arm_quat, clip.left_arm_quat)
+    rt = SAGGCNRetargeter(twoarm, checkpoint=path)
+    np.testing.assert_array_equal(rt.retarget(flipped), rt.retarget(clip))
+    frames = range(8)
+    ref = [rt.step(clip.frame(t)) for t in frames]
+    rt.reset()
+    np.testing.assert_array_equal([rt.step(flipped.frame(t)) for t in frames], ref)
+
+
 def test_warm_up_traces_the_network_and_leaves_no_streaming_state(twoarm, tiny_ckpt, clip):
     """warm_up (what the live loop calls before its source starts) does the first step's one-time set-up, the
     network's trace, and the stream that follows is the one without it, to the bit; through the limiter too."""

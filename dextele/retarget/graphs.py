@@ -9,7 +9,8 @@ Human side (the encoder's input), per frame:
 * the **fused graph** (layer 3): all 48 nodes, the edges above plus each arm's wrist to its hand's wrist.
 
 Node features ``h = [p̄, q]`` [7]: the position normalised by its graph's centroid ``c_k`` and RMS scale
-``s_k`` of frame ``k`` (``p̄ = (p − c_k) / s_k``), plus a quaternion (xyzw). Arm nodes carry the
+``s_k`` of frame ``k`` (``p̄ = (p − c_k) / s_k``), plus a quaternion (xyzw, in the one sign of
+:func:`~dextele.geometry.canonical_quat`: ``q`` and ``−q`` are one rotation, and the network sees one). Arm nodes carry the
 orientation of their segment (upper arm, forearm, hand); hand nodes carry the hand orientation and their
 normalised positions are expressed in the hand frame (so finger features do not depend on where the hand
 points; the orientation itself is in ``q``). Edge features are ``e_ij = p̄_j − p̄_i``. A missing part
@@ -28,7 +29,7 @@ import numpy as np
 import pinocchio as pin
 import torch
 
-from dextele.geometry import quat_to_matrix
+from dextele.geometry import canonical_quat, quat_to_matrix
 from dextele.motion.normalise import normalise
 from dextele.robot.schema import FINGERS, SIDES
 
@@ -99,7 +100,7 @@ def human_graphs(motion) -> HumanGraphs:
     """
     T = motion.T
     arm_pos = np.concatenate([motion.left_arm_pos, motion.right_arm_pos], axis=1).astype(float)  # [T, 6, 3]
-    arm_quat = np.concatenate([motion.left_arm_quat, motion.right_arm_quat], axis=1).astype(float)  # [T, 6, 4]
+    arm_quat = canonical_quat(np.concatenate([motion.left_arm_quat, motion.right_arm_quat], axis=1))  # [T, 6, 4]
     arm_ok = np.isfinite(arm_pos).all(axis=(1, 2)) & np.isfinite(arm_quat).all(axis=(1, 2))
     side_ok = [np.isfinite(getattr(motion, f"{s}_arm_pos")).all(axis=(1, 2)) for s in SIDES]
     arm_feat = np.zeros((T, N_ARM_NODES, NODE_DIM))
@@ -116,7 +117,7 @@ def human_graphs(motion) -> HumanGraphs:
 
     hand_feat = np.zeros((T, 2, 21, NODE_DIM))  # left hand's nodes, then the right's
     pts = np.stack([motion.left_hand_pos, motion.right_hand_pos], axis=1).astype(float)  # [T, 2, 21, 3]
-    quat = np.stack([motion.left_arm_quat[:, 2], motion.right_arm_quat[:, 2]], axis=1).astype(float)  # [T, 2, 4]
+    quat = canonical_quat(np.stack([motion.left_arm_quat[:, 2], motion.right_arm_quat[:, 2]], axis=1))  # [T, 2, 4]
     hand_ok = np.isfinite(pts).all(axis=(2, 3)) & np.isfinite(quat).all(axis=2)  # [T, 2]
     if hand_ok.any():  # both hands at once
         R = quat_to_matrix(quat[hand_ok])  # [h, 3, 3] hand -> torso
