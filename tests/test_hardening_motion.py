@@ -540,9 +540,11 @@ def test_one_line_from_the_executable(tmp_path):
     for path in cases:
         proc = subprocess.run([DEXTELE, "motion", "info", str(path)], capture_output=True, text=True, timeout=60)
         assert_refused(proc.returncode, proc.stdout + proc.stderr, path)
-    flat = write_v1(tmp_path / "flat.npz", left_hand_pos=np.zeros((4, 21, 3)))  # all points coincide
+    # all points coincide: no measurement (a zero fill), refused in one line, no library warning
+    flat = write_v1(tmp_path / "flat.npz", left_hand_pos=np.zeros((4, 21, 3)))
     proc = subprocess.run([DEXTELE, "motion", "info", str(flat)], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    assert_refused(proc.returncode, proc.stdout + proc.stderr, flat)
+    assert "left_hand_pos: frame 0: its points' largest distance from the wrist is 0 m" in proc.stderr
 
 
 # --------------------------------------------------------------------------------------------------

@@ -91,6 +91,24 @@ def test_partial_nan_and_inf_are_refused(tmp_path):
         load_motion(_write(tmp_path / "b.npz", right_arm_pos=pos))
 
 
+def test_parts_whose_points_coincide_are_refused(tmp_path):
+    """A zero fill is no measurement: an arm with a segment, or a hand with a spread, under 1 mm is refused in
+    one line (a missing part is a frame of NaN); just above it is accepted."""
+    arm = _arrays()["left_arm_pos"]
+    arm[1, 2] = arm[1, 1] + [0.0005, 0, 0]  # the wrist 0.5 mm from the elbow
+    with pytest.raises(MotionError, match=r"a.npz: left_arm_pos: frame 1: its shorter segment \(shoulder-elbow, "
+                                          r"elbow-wrist\) is 0.0005 m; expected at least 0.001 m"):
+        load_motion(_write(tmp_path / "a.npz", left_arm_pos=arm))
+    hand = _arrays()["right_hand_pos"]
+    hand[3] = hand[3, :1]  # all 21 points at the wrist
+    with pytest.raises(MotionError, match=r"b.npz: right_hand_pos: frame 3: its points' largest distance from "
+                                          r"the wrist is 0 m; expected at least 0.001 m"):
+        load_motion(_write(tmp_path / "b.npz", right_hand_pos=hand))
+    hand[3, 1:] += 0.0011  # a tiny hand, but a hand
+    hand[2] = np.nan  # and a missing frame is not checked
+    load_motion(_write(tmp_path / "c.npz", right_hand_pos=hand))
+
+
 def test_arm_pos_and_quat_missing_together(tmp_path):
     pos = _arrays()["left_arm_pos"]
     pos[0] = np.nan

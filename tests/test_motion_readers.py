@@ -272,6 +272,21 @@ def test_bvh_arm_joint_errors(tmp_path):
         read_bvh(path)
 
 
+def test_readers_make_a_zero_filled_frame_missing(tmp_path):
+    """Trackers write zeros for "not detected": such a frame (points that coincide) is missing, like a NaN
+    frame, not a hand folded into one point (the format refuses that)."""
+    ref = synthesize(1, 30, seed=2)
+    cam = (ref.right_hand_pos - ref.right_hand_pos[:1, :1]) @ TORSO_TO_MP.T
+    cam[5] = 0.0
+    cam[9] = cam[9, :1]  # all points at the wrist
+    m = motion_from_hand_joints(cam, 30, "right")
+    nan = cam.copy()
+    nan[[5, 9]] = np.nan
+    expected = motion_from_hand_joints(nan, 30, "right")
+    np.testing.assert_array_equal(m.right_hand_pos, expected.right_hand_pos)
+    assert m.meta["conditioning"] == expected.meta["conditioning"]
+
+
 def test_hand_joints_and_dispatch(tmp_path):
     ref = synthesize(1, 30, seed=2)
     cam = (ref.right_hand_pos - ref.right_hand_pos[:1, :1]) @ TORSO_TO_MP.T

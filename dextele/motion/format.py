@@ -3,7 +3,7 @@
 Units are metres; positions are in the torso frame (origin at the midpoint of the shoulders, x forward out
 of the chest, y to the person's left, z up); quaternions are ``x, y, z, w``. A part-frame that is entirely
 NaN (e.g. ``left_hand_pos[t]``) marks that part as missing in that frame; any other non-finite value is an
-error. The segment frames behind ``*_arm_quat`` are defined in ``docs/frames.md``.
+error, and so is a present part whose points coincide (:func:`check_extent`). The segment frames behind ``*_arm_quat`` are defined in ``docs/frames.md``.
 """
 
 from __future__ import annotations
@@ -35,6 +35,9 @@ FPS_RANGE = (1e-3, 1e4)
 #: a position coordinate further than this from the torso origin [m] is rejected (no body is that big;
 #: such values come from wrong units or corrupt files, and make solvers fail)
 MAX_COORDINATE_M = 1e3
+#: a present arm segment (shoulder-elbow, elbow-wrist) or hand (its points' spread about the wrist) shorter
+#: than this [m] is rejected: its points coincide (a human forearm is ~0.25 m, a hand ~0.18 m)
+MIN_EXTENT_M = 1e-3
 _SHAPE_TEXT = {(3, 3): "[T, 3, 3]", (3, 4): "[T, 3, 4]", (21, 3): "[T, 21, 3]"}
 
 
@@ -189,6 +192,8 @@ def validate_arrays(data: dict, source: str) -> None:
             t = int(np.argmax(partial))
             raise MotionError(f"{source}: {key}: frame {t} is partly NaN; expected finite values or a whole "
                               f"frame of NaN (an explicit missing frame)")
+        if key.endswith("_pos"):
+            check_extent(arr, ~whole, source, key)
         if key.endswith("_quat"):
             with np.errstate(over="ignore"):  # a huge component is a bad norm (inf), not a warning
                 norms = np.linalg.norm(arr[~whole], axis=-1)
@@ -205,6 +210,46 @@ def validate_arrays(data: dict, source: str) -> None:
             raise MotionError(f"{source}: {side}_arm_quat: frame {t} is "
                               f"{'missing' if quat_missing[t] else 'present'} but {side}_arm_pos is not; "
                               f"expected an arm's positions and orientations to be missing together")
+
+
+def part_extent(points: np.ndarray) -> np.ndarray:
+    """[T] the size of a part in each frame [m]: an arm's ([T, 3, 3]) shorter segment (shoulder–elbow,
+    elbow–wrist), a hand's ([T, 21, 3]) largest distance of a point from the wrist; NaN in a missing frame.
+    Below :data:`MIN_EXTENT_M` the points coincide: no measurement."""
+    p = np.asarray(points, dtype=float)
+    if p.shape[1] == 3:
+        return np.linalg.norm(np.diff(p, axis=1), axis=-1).min(axis=1)
+    return np.linalg.norm(p - p[:, :1], axis=-1).max(axis=1)
+
+
+def check_extent(points: np.ndarray, present: np.ndarray, source: str, key: str) -> None:
+    """Refuse a present part smaller than :data:`MIN_EXTENT_M` (:func:`part_extent`): points that coincide are
+    no measurement (a tracker's zero fill for "not detected", a placeholder), yet they would be retargeted,
+    into an arbitrary arm pose or a closed fist. A part not seen in a frame is a frame of NaN (the readers
+    turn a source's coinciding points into that).
+
+    Args:
+        points: [T, 3, 3] arm or [T, 21, 3] hand positions [m].
+        present: [T] bool, the frames to check (not NaN).
+        source: File name (or ``"Motion"``) that the message starts with.
+        key: The field, for the message.
+
+    Raises:
+        MotionError: one line naming the frame and the extent.
+    """
+    p = np.asarray(points, dtype=float)[present]
+    if not len(p):
+        return
+    extent = part_extent(p)
+    short = extent < MIN_EXTENT_M
+    if short.any():
+        i = int(np.argmax(short))
+        t = int(np.flatnonzero(present)[i])
+        what = ("its shorter segment (shoulder-elbow, elbow-wrist)" if p.shape[1] == 3 else
+                "its points' largest distance from the wrist")
+        raise MotionError(f"{source}: {key}: frame {t}: {what} is {extent[i]:.3g} m; expected at least "
+                          f"{MIN_EXTENT_M:g} m (points that coincide are no measurement; a part not seen in a "
+                          f"frame is a whole frame of NaN)")
 
 
 def check_coordinates(points: np.ndarray, source: str, key: str) -> None:

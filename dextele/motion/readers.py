@@ -22,7 +22,7 @@ from dextele.io import (NUMPY_BUFFER_GLOBALS, DisallowedGlobal, max_input_bytes,
 from dextele.geometry import quat_to_matrix, rot_x, rot_y, rot_z
 from dextele.motion.axes import axes_text, is_left_handed, parse_axes, points_to_torso_axes, rotations_to_torso_axes
 from dextele.motion.conditioning import condition_motion, fill_gaps as _fill_gaps
-from dextele.motion.format import FPS_RANGE, SIDES, Motion, check_coordinates
+from dextele.motion.format import FPS_RANGE, MIN_EXTENT_M, SIDES, Motion, check_coordinates, part_extent
 from dextele.motion.skeleton import arm_quats, hand_frames, unit as unit_vector
 
 #: where hand-only inputs put the wrist in the torso frame [m] (in front of the chest, below the shoulders)
@@ -42,17 +42,25 @@ def _to_torso(points: np.ndarray, origin: np.ndarray, R_src_torso: np.ndarray) -
     return np.einsum("tji,tpj->tpi", R_src_torso, points - origin[:, None])
 
 
+def _coincide(points: np.ndarray) -> np.ndarray:
+    """[T] bool: frames of a part [T, K, 3] whose points coincide (:func:`~dextele.motion.format.part_extent`
+    below ``MIN_EXTENT_M``: a source's zero fill for "not detected"), which the readers make missing."""
+    with np.errstate(invalid="ignore"):
+        return part_extent(points) < MIN_EXTENT_M
+
+
 def _assemble(fps: float, meta: dict, arm: dict, hand: dict, R_hand: dict | None = None,
               view_axis: np.ndarray | None = None, condition: bool = True) -> Motion:
-    """Build a Motion: quats from points, whole-frame NaN where anything of a part is missing, then conditioned
+    """Build a Motion: quats from points, whole-frame NaN where anything of a part is missing or its points
+    coincide (a zero fill), then conditioned
     (:func:`~dextele.motion.conditioning.condition_motion`; ``view_axis`` [T, 3]: the camera's in the torso
     frame, where known; ``condition=False``: not, for a caller that conditions frame by frame itself)."""
     fields = {}
     for side in SIDES:
         a = np.asarray(arm[side], dtype=float).copy()
         h = np.asarray(hand[side], dtype=float).copy()
-        a[~np.isfinite(a).all(axis=(1, 2))] = np.nan
-        h[~np.isfinite(h).all(axis=(1, 2))] = np.nan
+        a[~np.isfinite(a).all(axis=(1, 2)) | _coincide(a)] = np.nan
+        h[~np.isfinite(h).all(axis=(1, 2)) | _coincide(h)] = np.nan
         Rh = hand_frames(h)
         if R_hand is not None and R_hand.get(side) is not None:
             missing = ~np.isfinite(Rh).all(axis=(1, 2))
@@ -521,7 +529,7 @@ def motion_from_hand_joints(joints: np.ndarray, fps: float, side: str = "right",
     The arms are missing. The hand keeps its motion relative to its first valid wrist position, rotated into
     torso axes by ``R_torso_src`` (default :data:`CAMERA_TO_TORSO`, camera-facing capture), and is placed
     with that first wrist at :data:`NOMINAL_WRIST`. The other hand is missing. Frames with any non-finite
-    point are missing.
+    point, or whose points coincide (a zero fill for "not detected"), are missing.
 
     Args:
         joints: [T, 21, 3] points [m].
@@ -547,7 +555,8 @@ def hands_only_motion(hands: dict[str, np.ndarray], fps: float, R_torso_src: np.
     The hands keep their motion relative to an anchor: the mean of each given hand's first valid wrist,
     which is placed at the mean of those hands' :data:`NOMINAL_WRIST` (one hand: its first wrist at its
     nominal wrist; two hands: their distance and relative pose are kept). Points are rotated into torso axes
-    by ``R_torso_src``. A hand not in ``hands`` is missing, and so is any frame with a non-finite point.
+    by ``R_torso_src``. A hand not in ``hands`` is missing, and so is any frame with a non-finite point or
+    whose points coincide.
 
     Args:
         hands: ``{side: [T, 21, 3]}`` points [m] in MediaPipe order, same T.
@@ -561,7 +570,7 @@ def hands_only_motion(hands: dict[str, np.ndarray], fps: float, R_torso_src: np.
     clean, starts, nominal, fields = {}, [], [], {}
     for side, j in hands.items():
         j = np.asarray(j, dtype=float).copy()
-        j[~np.isfinite(j).all(axis=(1, 2))] = np.nan
+        j[~np.isfinite(j).all(axis=(1, 2)) | _coincide(j)] = np.nan
         ok = np.flatnonzero(np.isfinite(j).all(axis=(1, 2)))
         if len(ok) == 0:
             raise MotionError(f"{source}: {side} hand joints: no finite frame; expected at least one")
