@@ -237,23 +237,35 @@ def robots_hand_frame(name, robot_paths, as_json) -> None:
     index knuckle; the robot's knuckles are its fingers' base links. Paste the printed values into
     robot.yaml when the current ones disagree.
     """
+    from dextele.errors import DescriptorError
     from dextele.geometry import matrix_to_rpy, rotation_angle
     from dextele.robot import load_robot
     from dextele.robot.kinematics import estimate_hand_rotation, kinematics_of
 
     robot = load_robot(name, robot_paths)
     kin = kinematics_of(robot)
-    rows = {}
+    rows, errors = {}, {}
     for side in ("left", "right"):
-        R = estimate_hand_rotation(kin, side)
+        try:
+            R = estimate_hand_rotation(kin, side)
+        except DescriptorError as exc:  # this hand has too few fingers: the other one may still be estimated
+            errors[side] = str(exc)
+            continue
         current = robot.descriptor.arms[side].R_wrist_hand
         rows[side] = {"hand_rotation_rpy": [round(v, 6) for v in matrix_to_rpy(R)],
                       "current": list(robot.descriptor.arms[side].hand_rotation_rpy),
                       "difference_rad": float(rotation_angle(current, R))}
+    if not rows:  # neither hand: the one-line error of the first
+        raise DescriptorError(errors["left"])
     if as_json:
-        echo_json({"robot": robot.name, "arms": rows})
+        echo_json({"robot": robot.name, "arms": rows | {side: {"error": e} for side, e in errors.items()}})
         return
-    for side, row in rows.items():
+    for side in ("left", "right"):
+        if side in errors:
+            click.echo(f"arms.{side}.hand_rotation_rpy: not estimated: {errors[side]}; set it by hand "
+                       f"(docs/adding-a-robot.md, step 3)")
+            continue
+        row = rows[side]
         click.echo(f"arms.{side}.hand_rotation_rpy: {row['hand_rotation_rpy']}  (robot.yaml has {row['current']}, "
                    f"{row['difference_rad']:.4f} rad away)")
 

@@ -185,6 +185,31 @@ def test_hand_frame_of_a_thumb_and_two_finger_hand(tmp_path, keep):
         assert angle < 0.08, (keep, side, angle)
 
 
+def test_hand_frame_command_gives_the_hand_it_can(tmp_path):
+    """One hand with thumb and index only (no hand frame from its knuckles), the other whole: the whole one's
+    value is printed and the other says why it has none; exit 0."""
+    import json
+    import re
+    import shutil
+    import subprocess
+    import sys
+
+    src = Path(get_registry().get("robot", "yumi").value)
+    folder = tmp_path / "yumi_r2"
+    shutil.copytree(src, folder)
+    text = (folder / "robot.yaml").read_text()
+    text = "\n".join(line for line in text.splitlines() if not re.match(r"\s+(middle|ring|pinky): {base: R_", line))
+    (folder / "robot.yaml").write_text(text)
+    cmd = [sys.executable, "-m", "dextele.cli", "robots", "hand-frame", str(folder)]
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    left, right = out.stdout.splitlines()
+    assert left.startswith("arms.left.hand_rotation_rpy: [") and "rad away" in left
+    assert right.startswith("arms.right.hand_rotation_rpy: not estimated: ") and "found thumb, index" in right
+    data = json.loads(subprocess.run(cmd + ["--json"], capture_output=True, text=True, check=True).stdout)
+    assert len(data["arms"]["left"]["hand_rotation_rpy"]) == 3 and "found thumb, index" in data["arms"]["right"]["error"]
+
+
 def test_pinocchio_fk_of_chosen_frames_without_gradient(twoarm):
     from dextele.robot.kinematics import PinocchioFK
 
