@@ -659,6 +659,18 @@ def test_bad_training_settings(tmp_path, option):
     assert option[0] in out and not (tmp_path / "m.pt").exists()
 
 
+def test_training_data_without_a_present_arm_or_hand_is_refused(tmp_path):
+    """A clip with every part missing leaves only the collision term: it was trained on with "loss 0.00 ->
+    0.00" and a checkpoint written. Now refused, naming the files, nothing written."""
+    missing = {k: np.full_like(v, np.nan) for k, v in _arrays(12).items()}
+    a, b = write_v1(tmp_path / "a.npz", **missing), write_v1(tmp_path / "b.npz", **missing)
+    code, out = run("train", "--robot", "yumi", "--data", a, "--data", b, "-o", tmp_path / "m.pt", "--quiet",
+                    "--window", "4", "--epochs", "1", "--steps-per-epoch", "1")
+    assert_refused(code, out, f"{a},{b}")
+    assert "no frame has a present arm or hand to train on" in out, out
+    assert not (tmp_path / "m.pt").exists()
+
+
 def test_deep_trajectory_metrics_are_refused(tmp_path):
     """Trajectory files embed JSON too (``metrics``); it goes through the same depth check."""
     from dextele.trajectory import Trajectory, TrajectoryError, load_trajectory

@@ -22,25 +22,39 @@ from tqdm import tqdm
 from dextele.errors import CheckpointError, InputError, MotionError
 from dextele.retarget.checkpoint import FORMAT, kinematic_hash, load_checkpoint, save_checkpoint
 from dextele.retarget.graphs import HumanGraphs, human_graphs
-from dextele.retarget.losses import Targets, make_targets, weighted_total
+from dextele.retarget.losses import Targets, make_targets, robot_fingers, weighted_total
 from dextele.robot.kinematics import kinematics_of
 
 
 class Corpus:
-    """Encoder inputs and loss targets of a set of clips, concatenated, with the valid window starts."""
+    """Encoder inputs and loss targets of a set of clips, concatenated, with the valid window starts.
 
-    def __init__(self, motions, kin, window: int):
-        graphs, targets, starts, offset = [], [], [], 0
+    ``source`` names the data in the errors (the CLI passes the files). A corpus is refused when no clip
+    fills a window, and when no frame of the clips that do has a present arm (or, for a robot with
+    fingers, a present hand): every pose and finger term is masked there, only the collision term is left,
+    so training would report a loss of 0 and write a checkpoint that learnt nothing from the data.
+    """
+
+    def __init__(self, motions, kin, window: int, source: str = "training data"):
+        graphs, targets, starts, offset, usable = [], [], [], 0, []
+        fingers = bool(robot_fingers(kin.robot))
         for m in motions:
             graphs.append(human_graphs(m))
             targets.append(make_targets(m, kin))
             if m.T >= window:
                 starts.append(torch.arange(offset, offset + m.T - window + 1))
+                tg = targets[-1]
+                present = tg.arm_valid.any() or (fingers and bool((tg.finger_valid | tg.hand_valid).any()))
+                usable.append(bool(present))
             offset += m.T
         if not starts:
             longest = max((m.T for m in motions), default=0)
-            raise MotionError(f"training data: every clip is shorter than the window (longest {longest} frames, "
+            raise MotionError(f"{source}: every clip is shorter than the window (longest {longest} frames, "
                               f"window {window}); expected a clip of at least {window} frames or a smaller --window")
+        if not any(usable):
+            part = "arm or hand" if fingers else "arm"
+            raise MotionError(f"{source}: no frame has a present {part} to train on ({len(usable)} clip(s) of at "
+                              f"least {window} frames, all missing it); expected motion with a tracked {part}")
         self.graphs = HumanGraphs(torch.cat([g.arm for g in graphs]), torch.cat([g.hand for g in graphs]),
                                   torch.cat([g.valid for g in graphs]))
         self.targets = Targets.cat(targets)
@@ -83,7 +97,8 @@ def train(robot, method, motions, out: Path, epochs: int = 20, seed: int = 0, lr
         The final checkpoint dictionary.
 
     Raises:
-        InputError: a setting out of range, or no clip as long as ``window``.
+        InputError: a setting out of range, no clip as long as ``window``, or no present arm or hand in
+            the clips that are (see :class:`Corpus`).
     """
     sizes = {"epochs": epochs, "window": window, "batch": batch, "hidden": hidden, "latent": latent,
              "steps-per-epoch": 1 if max_steps_per_epoch is None else max_steps_per_epoch}
@@ -120,7 +135,7 @@ def train(robot, method, motions, out: Path, epochs: int = 20, seed: int = 0, lr
             raise CheckpointError(f"{encoder_from}: config: {donor['config']}; expected {config} to share the encoder")
         encoder.load_state_dict(donor["encoder"])
 
-    corpus = Corpus(motions, kin, window)
+    corpus = Corpus(motions, kin, window, data_label or "training data")
     n_steps = math.ceil(len(corpus.starts) / batch)
     if max_steps_per_epoch:
         n_steps = min(n_steps, max_steps_per_epoch)
