@@ -1,6 +1,7 @@
 """``dextele retarget`` / ``train`` / ``eval`` end to end on the twoarm fixture (tiny settings)."""
 
 import json
+import shlex
 
 import numpy as np
 import pytest
@@ -67,6 +68,19 @@ def test_retarget_refuses_checkpoint_of_another_robot(motion_file, tmp_path, cap
     assert code == 2
     assert "checkpoint is for 'yumi'; expected one for 'twoarm'" in err and len(err.strip().splitlines()) == 1
     assert not traj.exists()
+    # The hint is a command that runs: a robot loaded from a folder is named by its folder (its name alone,
+    # 'twoarm', is no registered robot), a registered one by its name.
+    hint = err.split("train one with: ", 1)[1].rstrip(")\n")
+    assert hint == f"dextele train --robot-path {twoarm_dir.resolve()} -o CKPT", err
+    ckpt = tmp_path / "tw.pt"
+    args = [str(ckpt) if a == "CKPT" else a for a in shlex.split(hint)[1:]]
+    code, out, err = run([*args, "--synth-seconds", "5", "--epochs", "1", "--steps-per-epoch", "1", "--hidden", "8",
+                          "--latent", "4", "--batch", "2", "--window", "4", "--quiet"], capsys)
+    assert code == 0 and ckpt.is_file(), err
+    from dextele.retarget.checkpoint import train_command
+
+    assert train_command(load_robot("yumi")) == "dextele train --robot yumi -o CKPT"
+    assert train_command(load_robot("yumi"), "nlo") == "dextele train --robot yumi --method nlo -o CKPT"
 
 
 def test_retarget_unknown_method_exits_2(twoarm_dir, motion_file, tmp_path, capsys):

@@ -52,6 +52,28 @@ def save_checkpoint(path, state: dict) -> None:
         torch.save(state, tmp)
 
 
+def train_command(robot, method: str | None = None) -> str:
+    """The ``dextele train`` command that trains a checkpoint for ``robot`` (the hint of a mismatch).
+
+    ``--robot NAME`` only when the name is registered for this very robot.yaml (built in, a plugin, or
+    ``DEXTELE_ROBOT_PATH``); a robot loaded from a folder is named by that folder (``--robot-path DIR``),
+    since its name alone is unknown to a plain ``dextele train``. ``--method`` when not the default.
+    """
+    import shlex
+
+    from dextele.errors import PluginError
+    from dextele.plugins import default, get_registry
+
+    try:
+        info = get_registry().get("robot", robot.name)
+        registered = Path(info.value).expanduser().resolve() in (robot.folder, robot.yaml_path)
+    except PluginError:
+        registered = False
+    where = f"--robot {shlex.quote(robot.name)}" if registered else f"--robot-path {shlex.quote(str(robot.folder))}"
+    how = f" --method {method}" if method is not None and method != default("retarget_method") else ""
+    return f"dextele train {where}{how} -o CKPT"
+
+
 def load_checkpoint(path, kin=None, method: str | None = None) -> dict:
     """Read a checkpoint and check that it fits.
 
@@ -84,9 +106,9 @@ def load_checkpoint(path, kin=None, method: str | None = None) -> dict:
         name, h = kin.robot.name, kinematic_hash(kin)
         if state.get("robot") != name:
             raise CheckpointError(f"{path}: robot: checkpoint is for {state.get('robot')!r}; expected one for "
-                                  f"{name!r} (train one with: dextele train --robot {name} -o CKPT)")
+                                  f"{name!r} (train one with: {train_command(kin.robot, method)})")
         if state.get("robot_hash") != h:
             raise CheckpointError(f"{path}: robot_hash: {str(state.get('robot_hash'))[:12]} does not match the "
                                   f"kinematics of {name!r} ({h[:12]}); the robot changed since training, "
-                                  f"retrain with: dextele train --robot {name} -o CKPT")
+                                  f"retrain with: {train_command(kin.robot, method)}")
     return state
