@@ -104,6 +104,8 @@ def test_validate_json(tmp_path):
 
 
 # ---- robot.yaml: named classes ------------------------------------------------------------------------
+MOVABLE = ("l_sh_pitch, l_sh_roll, l_el_pitch, l_wr_yaw, r_sh_pitch, r_sh_roll, r_el_pitch, r_wr_yaw, l_thumb_j1, "
+           "l_index_j1, r_thumb_j1, r_index_j1, ... (4 more)")  # the first 12 actuated or mimic joints
 NEUTRAL = "limits:"  # robot.yaml's `neutral:` goes just before its `limits:`
 YAML_CASES = {
     "nan neutral": ((NEUTRAL, "neutral: {l_sh_pitch: .nan}\nlimits:"),
@@ -140,6 +142,15 @@ YAML_CASES = {
         "hands.left.mimic: mimic joint 'l_thumb_j2' = 3 * 'l_thumb_j1' + 0 reaches [0, 4.5] over the range [0, 1.5] "
         "of 'l_thumb_j1', outside its own limits [0, 2] in twoarm.urdf; expected a coupling that stays within them "
         "(or tighter limits for 'l_thumb_j1')"),
+    # one sentence each: the value, what was expected, a did-you-mean when there is one, the names once
+    "rate limit of an unknown joint": (
+        (NEUTRAL, "max_velocity: {joints: {l_sh_pich: 2.0}}\nlimits:"),
+        "max_velocity.joints.l_sh_pich: 'l_sh_pich' matches no actuated or mimic joint; expected one of their names "
+        "or a pattern matching one; did you mean 'l_sh_pitch', 'r_sh_pitch', 'l_el_pitch'? available: " + MOVABLE),
+    "rate limit pattern matching nothing": (
+        (NEUTRAL, "max_acceleration: {joints: {'*_zz*': 2.0}}\nlimits:"),
+        "max_acceleration.joints.*_zz*: '*_zz*' matches no actuated or mimic joint; expected one of their names "
+        "or a pattern matching one; available: " + MOVABLE),
     "nested too deeply": (("limits:", "extra: " + "[" * 5000 + "]" * 5000 + "\nlimits:"),
                           "line 26: not valid YAML: exceeded maximum nesting depth"),
 }

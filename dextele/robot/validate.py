@@ -246,5 +246,5 @@ def _check_rate_limits(fail, d: RobotDescriptor, info: UrdfInfo) -> None:
         for name in getattr(d, key).joints:
             if name in movable or any(fnmatch.fnmatchcase(j, name) for j in movable):
                 continue
-            fail(f"{key}.joints.{name}", f"{name!r} matches no actuated or mimic joint; available: "
-                                         f"{choices(name, movable)}")
+            fail(f"{key}.joints.{name}", f"{name!r} matches no actuated or mimic joint; expected one of their "
+                                         f"names or a pattern matching one; {choices(name, movable)}")
