@@ -151,6 +151,20 @@ YAML_CASES = {
         (NEUTRAL, "max_acceleration: {joints: {'*_zz*': 2.0}}\nlimits:"),
         "max_acceleration.joints.*_zz*: '*_zz*' matches no actuated or mimic joint; expected one of their names "
         "or a pattern matching one; available: " + MOVABLE),
+    # each link exists, but the arm is folded: shoulder, elbow and wrist must come in this order down one chain
+    "shoulder and elbow frames swapped": (
+        ("frames: {shoulder: l_shoulder, elbow: l_elbow,", "frames: {shoulder: l_elbow, elbow: l_shoulder,"),
+        "arms.left.frames.shoulder: 'l_elbow' is below the elbow frame 'l_shoulder' in twoarm.urdf; expected a "
+        "link above it (the shoulder, elbow and wrist frames in this order down the arm's chain)"),
+    "elbow frame on the wrist": (
+        ("elbow: l_elbow, wrist: l_wrist", "elbow: l_wrist, wrist: l_wrist"),
+        "arms.left.frames.elbow: 'l_wrist' is also the wrist frame; expected a link above it (the shoulder, "
+        "elbow and wrist frames in this order down the arm's chain)"),
+    "shoulder frame on the other arm": (
+        ("frames: {shoulder: l_shoulder,", "frames: {shoulder: r_shoulder,"),
+        "arms.left.frames.shoulder: 'r_shoulder' is not above the elbow frame 'l_elbow' in twoarm.urdf (another "
+        "branch); expected a link above it (the shoulder, elbow and wrist frames in this order down the arm's "
+        "chain)"),
     "nested too deeply": (("limits:", "extra: " + "[" * 5000 + "]" * 5000 + "\nlimits:"),
                           "line 26: not valid YAML: exceeded maximum nesting depth"),
 }

@@ -431,6 +431,10 @@ class UrdfInfo:
             link = self.joints[joint].parent
         return out
 
+    def links_above(self, link: str) -> list[str]:
+        """Links from ``link``'s parent up to the root, nearest first (``link`` itself excluded)."""
+        return [self.joints[j].parent for j in self.ancestors_of_link(link)]
+
     def effective_mimic(self, d: RobotDescriptor) -> list[MimicSpec]:
         """Mimic couplings of the hands: explicit lists, else the URDF tags below each flange."""
         if not d.hands:

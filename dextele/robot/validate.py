@@ -110,6 +110,7 @@ def check_against_urdf(file: Path, d: RobotDescriptor, info: UrdfInfo) -> None:
                                             f"but is not listed; expected every movable joint of the chain")
         for point in ARM_POINTS:
             check_link(f"arms.{side}.frames.{point}", getattr(arm.frames, point))
+        _check_frame_order(fail, f"arms.{side}.frames", arm.frames, info)
         wrist = arm.frames.wrist
         above_wrist = info.ancestors_of_link(wrist)
         if arm.joints[-1] not in above_wrist:
@@ -237,6 +238,26 @@ def _check_mimic(fail, d: RobotDescriptor, info: UrdfInfo) -> None:
                           f"over the range [{lo:g}, {hi:g}] of {source!r}, outside its own limits [{mlo:g}, {mhi:g}] in "
                           f"{urdf_name}; expected a coupling that stays within them (or tighter limits for "
                           f"{source!r})")
+
+
+def _check_frame_order(fail, field: str, frames, info: UrdfInfo) -> None:
+    """The elbow frame is strictly above the wrist frame in the URDF's tree, the shoulder strictly above the
+    elbow. Swapped or misplaced frames validate link by link, yet the human arm is then mapped onto a
+    folded or inverted robot arm (and a shared link gives a segment of length zero); the upper point is
+    blamed, since the wrist is checked against the arm chain on its own."""
+    urdf_name = info.path.name
+    for upper, lower in (("elbow", "wrist"), ("shoulder", "elbow")):
+        a, b = getattr(frames, upper), getattr(frames, lower)
+        if a in info.links_above(b):
+            continue
+        if a == b:
+            got = f"{a!r} is also the {lower} frame"
+        elif b in info.links_above(a):
+            got = f"{a!r} is below the {lower} frame {b!r} in {urdf_name}"
+        else:
+            got = f"{a!r} is not above the {lower} frame {b!r} in {urdf_name} (another branch)"
+        fail(f"{field}.{upper}", f"{got}; expected a link above it (the shoulder, elbow and wrist frames in "
+                                 f"this order down the arm's chain)")
 
 
 def _check_rate_limits(fail, d: RobotDescriptor, info: UrdfInfo) -> None:
