@@ -262,6 +262,12 @@ URDF_CASES_IN_YAML = {  # URDF defects found when the descriptor is checked agai
                                       "[0.05, 3.05] over the range [0, 1.5] of 'l_thumb_j1', outside its own limits "
                                       "[0, 2] in twoarm.urdf; expected a coupling that stays within them (or tighter "
                                       "limits for 'l_thumb_j1')"),
+    # every joint fits, but the root is turned 90° (y forward): the person would be mapped rotated onto it
+    "root frame not REP-103": (('<origin xyz="0 0 0.5" rpy="0 0 0"/>', '<origin xyz="0 0 0.5" rpy="0 0 1.5707963"/>'),
+                               "arms.left.frames.shoulder: 'l_shoulder' is at (-0.200, 0.000, 0.800) m and the right "
+                               "arm's shoulder 'r_shoulder' at (0.200, 0.000, 0.800) m at the neutral pose, in the "
+                               "root frame of twoarm.urdf; expected the left shoulder at larger y than the right: the "
+                               "root frame should follow REP-103, x forward, y left, z up"),
 }
 
 

@@ -18,7 +18,7 @@ from dextele.errors import DescriptorError
 from dextele.robot.robot_yaml import read_robot_yaml
 from dextele.robot.schema import SIDES, Capsule, MimicSpec, RobotDescriptor
 from dextele.robot.urdf_file import UrdfInfo
-from dextele.robot.validate import check_against_urdf, format_validation_error
+from dextele.robot.validate import check_against_urdf, check_root_frame, format_validation_error
 
 #: [rad/s] velocity limit of a joint whose URDF gives none (or 0) and robot.yaml sets none
 DEFAULT_MAX_VELOCITY = 1.0
@@ -215,4 +215,6 @@ def load_descriptor(path: Path | str) -> Robot:
                                   f"inside {path.parent} (written by 'dextele train --method {method} -o FILE')")
     info = UrdfInfo(urdf_path)
     check_against_urdf(path, descriptor, info)
-    return Robot(descriptor, path, info)
+    robot = Robot(descriptor, path, info)
+    check_root_frame(path, robot)
+    return robot

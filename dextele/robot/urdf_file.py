@@ -435,6 +435,30 @@ class UrdfInfo:
         """Links from ``link``'s parent up to the root, nearest first (``link`` itself excluded)."""
         return [self.joints[j].parent for j in self.ancestors_of_link(link)]
 
+    def link_pose(self, link: str, q: dict[str, float]) -> np.ndarray:
+        """[4, 4] pose of ``link`` in the root link's frame with the joints at ``q`` (joints not in it at 0).
+
+        Plain URDF semantics (joint origin, then the motion about or along the normalised axis), no
+        Pinocchio model: what the validation of the root frame needs, before any kinematics exist.
+        """
+        from dextele.geometry import axis_angle_to_matrix
+
+        T = np.eye(4)
+        for name in reversed(self.ancestors_of_link(link)):  # from the root down
+            j = self.joints[name]
+            T = T @ (np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float))
+            value = float(q.get(name, 0.0))
+            if j.type in ("revolute", "continuous", "prismatic") and value:
+                axis = np.asarray(j.axis if j.axis is not None else (1.0, 0.0, 0.0), dtype=float)
+                axis = axis / np.linalg.norm(axis)
+                motion = np.eye(4)
+                if j.type == "prismatic":
+                    motion[:3, 3] = axis * value
+                else:
+                    motion[:3, :3] = axis_angle_to_matrix(axis, value)
+                T = T @ motion
+        return T
+
     def effective_mimic(self, d: RobotDescriptor) -> list[MimicSpec]:
         """Mimic couplings of the hands: explicit lists, else the URDF tags below each flange."""
         if not d.hands:

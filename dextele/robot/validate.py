@@ -11,6 +11,7 @@ import typing
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 from pydantic import BaseModel, ValidationError
 
 from dextele.errors import DescriptorError
@@ -238,6 +239,31 @@ def _check_mimic(fail, d: RobotDescriptor, info: UrdfInfo) -> None:
                           f"over the range [{lo:g}, {hi:g}] of {source!r}, outside its own limits [{mlo:g}, {mhi:g}] in "
                           f"{urdf_name}; expected a coupling that stays within them (or tighter limits for "
                           f"{source!r})")
+
+
+def check_root_frame(file: Path, robot) -> None:
+    """At the neutral pose the left arm's shoulder frame is on +y of the right arm's (REP-103: x forward,
+    y left, z up, the frame the human motion is mapped into).
+
+    A URDF whose root is turned (y forward, say), or arms given the wrong sides, validates joint by joint,
+    but the person is then mapped mirrored or rotated onto it and retargeting is poor with no error. Only
+    what is certain is checked: the left-minus-right shoulder offset must have a positive y, more than 1 %
+    of the shoulders' distance (so that float noise on shoulders side by side along x does not pass).
+
+    Raises:
+        DescriptorError: naming ``file``, both shoulder frames and their positions.
+    """
+    d, info = robot.descriptor, robot.urdf_info
+    q = dict(zip(d.actuated_joints, robot.neutral))
+    left, right = (info.link_pose(d.arms[side].frames.shoulder, q)[:3, 3] for side in SIDES)
+    if left[1] - right[1] > 0.01 * np.linalg.norm(left - right):
+        return
+    at = lambda p: "(" + ", ".join(f"{round(v, 3) + 0.0:.3f}" for v in p) + ")"  # noqa: E731  (+ 0.0: no -0.000)
+    raise DescriptorError(
+        f"{file}: arms.left.frames.shoulder: {d.arms['left'].frames.shoulder!r} is at {at(left)} m and the right "
+        f"arm's shoulder {d.arms['right'].frames.shoulder!r} at {at(right)} m at the neutral pose, in the root "
+        f"frame of {info.path.name}; expected the left shoulder at larger y than the "
+        f"right: the root frame should follow REP-103, x forward, y left, z up")
 
 
 def _check_frame_order(fail, field: str, frames, info: UrdfInfo) -> None:
