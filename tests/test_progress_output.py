@@ -66,6 +66,20 @@ def test_demo_shows_its_steps_and_each_method(tmp_path):
     assert "MPJPE" in stdout and "demo:" not in stdout
 
 
+def test_train_shows_progress_on_a_terminal_only(twoarm_dir, tmp_path):
+    """train drew its bar into pipes too (its own tqdm, off only with --quiet); now the shared policy."""
+    args = ["train", "--robot-path", twoarm_dir, "--synth-seconds", "5", "--epochs", "1", "--steps-per-epoch", "2",
+            "--hidden", "8", "--latent", "4", "--batch", "2", "--window", "4", "-o", tmp_path / "m.pt"]
+    stdout, terminal, code = run_on_terminal(args, tmp_path)
+    assert code == 0, terminal
+    assert "train sag-gcn twoarm:" in terminal and "/2 [" in terminal and "train sag-gcn" not in stdout
+    piped = subprocess.run([sys.executable, "-m", "dextele.cli", *map(str, args)], capture_output=True, text=True,
+                           cwd=tmp_path)
+    assert piped.returncode == 0 and piped.stderr == "", piped.stderr  # no terminal: no bar
+    stdout, terminal, code = run_on_terminal([*args, "--quiet"], tmp_path)
+    assert code == 0 and "train sag-gcn twoarm:" not in terminal, terminal
+
+
 def test_quiet_turns_bars_off(short_trajectory, twoarm_dir, tmp_path):
     from click.testing import CliRunner
 

@@ -42,10 +42,10 @@ from dextele.retarget.runner import (evaluate_methods, load_clips, resolve_robot
 @click.option("--resume", is_flag=True, help="Continue an interrupted run from its checkpoint.")
 @click.option("--encoder-from", type=click.Path(dir_okay=False), default=None,
               help="Start the encoder from another robot's checkpoint (the encoder is robot-agnostic).")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@quiet_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable summary.")
 def train_cmd(robot_name, robot_paths, data, axes, synth_seconds, method, output, epochs, seed, lr, batch, window,
-              hidden, latent, steps_per_epoch, threads, resume, encoder_from, quiet, as_json) -> None:
+              hidden, latent, steps_per_epoch, threads, resume, encoder_from, as_json) -> None:
     """Train a retargeting model for one robot on human motion alone (no paired robot data)."""
     import torch
 
@@ -72,7 +72,7 @@ def train_cmd(robot_name, robot_paths, data, axes, synth_seconds, method, output
     state = train(robot, method_cls, motions, Path(output), epochs=epochs, seed=seed, lr=lr, window=window,
                   batch=batch, hidden=hidden, latent=latent, resume=resume,
                   encoder_from=Path(encoder_from) if encoder_from else None, data_label="; ".join(labels),
-                  progress=not quiet, max_steps_per_epoch=steps_per_epoch)
+                  max_steps_per_epoch=steps_per_epoch)
     summary = {"checkpoint": str(output), "robot": robot.name, "method": method,
                "epochs": state["train"]["epoch"], "frames": state["train"]["frames"],
                "loss_first": state["train"]["history"][0], "loss_last": state["train"]["history"][-1],

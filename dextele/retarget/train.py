@@ -12,6 +12,7 @@ exactly as if it had not stopped (CPU, same thread count).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 
@@ -20,6 +21,7 @@ import torch
 from tqdm import tqdm
 
 from dextele.errors import CheckpointError, InputError, MotionError
+from dextele.progress import progress_bar
 from dextele.retarget.checkpoint import FORMAT, kinematic_hash, load_checkpoint, save_checkpoint
 from dextele.retarget.graphs import HumanGraphs, human_graphs
 from dextele.retarget.losses import Targets, make_targets, robot_fingers, weighted_total
@@ -90,7 +92,8 @@ def train(robot, method, motions, out: Path, epochs: int = 20, seed: int = 0, lr
         resume: Continue from ``out`` if it exists (same robot, method and settings).
         encoder_from: Initialise the encoder from another checkpoint (any robot, same method/config).
         data_label: What the data was (recorded in the checkpoint).
-        progress: Show a tqdm progress bar.
+        progress: Show a progress bar (:func:`dextele.progress.progress_bar`: on a terminal's stderr only,
+            not with ``--quiet``, as every command's bars); False: none.
         max_steps_per_epoch: Cap on steps per epoch (None: one pass over all windows).
 
     Returns:
@@ -142,35 +145,36 @@ def train(robot, method, motions, out: Path, epochs: int = 20, seed: int = 0, lr
     encoder.train()
     decoder.train()
     state = None
-    bar = tqdm(total=(epochs - start_epoch) * n_steps, disable=not progress, unit="step",
-               desc=f"train {method.name} {robot.name}")
-    for epoch in range(start_epoch, epochs):
-        gen = torch.Generator().manual_seed(seed + epoch)
-        order = corpus.starts[torch.randperm(len(corpus.starts), generator=gen)]
-        total = 0.0
-        for s in range(n_steps):
-            starts = order[s * batch:(s + 1) * batch]
-            g, tg = corpus.batch(starts)
-            q = decoder(encoder(g.arm, g.hand))
-            terms = method.loss_terms(loss_mod, q, tg, seq=(len(starts), window))
-            loss = weighted_total(terms, weights)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 10.0)
-            opt.step()
-            total += float(loss.detach())
-            bar.update(1)
-            bar.set_postfix(epoch=epoch + 1, loss=f"{float(loss.detach()):.3f}")
-        history.append(total / n_steps)
-        state = {
-            "format": FORMAT, "method": method.name, "robot": robot.name, "robot_hash": kinematic_hash(kin),
-            "config": config, "encoder": encoder.state_dict(), "decoder": decoder.state_dict(),
-            "train": settings | {"epoch": epoch + 1, "epochs": epochs, "frames": corpus.frames,
-                                 "history": history},
-            "optimizer": opt.state_dict(),
-        }
-        save_checkpoint(out, state)
-    bar.close()
+    total_steps = (epochs - start_epoch) * n_steps
+    bars = (progress_bar(total_steps, f"train {method.name} {robot.name}", unit="step") if progress
+            else contextlib.nullcontext(tqdm(disable=True)))
+    with bars as bar:
+        for epoch in range(start_epoch, epochs):
+            gen = torch.Generator().manual_seed(seed + epoch)
+            order = corpus.starts[torch.randperm(len(corpus.starts), generator=gen)]
+            total = 0.0
+            for s in range(n_steps):
+                starts = order[s * batch:(s + 1) * batch]
+                g, tg = corpus.batch(starts)
+                q = decoder(encoder(g.arm, g.hand))
+                terms = method.loss_terms(loss_mod, q, tg, seq=(len(starts), window))
+                loss = weighted_total(terms, weights)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, 10.0)
+                opt.step()
+                total += float(loss.detach())
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, loss=f"{float(loss.detach()):.3f}")
+            history.append(total / n_steps)
+            state = {
+                "format": FORMAT, "method": method.name, "robot": robot.name, "robot_hash": kinematic_hash(kin),
+                "config": config, "encoder": encoder.state_dict(), "decoder": decoder.state_dict(),
+                "train": settings | {"epoch": epoch + 1, "epochs": epochs, "frames": corpus.frames,
+                                     "history": history},
+                "optimizer": opt.state_dict(),
+            }
+            save_checkpoint(out, state)
     if state is None:  # nothing left to do: the checkpoint already holds every epoch
         state = load_checkpoint(out, kin, method.name)
     return state
