@@ -197,6 +197,11 @@ def test_manifest_summary_and_bad_manifest(clips, twoarm_dir, tmp_path, capsys):
     assert row["velocity_violations"] == sum(r["metrics"]["safety"]["velocity_violations"] for r in rows)
     code, stdout, _ = run(["eval", "--manifest", str(out / "manifest.jsonl")], capsys)
     assert "MPJPE" in stdout and "motion safety" in stdout
+    # batch stores no pre-limiter output: its MPJPE-raw / Quat-raw are shown as not stored, not as nan
+    lines = stdout.splitlines()
+    safety = lines[next(i for i, line in enumerate(lines) if "MPJPE-raw" in line) + 1]
+    assert safety.split()[-2:] == ["—", "—"] and "nan" not in safety, stdout
+    assert "MPJPE-raw / Quat-raw —: not stored" in stdout
     bad = tmp_path / "bad.jsonl"
     bad.write_text('{"input": "a"}\n')
     code, _, err = run(["eval", "--manifest", str(bad)], capsys)

@@ -279,8 +279,13 @@ def table_lines(table: dict) -> list[str]:
         cells = [f"{row[k]:>10d}" for k in SAFETY_COUNTS[1:]]
         cells += [f"{row['binds_pct']:>10.1f}", f"{row['raw_max_jump']:>10.3f}", f"{row['max_jump']:>10.3f}",
                   f"{row.get('lag_frames', 0.0):>10.1f}", f"{row.get('jerk', float('nan')):>10.0f}",
-                  f"{row.get('mpjpe_unlimited', float('nan')):>10.4f}", f"{row.get('quat_unlimited', float('nan')):>10.4f}"]
+                  *(f"{row[k]:>10.4f}" if k in row else f"{'—':>10}" for k in ("mpjpe_unlimited", "quat_unlimited"))]
         lines.append(f"{method:<9}" + "".join(cells))
+    if any(k not in row for row in table.values() for k in ("mpjpe_unlimited", "quat_unlimited")):
+        # a batch manifest (eval --manifest) stores the metrics of the commands only: the method's output
+        # before the limiter is not written, so there is nothing to score, rather than a NaN
+        lines.append("MPJPE-raw / Quat-raw —: not stored (a batch manifest holds the metrics of the commands only; "
+                     "'dextele eval' scores the method's output before the limiter too)")
     return lines
 
 
