@@ -104,6 +104,8 @@ def test_validate_json(tmp_path):
 
 
 # ---- robot.yaml: named classes ------------------------------------------------------------------------
+MOVABLE = ("l_sh_pitch, l_sh_roll, l_el_pitch, l_wr_yaw, r_sh_pitch, r_sh_roll, r_el_pitch, r_wr_yaw, l_thumb_j1, "
+           "l_index_j1, r_thumb_j1, r_index_j1, ... (4 more)")  # the first 12 actuated or mimic joints
 NEUTRAL = "limits:"  # robot.yaml's `neutral:` goes just before its `limits:`
 YAML_CASES = {
     "nan neutral": ((NEUTRAL, "neutral: {l_sh_pitch: .nan}\nlimits:"),
@@ -140,6 +142,29 @@ YAML_CASES = {
         "hands.left.mimic: mimic joint 'l_thumb_j2' = 3 * 'l_thumb_j1' + 0 reaches [0, 4.5] over the range [0, 1.5] "
         "of 'l_thumb_j1', outside its own limits [0, 2] in twoarm.urdf; expected a coupling that stays within them "
         "(or tighter limits for 'l_thumb_j1')"),
+    # one sentence each: the value, what was expected, a did-you-mean when there is one, the names once
+    "rate limit of an unknown joint": (
+        (NEUTRAL, "max_velocity: {joints: {l_sh_pich: 2.0}}\nlimits:"),
+        "max_velocity.joints.l_sh_pich: 'l_sh_pich' matches no actuated or mimic joint; expected one of their names "
+        "or a pattern matching one; did you mean 'l_sh_pitch', 'r_sh_pitch', 'l_el_pitch'? available: " + MOVABLE),
+    "rate limit pattern matching nothing": (
+        (NEUTRAL, "max_acceleration: {joints: {'*_zz*': 2.0}}\nlimits:"),
+        "max_acceleration.joints.*_zz*: '*_zz*' matches no actuated or mimic joint; expected one of their names "
+        "or a pattern matching one; available: " + MOVABLE),
+    # each link exists, but the arm is folded: shoulder, elbow and wrist must come in this order down one chain
+    "shoulder and elbow frames swapped": (
+        ("frames: {shoulder: l_shoulder, elbow: l_elbow,", "frames: {shoulder: l_elbow, elbow: l_shoulder,"),
+        "arms.left.frames.shoulder: 'l_elbow' is below the elbow frame 'l_shoulder' in twoarm.urdf; expected a "
+        "link above it (the shoulder, elbow and wrist frames in this order down the arm's chain)"),
+    "elbow frame on the wrist": (
+        ("elbow: l_elbow, wrist: l_wrist", "elbow: l_wrist, wrist: l_wrist"),
+        "arms.left.frames.elbow: 'l_wrist' is also the wrist frame; expected a link above it (the shoulder, "
+        "elbow and wrist frames in this order down the arm's chain)"),
+    "shoulder frame on the other arm": (
+        ("frames: {shoulder: l_shoulder,", "frames: {shoulder: r_shoulder,"),
+        "arms.left.frames.shoulder: 'r_shoulder' is not above the elbow frame 'l_elbow' in twoarm.urdf (another "
+        "branch); expected a link above it (the shoulder, elbow and wrist frames in this order down the arm's "
+        "chain)"),
     "nested too deeply": (("limits:", "extra: " + "[" * 5000 + "]" * 5000 + "\nlimits:"),
                           "line 26: not valid YAML: exceeded maximum nesting depth"),
 }
@@ -237,6 +262,12 @@ URDF_CASES_IN_YAML = {  # URDF defects found when the descriptor is checked agai
                                       "[0.05, 3.05] over the range [0, 1.5] of 'l_thumb_j1', outside its own limits "
                                       "[0, 2] in twoarm.urdf; expected a coupling that stays within them (or tighter "
                                       "limits for 'l_thumb_j1')"),
+    # every joint fits, but the root is turned 90° (y forward): the person would be mapped rotated onto it
+    "root frame not REP-103": (('<origin xyz="0 0 0.5" rpy="0 0 0"/>', '<origin xyz="0 0 0.5" rpy="0 0 1.5707963"/>'),
+                               "arms.left.frames.shoulder: 'l_shoulder' is at (-0.200, 0.000, 0.800) m and the right "
+                               "arm's shoulder 'r_shoulder' at (0.200, 0.000, 0.800) m at the neutral pose, in the "
+                               "root frame of twoarm.urdf; expected the left shoulder at larger y than the right: the "
+                               "root frame should follow REP-103, x forward, y left, z up"),
 }
 
 

@@ -11,6 +11,7 @@ import typing
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 from pydantic import BaseModel, ValidationError
 
 from dextele.errors import DescriptorError
@@ -110,6 +111,7 @@ def check_against_urdf(file: Path, d: RobotDescriptor, info: UrdfInfo) -> None:
                                             f"but is not listed; expected every movable joint of the chain")
         for point in ARM_POINTS:
             check_link(f"arms.{side}.frames.{point}", getattr(arm.frames, point))
+        _check_frame_order(fail, f"arms.{side}.frames", arm.frames, info)
         wrist = arm.frames.wrist
         above_wrist = info.ancestors_of_link(wrist)
         if arm.joints[-1] not in above_wrist:
@@ -239,6 +241,51 @@ def _check_mimic(fail, d: RobotDescriptor, info: UrdfInfo) -> None:
                           f"{source!r})")
 
 
+def check_root_frame(file: Path, robot) -> None:
+    """At the neutral pose the left arm's shoulder frame is on +y of the right arm's (REP-103: x forward,
+    y left, z up, the frame the human motion is mapped into).
+
+    A URDF whose root is turned (y forward, say), or arms given the wrong sides, validates joint by joint,
+    but the person is then mapped mirrored or rotated onto it and retargeting is poor with no error. Only
+    what is certain is checked: the left-minus-right shoulder offset must have a positive y, more than 1 %
+    of the shoulders' distance (so that float noise on shoulders side by side along x does not pass).
+
+    Raises:
+        DescriptorError: naming ``file``, both shoulder frames and their positions.
+    """
+    d, info = robot.descriptor, robot.urdf_info
+    q = dict(zip(d.actuated_joints, robot.neutral))
+    left, right = (info.link_pose(d.arms[side].frames.shoulder, q)[:3, 3] for side in SIDES)
+    if left[1] - right[1] > 0.01 * np.linalg.norm(left - right):
+        return
+    at = lambda p: "(" + ", ".join(f"{round(v, 3) + 0.0:.3f}" for v in p) + ")"  # noqa: E731  (+ 0.0: no -0.000)
+    raise DescriptorError(
+        f"{file}: arms.left.frames.shoulder: {d.arms['left'].frames.shoulder!r} is at {at(left)} m and the right "
+        f"arm's shoulder {d.arms['right'].frames.shoulder!r} at {at(right)} m at the neutral pose, in the root "
+        f"frame of {info.path.name}; expected the left shoulder at larger y than the "
+        f"right: the root frame should follow REP-103, x forward, y left, z up")
+
+
+def _check_frame_order(fail, field: str, frames, info: UrdfInfo) -> None:
+    """The elbow frame is strictly above the wrist frame in the URDF's tree, the shoulder strictly above the
+    elbow. Swapped or misplaced frames validate link by link, yet the human arm is then mapped onto a
+    folded or inverted robot arm (and a shared link gives a segment of length zero); the upper point is
+    blamed, since the wrist is checked against the arm chain on its own."""
+    urdf_name = info.path.name
+    for upper, lower in (("elbow", "wrist"), ("shoulder", "elbow")):
+        a, b = getattr(frames, upper), getattr(frames, lower)
+        if a in info.links_above(b):
+            continue
+        if a == b:
+            got = f"{a!r} is also the {lower} frame"
+        elif b in info.links_above(a):
+            got = f"{a!r} is below the {lower} frame {b!r} in {urdf_name}"
+        else:
+            got = f"{a!r} is not above the {lower} frame {b!r} in {urdf_name} (another branch)"
+        fail(f"{field}.{upper}", f"{got}; expected a link above it (the shoulder, elbow and wrist frames in "
+                                 f"this order down the arm's chain)")
+
+
 def _check_rate_limits(fail, d: RobotDescriptor, info: UrdfInfo) -> None:
     """``max_velocity`` / ``max_acceleration`` keys name actuated or mimic joints, or patterns matching one."""
     movable = d.actuated_joints + [m.joint for m in info.effective_mimic(d)]
@@ -246,5 +293,5 @@ def _check_rate_limits(fail, d: RobotDescriptor, info: UrdfInfo) -> None:
         for name in getattr(d, key).joints:
             if name in movable or any(fnmatch.fnmatchcase(j, name) for j in movable):
                 continue
-            fail(f"{key}.joints.{name}", f"{name!r} matches no actuated or mimic joint; available: "
-                                         f"{choices(name, movable)}")
+            fail(f"{key}.joints.{name}", f"{name!r} matches no actuated or mimic joint; expected one of their "
+                                         f"names or a pattern matching one; {choices(name, movable)}")
