@@ -210,6 +210,24 @@ def test_hand_frame_command_gives_the_hand_it_can(tmp_path):
     assert len(data["arms"]["left"]["hand_rotation_rpy"]) == 3 and "found thumb, index" in data["arms"]["right"]["error"]
 
 
+@pytest.mark.parametrize("name", ["yumi", "unitree-h1", "rmc-da"])
+def test_urdf_link_pose_matches_pinocchio(name):
+    """UrdfInfo.link_pose (the plain-URDF FK the root-frame check uses before any kinematics exist) against
+    Pinocchio, at random arm poses (the arms' links: no mimic joint above them)."""
+    robot = load_descriptor(Path(get_registry().get("robot", name).value))
+    kin = kinematics_of(robot)
+    rng = np.random.default_rng(1)
+    links = [getattr(robot.descriptor.arms[s].frames, p) for s in ("left", "right") for p in ("shoulder", "elbow", "wrist")]
+    for _ in range(5):
+        q = rng.uniform(robot.limits[:, 0], robot.limits[:, 1])
+        pos, rot = kin.pin_fk(q, links)
+        values = dict(zip(robot.descriptor.actuated_joints, q))
+        for i, link in enumerate(links):
+            T = robot.urdf_info.link_pose(link, values)
+            np.testing.assert_allclose(T[:3, 3], pos[i], atol=1e-9)
+            np.testing.assert_allclose(T[:3, :3], rot[i], atol=1e-9)
+
+
 def test_pinocchio_fk_of_chosen_frames_without_gradient(twoarm):
     from dextele.robot.kinematics import PinocchioFK
 
