@@ -32,7 +32,7 @@ def clip_cost():
         params = rt.refiner.pack(make_targets(clip, rt.kin))
 
         def total(q):
-            return float(rt.refiner.state(q, q_dec, params, np.full(len(q), rt.cfg["prior"]))["cost"].sum())
+            return float(rt.refiner.state(q, q_dec, params, np.full(len(q), rt._prior))["cost"].sum())
 
         return total
 

@@ -300,6 +300,30 @@ def test_a_quaternions_sign_does_not_change_the_commands(twoarm, tiny_ckpt, clip
     np.testing.assert_array_equal([rt.step(flipped.frame(t)) for t in frames], ref)
 
 
+def test_the_prior_default_is_the_modes(twoarm, tiny_ckpt, clip):
+    """prior=None (the default): PRIOR_PLAN offline (the plan), PRIOR_TRACK where the tracker commands (a
+    stream, offline "track"); the same commands as the option given explicitly. A given prior holds in both."""
+    from dextele.retarget.latent import PRIOR_PLAN, PRIOR_TRACK
+
+    path, _ = tiny_ckpt
+    rt = SAGGCNRetargeter(twoarm, checkpoint=path)
+    assert rt.cfg["prior"] is None and PRIOR_PLAN != PRIOR_TRACK
+    np.testing.assert_array_equal(rt.retarget(clip), SAGGCNRetargeter(twoarm, checkpoint=path, prior=PRIOR_PLAN).retarget(clip))
+    assert rt.refiner.prior == PRIOR_PLAN
+    frames = range(6)
+    explicit = SAGGCNRetargeter(twoarm, checkpoint=path, prior=PRIOR_TRACK)
+    np.testing.assert_array_equal([rt.step(clip.frame(t)) for t in frames], [explicit.step(clip.frame(t)) for t in frames])
+    assert rt.refiner.prior == PRIOR_TRACK
+    track = SAGGCNRetargeter(twoarm, checkpoint=path, offline="track")
+    np.testing.assert_array_equal(track.retarget(clip),
+                                  SAGGCNRetargeter(twoarm, checkpoint=path, offline="track", prior=PRIOR_TRACK).retarget(clip))
+    given = SAGGCNRetargeter(twoarm, checkpoint=path, prior=0.7)
+    assert given._mode_prior(streaming=False) == given._mode_prior(streaming=True) == 0.7
+    for bad in (-1.0, True, "x"):
+        with pytest.raises((RetargetError, ValueError), match="prior"):
+            SAGGCNRetargeter(twoarm, checkpoint=path, prior=bad)
+
+
 def test_warm_up_traces_the_network_and_leaves_no_streaming_state(twoarm, tiny_ckpt, clip):
     """warm_up (what the live loop calls before its source starts) does the first step's one-time set-up, the
     network's trace, and the stream that follows is the one without it, to the bit; through the limiter too."""

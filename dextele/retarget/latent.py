@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import numbers
 
 import numpy as np
 import torch
@@ -53,6 +54,10 @@ from dextele.retarget.losses import NLO_WEIGHTS, SAG_WEIGHTS, RetargetLoss, make
 from dextele.retarget.model import GCNDecoder, GCNEncoder, SAGDecoder, SAGEncoder
 from dextele.robot.kinematics import kinematics_of
 
+#: the prior's default weight [1/rad^2] offline (the clip planned) and where the tracker commands (docs/
+#: retargeting.md, "The prior's weight"): measured on the held-out clips and the real recordings
+PRIOR_PLAN, PRIOR_TRACK = 0.1, 0.3
+
 DEFAULTS = {
     "refine": "gauss-newton",  # after decoding: Gauss-Newton in joint space (v2), or "latent-adam" (v1, the paper's)
     "gn_iters": 2,          # gauss-newton: steps per frame (at least)
@@ -62,7 +67,9 @@ DEFAULTS = {
     "cold_starts": "both",  # gauss-newton: such a frame refined from the decoded and the neutral pose ("decoded": one)
     "cold_restarts": 8,     # gauss-newton: and from the best of this many seeded random arm poses, each refined
                             # by the loss alone and judged per arm (0: none)
-    "prior": 1.0,           # gauss-newton: pull towards the decoded pose [1/rad^2]
+    "prior": None,          # gauss-newton: pull towards the decoded pose [1/rad^2]; None: PRIOR_PLAN offline
+                            # ("plan"), PRIOR_TRACK where the tracker's output is the command (streaming,
+                            # a lookahead, offline "track")
     "prior_scale": 1.5,     # gauss-newton: an arm's pull fades with its distance d [rad] from the decoded pose,
                             # x 1 / (1 + d^2 / prior_scale^2), e.g. in another branch of the arm (0: constant)
     "gn_weights": {},       # gauss-newton: loss-term weights overriding the method's
@@ -192,6 +199,11 @@ class LatentRetargeter(Retargeter):
             value = self.cfg[key]
             if isinstance(value, bool) or not (float(value) > low if op == ">" else float(value) >= low):
                 raise RetargetError(f"{self.name}: {key}: got {value!r}; expected a number {op} {low}")
+        prior = self.cfg["prior"]
+        if prior is not None and (isinstance(prior, bool) or not isinstance(prior, numbers.Real) or not prior >= 0):
+            raise RetargetError(f"{self.name}: prior: got {prior!r}; expected a number >= 0, or None (the mode's "
+                                f"default: {PRIOR_PLAN} offline, {PRIOR_TRACK} streaming)")
+        self._prior = self._mode_prior(streaming=False)
         if not float(self.cfg["goal_prior"]) > 0:
             raise RetargetError(f"{self.name}: goal_prior: got {self.cfg['goal_prior']!r}; expected a number > 0")
         if not float(self.cfg["rate_box_scale"]) > 0:
@@ -209,7 +221,7 @@ class LatentRetargeter(Retargeter):
             from dextele.retarget.refine import GaussNewtonRefiner
 
             self.refiner = GaussNewtonRefiner(self.loss, self.kin, self.refine_weights | self.cfg["gn_weights"],
-                                              prior=self.cfg["prior"])
+                                              prior=self._prior)
         self.max_velocity = torch.as_tensor(robot.max_velocity, dtype=torch.float32)
         self.motion_limits = MotionLimits.from_robot(robot)
         k = float(self.cfg["rate_box_scale"])
@@ -283,10 +295,28 @@ class LatentRetargeter(Retargeter):
             advance(b - a)
         return self._held(torch.cat(out), self._target_valid(tg))
 
+    def _mode_prior(self, streaming: bool) -> float:
+        """The prior's weight: the ``prior`` option, or without it :data:`PRIOR_TRACK` where the tracker's poses
+        are the commands (a stream, offline ``"track"``) and :data:`PRIOR_PLAN` where a plan follows
+        (offline ``"plan"``; a lookahead plans too, but in a stream: :data:`PRIOR_TRACK`). Lower, the loss
+        decides more and the network's pose less: on the real recordings, whose poses the network knows less
+        well than the held-out clips, that paid most offline; in a stream the tracker's own frame needs more
+        of it (docs/retargeting.md, "The prior's weight")."""
+        if self.cfg["prior"] is not None:
+            return float(self.cfg["prior"])
+        return PRIOR_TRACK if streaming or self.cfg["offline"] == "track" else PRIOR_PLAN
+
+    def _use_prior(self, streaming: bool) -> None:
+        """Set the prior of the mode about to run (:meth:`_mode_prior`), in the refiner too."""
+        self._prior = self._mode_prior(streaming)
+        if self.refiner is not None:
+            self.refiner.prior = self._prior
+
     def _retarget_gauss_newton(self, motion) -> np.ndarray:
         """Offline v2: decode every frame in batches, track the clip frame by frame with the Gauss–Newton
         refiner (the per-frame solve of :meth:`step`), then, with ``offline="plan"``, plan it within the
         motion limits (:meth:`_plan`; the tracking then runs without the rate box)."""
+        self._use_prior(streaming=False)
         graphs, tg = human_graphs(motion), make_targets(motion, self.kin)
         q_dec = []
         with torch.no_grad():
@@ -338,7 +368,7 @@ class LatentRetargeter(Retargeter):
         network's; an arm that the loss holds far from it (in another branch: unitree-h1's left arm is
         2.9 rad from its decoded pose on a walk, about 0.5 on the held-out clips) would only be pulled off
         its targets by it (docs/retargeting.md, "A prior that fades")."""
-        mu = np.full(q.shape, float(self.cfg["prior"]))
+        mu = np.full(q.shape, self._prior)
         scale = float(self.cfg["prior_scale"])
         if scale > 0:
             for part in ("left_arm", "right_arm"):
@@ -454,7 +484,7 @@ class LatentRetargeter(Retargeter):
         # every row, so that their costs compare); where a plan follows, the plan's metric fades it instead
         # (faded here as well, the lookahead's Quat rose 4 % on yumi and rmc-da; docs/retargeting.md)
         if planned:
-            mu = np.full((n, self.kin.n), float(self.cfg["prior"]))
+            mu = np.full((n, self.kin.n), self._prior)
         else:
             mu = np.repeat(self._prior_weights(track["q"][None], q_dec), n, 0)
         if goal is not None and boxed.any():  # the boxed rows drift towards the better pose found last frame
@@ -632,7 +662,7 @@ class LatentRetargeter(Retargeter):
         (:meth:`_emit`), before that a row of NaN (no command yet). ``empty``: no part in the frame (every
         joint held)."""
         if empty:  # every joint held: only the prior's weight, no gradient
-            H, g = float(self.cfg["prior"]) * np.eye(self.kin.n)[None], np.zeros((1, self.kin.n))
+            H, g = self._prior * np.eye(self.kin.n)[None], np.zeros((1, self.kin.n))
         else:
             H, g = self._plan_weights(q[None], q_dec[None], params[:, None])
         self._ahead.append((q, q_dec, params, H[0], g[0], hold_mask(frame, self.motion_limits)[0], float(frame.fps)))
@@ -669,6 +699,7 @@ class LatentRetargeter(Retargeter):
             self._lengths = HumanLengths()
         lengths = self._lengths.update(frame, self.kin)
         if self.refiner is not None:
+            self._use_prior(streaming=True)
             params = self.refiner.pack(make_targets(frame, self.kin, lengths, as_numpy=True))
             valid = self.refiner.part_valid(params)
             if not self._present_joints(valid).any():
