@@ -3,7 +3,8 @@
 Units are metres; positions are in the torso frame (origin at the midpoint of the shoulders, x forward out
 of the chest, y to the person's left, z up); quaternions are ``x, y, z, w``. A part-frame that is entirely
 NaN (e.g. ``left_hand_pos[t]``) marks that part as missing in that frame; any other non-finite value is an
-error, and so is a present part whose points coincide (:func:`check_extent`). The segment frames behind ``*_arm_quat`` are defined in ``docs/frames.md``.
+error, and so is a present part whose points coincide (:func:`check_extent`). The segment frames behind
+``*_arm_quat`` are defined in ``docs/frames.md``.
 """
 
 from __future__ import annotations

@@ -361,8 +361,9 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y",
     the source up (orthogonalised), origin at the shoulder midpoint. The hand orientation comes from the
     wrist joint's rotation and the skeleton's rest pose (every channel 0): at rest the fingers continue the
     forearm and the palm faces down as far as the arm allows (:func:`_bvh_rest_hand`: palms down in a
-    T-pose, towards the body in an A-pose), whichever way the person faces in the frames. Joint names (:func:`_bvh_arm_joints`): Xsens, Mixamo
-    (``mixamorig:`` or any ``namespace:`` prefix), CMU, Unreal or SMPL style: ``LeftArm``/``LeftUpperArm``/
+    T-pose, towards the body in an A-pose), whichever way the person faces in the frames. Joint names
+    (:func:`_bvh_arm_joints`): Xsens, Mixamo (``mixamorig:`` or any ``namespace:`` prefix), CMU, Unreal or SMPL
+    style: ``LeftArm``/``LeftUpperArm``/
     ``LeftShoulder``/``upperarm_l``/``L_Shoulder``, ``LeftForeArm``/``LeftElbow``/``lowerarm_l``/``L_Elbow``,
     ``LeftHand``/``LeftWrist``/``hand_l``/``L_Wrist``, any case; where ``LeftShoulder`` is the clavicle above
     ``LeftArm``, the shoulder is ``LeftArm``.
@@ -404,7 +405,8 @@ def read_bvh(path: os.PathLike | str, unit: float = 0.01, up_axis: str = "y",
         R_world_hand = rot[:, ids[2]] @ _bvh_rest_hand(rest, joints, side, up)
         R_hand[side] = np.einsum("tji,tjk->tik", R, R_world_hand)
         hand[side] = np.full((T, 21, 3), np.nan)
-    meta = {"source": "bvh", "file": str(path), "unit_m": unit, "joints": {s: [names[j] for j in joints[s]] for s in SIDES},
+    meta = {"source": "bvh", "file": str(path), "unit_m": unit,
+            "joints": {s: [names[j] for j in joints[s]] for s in SIDES},
             "up": up_axis if axes is None else f"axes {axes_text(axes)}"}
     return _assemble(fps, meta, arm, hand, R_hand)
 
