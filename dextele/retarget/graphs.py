@@ -11,9 +11,9 @@ Human side (the encoder's input), per frame:
 Node features ``h = [p̄, q]`` [7]: the position normalised by its graph's centroid ``c_k`` and RMS scale
 ``s_k`` of frame ``k`` (``p̄ = (p − c_k) / s_k``), plus a quaternion (xyzw, in the one sign of
 :func:`~dextele.geometry.canonical_quat`: ``q`` and ``−q`` are one rotation, and the network sees one). Arm
-nodes carry the orientation of their segment (upper arm, forearm, hand); hand nodes carry the hand orientation and their
-normalised positions are expressed in the hand frame (so finger features do not depend on where the hand
-points; the orientation itself is in ``q``). Edge features are ``e_ij = p̄_j − p̄_i``. A missing part
+nodes carry the orientation of their segment (upper arm, forearm, hand); hand nodes carry the hand
+orientation and their normalised positions are expressed in the hand frame (so finger features do not
+depend on where the hand points; the orientation itself is in ``q``). Edge features are ``e_ij = p̄_j − p̄_i``. A missing part
 (NaN in the motion) gets all-zero features.
 
 Robot side (the decoder's graph) is built from the descriptor and the Pinocchio model only, so a new
