@@ -394,18 +394,27 @@ def _random_problem(T, N, seed):
 
 
 @pytest.mark.parametrize("T, N", [(5, 7), (12, 3)])
-def test_the_dense_solver_of_small_problems_is_the_banded_one(T, N, monkeypatch):
-    """Below DENSE_SIZE unknowns least_deviation runs the same ADMM with dense matrices (a stream's window):
-    the same iterates, so the same result to round-off, with and without a metric."""
+def test_the_dense_solver_of_small_problems_reaches_the_interior_point_optimum(T, N, monkeypatch):
+    """Below DENSE_SIZE unknowns least_deviation runs ADMM with dense matrices (a stream's window), above it
+    the banded interior-point solver: run to convergence, the ADMM reaches the interior-point optimum, with
+    and without a metric, at the same cost."""
     import dextele.retarget.limiter as limiter
 
     lim, targets, M, g = _random_problem(T, N, 1)
+
+    def cost(x):
+        d = x - targets
+        return 0.5 * np.einsum("ti,tij,tj->", d, M, d) + (g * d).sum()
+
     for kw in ({}, {"metric": M, "gradient": g}):
         monkeypatch.setattr(limiter, "DENSE_SIZE", 0)
-        banded = least_deviation(targets, lim, FPS, max_iters=300, **kw)
+        banded = least_deviation(targets, lim, FPS, **kw)
         monkeypatch.setattr(limiter, "DENSE_SIZE", 400)
-        dense = least_deviation(targets, lim, FPS, max_iters=300, **kw)
-        np.testing.assert_allclose(dense, banded, atol=1e-10)
+        dense = least_deviation(targets, lim, FPS, max_iters=50000, tol=1e-9, settle=1e-9,
+                                **(kw or {"metric": np.broadcast_to(np.eye(N), (T, N, N))}))
+        np.testing.assert_allclose(dense, banded, atol=1e-5)
+        if kw:
+            assert cost(banded) == pytest.approx(cost(dense), rel=1e-7)
 
 
 def test_pinned_frames_are_fixed_and_the_rest_optimal(monkeypatch):

@@ -386,6 +386,38 @@ def test_offline_plan_is_feasible_and_costs_less_than_tracking(twoarm, tiny_ckpt
     assert total(plan) < 0.8 * total(track), (total(plan), total(track))  # measured: 0.49
 
 
+def test_a_plan_step_before_the_last_takes_the_fraction_of_least_cost(twoarm, tiny_ckpt, monkeypatch):
+    """The plan's first of two steps ends at the fraction of the bounded Gauss–Newton step whose clip cost is
+    least (never above the full step's), and the last step is the bounded solution itself: the plan is
+    within every bound."""
+    import dextele.retarget.latent as latent
+    from dextele.retarget.limiter import MotionLimits, rate_violations
+
+    path, _ = tiny_ckpt
+    clip = synthesize(6.0, 10.0, seed=9, noise=0.002).replace(fps=30.0)
+    rt = SAGGCNRetargeter(twoarm, checkpoint=path)
+    taken = []
+    step = rt._plan_step
+    monkeypatch.setattr(rt, "_plan_step", lambda q, planned, *a: taken.append((q, planned, step(q, planned, *a)))
+                        or taken[-1][2])
+    plan = rt.retarget(clip)
+    assert len(taken) == rt.cfg["plan_iters"] - 1 == 1
+    graphs = human_graphs(clip)
+    with torch.no_grad():
+        q_dec = rt.decoder(rt.encoder(graphs.arm, graphs.hand)).double().numpy()
+    params = rt.refiner.pack(make_targets(clip, rt.kin))
+
+    def total(q):  # the plan's cost: each frame's loss terms and its (fading) prior
+        return float(rt.refiner.state(q, q_dec, params, rt._prior_weights(q, q_dec))["cost"].sum())
+
+    q, planned, chosen = taken[0]
+    fractions = [np.clip(q + a * (planned - q), rt.refiner.lo, rt.refiner.hi) for a in latent.PLAN_STEPS]
+    costs = [total(f) for f in fractions]
+    assert total(chosen) == pytest.approx(min(costs), rel=1e-12) and total(chosen) <= total(planned) + 1e-9
+    v = rate_violations(plan, MotionLimits.from_robot(twoarm), clip.fps)
+    assert v["velocity"] == 0 and v["acceleration"] == 0, v
+
+
 def test_latent_adam_streaming_matches_offline(twoarm, tiny_ckpt, clip):
     from dextele.metrics import evaluate
 

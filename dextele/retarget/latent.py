@@ -57,6 +57,8 @@ from dextele.robot.kinematics import kinematics_of
 #: the prior's default weight [1/rad^2] offline (the clip planned) and where the tracker commands (docs/
 #: retargeting.md, "The prior's weight"): measured on the held-out clips and the real recordings
 PRIOR_PLAN, PRIOR_TRACK = 0.1, 0.3
+#: offline "plan": the step fractions a plan step before the last chooses from (:meth:`LatentRetargeter._plan_step`)
+PLAN_STEPS = (1.0, 0.5, 0.25)
 
 DEFAULTS = {
     "refine": "gauss-newton",  # after decoding: Gauss-Newton in joint space (v2), or "latent-adam" (v1, the paper's)
@@ -347,10 +349,29 @@ class LatentRetargeter(Retargeter):
         holds those at the part's last command and solves again around them. Streaming keeps the box; with a
         ``lookahead`` it plans each window of frames the same way (:meth:`_emit`)."""
         hold = hold_mask(motion, self.motion_limits)
-        for _ in range(int(self.cfg["plan_iters"])):
-            q = smooth_trajectory(q, self.motion_limits, motion.fps, hold,
-                                  self._arm_metric(*self._plan_weights(q, q_dec, params)))
+        steps = int(self.cfg["plan_iters"])
+        for i in range(steps):
+            planned = smooth_trajectory(q, self.motion_limits, motion.fps, hold,
+                                        self._arm_metric(*self._plan_weights(q, q_dec, params)))
+            q = planned if i == steps - 1 else self._plan_step(q, planned, q_dec, params)
         return q
+
+    def _plan_step(self, q: np.ndarray, planned: np.ndarray, q_dec: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """A plan step before the last: of ``q + a (planned − q)``, ``a`` in :data:`PLAN_STEPS`, the one of least
+        cost (each frame's loss terms and prior, as :meth:`_plan_weights`). The bounded solution of the
+        Gauss–Newton model is exact, and on a clip far from the network's poses the model overshoots: on
+        unitree-h1's walk the tracked clip cost 7540, the full first step 7188, its best fraction 7006 (and
+        that walk's Quat after the plan 0.0138 against 0.0159 with two full steps). The next step starts from
+        the point taken (between the tracked frames and a feasible plan: not itself feasible); the last one
+        is the bounded solution itself, so the plan is within every bound."""
+        lo, hi = self.refiner.lo, self.refiner.hi
+        best, best_cost = planned, np.inf
+        for a in PLAN_STEPS:
+            trial = np.clip(q + a * (planned - q), lo, hi)
+            cost = self.refiner.state(trial, q_dec, params, self._prior_weights(trial, q_dec))["cost"].sum()
+            if cost < best_cost:
+                best, best_cost = trial, cost
+        return best
 
     def _plan_weights(self, q: np.ndarray, q_dec: np.ndarray, params: np.ndarray):
         """``(H [T, N, N], g [T, N])``: the Gauss–Newton Hessian and gradient of each frame's cost at ``q``

@@ -359,21 +359,22 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
     """``argmin_q Σ (q − targets)²`` subject to the position, velocity and acceleration bounds, per joint;
     with ``metric``, ``argmin_q Σ_t ½ (q_t − targets_t)ᵀ M_t (q_t − targets_t) + g_tᵀ (q_t − targets_t)``.
 
-    ADMM (penalty ρ = 10, over-relaxation 1.6; a few hundred iterations on typical clips) on the splitting
-    ``z = (Δq, Δ²q, q)`` with box constraints on ``z``. Each joint is scaled by its
-    acceleration step ``a_max dt²``. Without a metric every joint shares one pentadiagonal system
-    ``(I + ρ (D1ᵀD1 + D2ᵀD2 + I)) x = ...``, factored once (banded Cholesky); with one the joints of a frame
-    are coupled and the system is block-pentadiagonal (bandwidth 2N), factored once too. Stops when no
-    constraint is violated by more than ``tol`` of its bound (with a metric: and no joint moved by more than
-    ``settle`` of its acceleration step in the last iteration, as feasible is not yet optimal), or after
-    ``max_iters`` (the caller's causal pass then makes the bounds exact).
+    Each joint is scaled by its acceleration step ``a_max dt²``. A large problem (a clip) goes to a
+    primal-dual interior-point method (:func:`_banded_ipm`): exact to round-off in 8-25 iterations, each
+    one banded Cholesky factorisation (bandwidth 2N with a metric, whose joints of a frame are coupled; 2
+    without one, joint by joint). Without a metric, targets that already keep every bound to ``tol`` are
+    returned as they are. A small problem (at most :data:`DENSE_SIZE` unknowns: a stream's window) goes to
+    ADMM with dense matrices (:func:`_dense_admm`; penalty ρ = 10, over-relaxation 1.6, warm-started from
+    the last window), which stops when no constraint is violated by more than ``tol`` of its bound (with a
+    metric: and no joint moved by more than ``settle`` of its acceleration step in the last iteration), or
+    after ``max_iters``. Either way the caller's causal pass then makes the bounds exact.
 
     Args:
         targets: [T, N] finite joint values.
         limits: The bounds.
         fps: Frame rate [1/s].
-        max_iters: Iteration cap.
-        tol: Relative constraint tolerance.
+        max_iters: Iteration cap (the interior-point solver's is at most :data:`IPM_ITERS`).
+        tol: Relative constraint tolerance (the ADMM's stopping rule; without a metric, feasible targets).
         metric: [T, N, N] symmetric positive semi-definite weights of the deviation per frame (e.g. the
             Gauss–Newton Hessian of a retargeting loss at ``targets``: the solution then gives up what the
             loss values least), or None for the identity. Scaled internally together with ``gradient``: only
@@ -381,8 +382,8 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         gradient: [T, N] the cost's gradient at ``targets`` in the units of ``metric`` (with ``metric``
             only): a linearised cost ``½ δᵀ M δ + gᵀ δ``, so that repeated calls take Gauss–Newton steps.
         joints: The joints of ``limits`` the N columns are (a slice or a boolean mask).
-        settle: With ``metric``: the largest change of a joint in the last iteration, in acceleration steps,
-            that counts as converged.
+        settle: The ADMM's, with ``metric``: the largest change of a joint in the last iteration, in
+            acceleration steps, that counts as converged.
         pinned: [m, N] the values of the first m frames, fixed (their bounds are those values), or None.
         warm: For a small problem (a stream's window, solved with dense matrices): a dict the solver leaves
             its iterates in, and starts from when they fit (the same frame and pinned counts), moved by
@@ -392,9 +393,6 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
     Returns:
         [T, N].
     """
-    import scipy.linalg
-    from scipy.linalg.lapack import dpbtrs  # cho_solve_banded without its checks: ~20x less per call
-
     T, N = targets.shape
     lower, upper = limits.lower[joints], limits.upper[joints]
     n_pin = 0 if pinned is None else len(pinned)
@@ -423,69 +421,143 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
             base = base - np.asarray(gradient, dtype=float) * scale / c
     if T * N <= DENSE_SIZE:  # the pinned frames are constants there
         return _dense_admm(M, base, x_ref, v_bound, lo, hi, rho, relax, max_iters, tol, settle, n_pin, warm) * scale
-    if n_pin:  # per frame: the pinned frames' bounds are their values
-        lo, hi = np.broadcast_to(lo, (T, N)).copy(), np.broadcast_to(hi, (T, N)).copy()
-        lo[:n_pin] = hi[:n_pin] = pinned / scale
-    d1 = np.full(T, 2.0)
-    d1[[0, -1]] = 1.0
-    d2 = np.full(T, 6.0)
-    d2[[0, -1]] = 1.0
-    d2[[1, -2]] = 5.0 if T > 3 else 4.0  # DᵀD of the second difference; T = 3: [1, 4, 1]
-    off1 = np.full(T - 1, -4.0)
-    off1[[0, -1]] = -2.0
-    if M is None:
-        bands = np.zeros((3, T))  # upper banded form of I + rho (D1'D1 + D2'D2 + I)
-        bands[2] = 1.0 + rho * (1.0 + d1 + d2)
-        bands[1, 1:] = rho * (-1.0 + off1)
-        bands[0, 2:] = rho * 1.0
-        columns = (T, N)  # every joint a right-hand side of the same system
-    else:
-        # upper banded form of blockdiag(M_t) + rho (D1'D1 + D2'D2 + I) ⊗ I_N, unknowns ordered frame-major
+    if M is None and _feasible(x_ref, v_bound, lo, hi, tol):  # the targets themselves are the optimum
+        return x_ref * scale
+    return _banded_ipm(M, base, x_ref, v_bound, lo, hi, n_pin, min(max_iters, IPM_ITERS)) * scale
+
+
+def _feasible(x: np.ndarray, v_bound: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float) -> bool:
+    """Whether a trajectory [T, N] in the scaled joints keeps every bound to ``tol`` of itself."""
+    return bool((np.abs(np.diff(x, axis=0)) <= v_bound * (1 + tol)).all()
+                and (np.abs(np.diff(x, n=2, axis=0)) <= 1.0 + tol).all()
+                and (x >= lo - tol).all() and (x <= hi + tol).all())
+
+
+#: :func:`least_deviation`'s interior-point solver: its iteration cap (it converges in 8-25), and the
+#: duality gap (relative to the objective) and residuals (relative to the data) at which it stops
+IPM_ITERS = 100
+IPM_TOL = 1e-9
+
+
+def _banded_ipm(M, base, x_ref, v_bound, lo, hi, n_pin: int, max_iters: int) -> np.ndarray:
+    """:func:`least_deviation`'s solver of a large problem, in the scaled joints: ``argmin ½ xᵀPx − baseᵀx``
+    (``P = blockdiag(M_t)``, or the identity when ``M`` is None) subject to ``|Δx| <= v_bound``,
+    ``|Δ²x| <= 1`` and ``lo <= x <= hi``, the first ``n_pin`` frames fixed at ``x_ref`` (constants).
+
+    A primal-dual interior-point method (Mehrotra's predictor-corrector). The constraint rows are
+    ``r = C x`` (first differences, second differences, positions), each bounded on both sides; a row on
+    pinned frames only is left out. Each Newton step solves ``(P + Cᵀ W C) dx = ...`` with ``W`` the rows'
+    diagonal barrier weights: banded, so one banded Cholesky factor per iteration serves the predictor and
+    the corrector. With a metric the unknowns are ordered frame by frame (bandwidth 2N, the metric couples
+    a frame's joints); without one, joint by joint (the joints are independent: bandwidth 2). It starts
+    from the targets clipped to the position bounds, its slacks and multipliers at least 1."""
+    from scipy.linalg.lapack import dpbtrf, dpbtrs
+
+    T, N = x_ref.shape
+    F = T - n_pin  # the unknown frames
+    n1, n2 = (T - 1) * N, (T - 2) * N
+    vb = np.broadcast_to(v_bound, (T - 1, N)).ravel()
+    low = np.concatenate([-vb, np.full(n2, -1.0), np.broadcast_to(lo, (T, N)).ravel()])
+    high = np.concatenate([vb, np.ones(n2), np.broadcast_to(hi, (T, N)).ravel()])
+    R = len(low)
+    used = np.concatenate([np.repeat(np.arange(T - 1) >= n_pin - 1, N), np.repeat(np.arange(T - 2) >= n_pin - 2, N),
+                           np.repeat(np.arange(T) >= n_pin, N)])  # a row on some unknown
+    d = np.concatenate([low, -high])  # both sides stacked: E r >= d with E = [I; -I]
+    on = np.concatenate([used, used]) & np.isfinite(d)
+    d = np.where(on, d, 0.0)
+    on = on.astype(float)  # 1 on a bounded side, 0 where a row is left out
+    m = on.sum()
+    pinned = x_ref[:n_pin]
+    no_pins = np.zeros_like(pinned)
+    b = base[n_pin:]
+
+    def rows(x_free, pins):  # E C x
+        x = np.vstack([pins, x_free])
+        r = np.concatenate([np.diff(x, axis=0).ravel(), np.diff(x, n=2, axis=0).ravel(), x.ravel()])
+        return np.concatenate([r, -r])
+
+    def rows_t(y):  # (E C)ᵀ y on the unknown frames
+        y = y[:R] - y[R:]
+        y1, y2, out = y[:n1].reshape(T - 1, N), y[n1:n1 + n2].reshape(T - 2, N), y[n1 + n2:].reshape(T, N).copy()
+        out[:-1] -= y1
+        out[1:] += y1
+        out[:-2] += y2
+        out[1:-1] -= 2.0 * y2
+        out[2:] += y2
+        return out[n_pin:]
+
+    if M is not None:
+        Mf = M[n_pin:]
         u = 2 * N
-        bands = np.zeros((u + 1, T * N))
-        rows, cols = np.triu_indices(N)
-        bands[(u + rows - cols)[None, :], np.arange(T)[:, None] * N + cols[None, :]] = M[:, rows, cols]
-        bands[u] += np.repeat(rho * (1.0 + d1 + d2), N)
-        bands[u - N, N:] += np.repeat(rho * (-1.0 + off1), N)
-        bands[0, 2 * N:] += rho
-        columns = (T * N, 1)  # one right-hand side, the frames' joints in turn
-    chol = scipy.linalg.cholesky_banded(bands)
+        iu, ju = np.triu_indices(N, 1)
+        m_at = ((u + iu - ju)[None, :], (np.arange(F) * N)[:, None] + ju[None, :])
+        m_diag, m_off = np.einsum("tii->ti", Mf), Mf[:, iu, ju]
 
-    def solve(rhs):
-        x, _ = dpbtrs(chol, rhs.reshape(columns))  # the factor exists: its info is 0
-        return x.reshape(T, N)
+    def factor(w):  # a solver of (P + Cᵀ W C) dx = rhs [F, N], W = diag(w) per stacked row
+        w = w[:R] + w[R:]
+        w1, w2 = w[:n1].reshape(T - 1, N), w[n1:n1 + n2].reshape(T - 2, N)
+        d0 = w[n1 + n2:].reshape(T, N).copy()  # the diagonal of Cᵀ W C: positions, D1ᵀ W D1, D2ᵀ W D2
+        d0[:-1] += w1
+        d0[1:] += w1
+        d0[:-2] += w2
+        d0[1:-1] += 4.0 * w2
+        d0[2:] += w2
+        d1 = -w1  # (t, t + 1)
+        d1[:-1] -= 2.0 * w2
+        d1[1:] -= 2.0 * w2
+        d0, d1, d2 = d0[n_pin:], d1[n_pin:], w2[n_pin:]  # (t, t + 2): w2
+        if M is None:  # joint-major: pentadiagonal blocks
+            ab = np.zeros((3, N, F))
+            ab[2] = (d0 + 1.0).T
+            ab[1, :, 1:] = d1.T
+            ab[0, :, 2:] = d2.T
+            c, info = dpbtrf(ab.reshape(3, N * F))
+            return lambda r: dpbtrs(c, r.T.reshape(-1, 1))[0].reshape(N, F).T
+        ab = np.zeros((u + 1, F * N))  # frame-major, upper banded form
+        ab[u] = (d0 + m_diag).ravel()
+        ab[m_at] = m_off
+        ab[u - N, N:] = d1.ravel()
+        ab[0, 2 * N:] = d2.ravel()
+        c, info = dpbtrf(ab)
+        if info:
+            raise RetargetError(f"least_deviation: the metric is not positive semi-definite (Cholesky pivot {info})")
+        return lambda r: dpbtrs(c, r.reshape(-1, 1))[0].reshape(F, N)
 
-    def d1t(y):
-        out = np.zeros((T, N))
-        out[:-1] -= y
-        out[1:] += y
-        return out
-
-    def d2t(y):
-        out = np.zeros((T, N))
-        out[:-2] += y
-        out[1:-1] -= 2.0 * y
-        out[2:] += y
-        return out
-
-    x = x_ref.copy()
-    z1, z2, z3 = np.diff(x, axis=0), np.diff(x, n=2, axis=0), x.copy()
-    u1, u2, u3 = np.zeros_like(z1), np.zeros_like(z2), np.zeros_like(z3)
+    P_times = (lambda x: x) if M is None else (lambda x: np.einsum("tij,tj->ti", Mf, x))
+    x = np.clip(x_ref[n_pin:], lo, hi)
+    s = np.where(on > 0, np.maximum(rows(x, pinned) - d, 1.0), 1.0)  # slacks (1 where a row is left out)
+    z = on.copy()  # multipliers (0 there)
+    off = 1.0 - on
+    scale_b, scale_d = 1.0 + np.abs(b).max(), 1.0 + np.abs(d).max()
     for _ in range(max_iters):
-        x_before = x
-        x = solve(base + rho * (d1t(z1 - u1) + d2t(z2 - u2) + z3 - u3))
-        # with a metric, feasible is not enough: the cost must have settled too
-        settled = metric is None or np.abs(x - x_before).max() <= settle
-        dx, ddx = np.diff(x, axis=0), np.diff(x, n=2, axis=0)
-        h1, h2, h3 = relax * dx + (1 - relax) * z1, relax * ddx + (1 - relax) * z2, relax * x + (1 - relax) * z3
-        z1, z2, z3 = np.clip(h1 + u1, -v_bound, v_bound), np.clip(h2 + u2, -1.0, 1.0), np.clip(h3 + u3, lo, hi)
-        u1 += h1 - z1
-        u2 += h2 - z2
-        u3 += h3 - z3
-        if settled and (np.abs(dx) <= v_bound * (1 + tol)).all() and (np.abs(ddx) <= 1.0 + tol).all() \
-                and (x >= lo - tol).all() and (x <= hi + tol).all():
+        rp = on * (rows(x, pinned) - d - s)
+        Px = P_times(x)
+        rd = Px - b - rows_t(z)
+        gap = (s * z).sum()  # the duality gap, at a feasible point
+        if gap <= IPM_TOL * max(1.0, abs(0.5 * (x * Px).sum() - (b * x).sum())) \
+                and np.abs(rd).max() <= IPM_TOL * scale_b and np.abs(rp).max() <= IPM_TOL * scale_d:
             break
-    return x * scale
+        gap /= m
+        solve = factor(on * z / s)
+
+        def direction(rc):  # the Newton step for complementarity residual rc (s z -> rc's target)
+            dx = solve(-rd - rows_t(on * (rc + z * rp) / s))
+            ds = on * (rows(dx, no_pins) + rp)
+            return dx, ds, -on * (rc + z * ds) / s
+
+        def to_boundary(ds, dz):  # the largest step keeping s and z positive
+            t = max((-ds / s).max(), (-dz / (z + off)).max())
+            return 1.0 / t if t > 0 else np.inf
+
+        dx, ds, dz = direction(s * z)  # predictor (affine scaling)
+        a = min(1.0, to_boundary(ds, dz))
+        sigma = (((s + a * ds) * (z + a * dz)).sum() / m / gap) ** 3  # centring
+        dx, ds, dz = direction(on * (s * z + ds * dz - sigma * gap))  # corrector
+        a = min(1.0, 0.99 * to_boundary(ds, dz))
+        if not (a > 1e-12 and np.isfinite(dx).all()):  # no progress left in floating point: the last iterate
+            break
+        x, s, z = x + a * dx, s + a * ds, z + a * dz
+    return np.vstack([pinned, x])
 
 
 #: :func:`least_deviation` solves a problem of at most this many unknowns (frames x joints; a stream's
