@@ -287,6 +287,29 @@ def test_limiter_is_causal(seed):
     np.testing.assert_array_equal(qa[:20], qb[:20])
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_run_passes_a_trajectory_within_the_limits_as_its_steps_do(seed):
+    """run() returns a trajectory every step would pass unchanged without taking the steps: the same commands
+    and the same final state as step() frame by frame, both for smooth trajectories within the limits (the
+    shortcut) and for ones that break them (the steps)."""
+    lim = toy_limits()
+    rng = np.random.default_rng(seed)
+    taken = 0
+    for size in (1e-4, 1e-3, 1e-2, 1e-1):  # jerk per step: from well within the limits to far beyond them
+        x = np.cumsum(np.cumsum(rng.normal(size=(40, 3)) * size, 0), 0) * 0.1 + lim.neutral
+        x = np.clip(x, lim.lower, lim.upper)
+        fast, slow = MotionLimiter(lim, FPS), MotionLimiter(lim, FPS)
+        for m in (fast, slow):
+            m.set_state(x[0], (x[1] - x[0]) * FPS, last_target=x[0])
+        taken += fast._passes(x[1:])
+        out = fast.run(x[1:], wrap=False)
+        np.testing.assert_allclose(out, np.stack([slow.step(t, wrap=False) for t in x[1:]]), atol=1e-12)
+        np.testing.assert_allclose(fast.q, slow.q, atol=1e-12)
+        np.testing.assert_allclose(fast.v, slow.v, atol=1e-9)
+        assert_within(np.vstack([x[:1], out]), lim)
+    assert 0 < taken < 4  # both paths ran
+
+
 def test_offline_is_the_least_squares_trajectory_within_the_bounds():
     """A step of the target: the offline result is within the bounds, centred on the step (q[t] + q[T-1-t] = the
     step's height, no lag) and nearer the target than the causal limiter's."""

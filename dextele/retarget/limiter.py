@@ -42,6 +42,9 @@ from dextele.retarget.base import Retargeter, lag_of
 TWO_PI = 2.0 * math.pi
 #: relative slack when counting a step as above a limit (float round-off of a command exactly at it)
 RATE_TOLERANCE = 1e-6
+#: relative slack of a velocity bound within which :meth:`MotionLimiter.run` passes a trajectory unchanged
+#: (float round-off; far below :data:`RATE_TOLERANCE`)
+PASS_TOLERANCE = 1e-12
 
 
 @dataclass(frozen=True)
@@ -213,12 +216,39 @@ class MotionLimiter:
         return q_new.copy()
 
     def run(self, targets: np.ndarray, hold: np.ndarray | None = None, wrap: bool = True) -> np.ndarray:
-        """:meth:`step` over a trajectory [T, N] (``hold`` bool [T, N] or None), from the current state."""
+        """:meth:`step` over a trajectory [T, N] (``hold`` bool [T, N] or None), from the current state. A
+        trajectory that every step would pass unchanged (:meth:`_passes`) is returned as it is, without the
+        steps: an offline plan within the bounds, 15 ms for 120 frames of yumi's."""
         targets = np.asarray(targets, dtype=float)
+        if hold is None and not wrap and self._passes(targets):
+            v = (targets[-1] - (targets[-2] if len(targets) > 1 else self.q)) / self.dt
+            self.q, self.v, self._last_target = targets[-1].copy(), v, targets[-1].copy()
+            return targets.copy()
         out = np.empty_like(targets)
         for t in range(len(targets)):
             out[t] = self.step(targets[t], None if hold is None else hold[t], wrap=wrap)
         return out
+
+    def _passes(self, targets: np.ndarray) -> bool:
+        """Whether :meth:`step` (no hold, no wrap) would pass every row of ``targets`` [T, N] unchanged, from the
+        current state: finite, within the position limits, and each step's velocity within ``±v_max``, within
+        ``a_max dt`` of the step before, and one it can brake from inside the limits (:func:`velocity_bounds`),
+        with the last target the current command (so that the target's velocity is the step's), each velocity
+        bound to :data:`PASS_TOLERANCE` of ``v_max``."""
+        lim, dt = self.limits, self.dt
+        if len(targets) == 0 or not (np.isfinite(targets).all() and np.isfinite(self.q).all()
+                                     and np.array_equal(self._last_target, self.q)):
+            return False
+        q = np.vstack([self.q[None], targets])
+        if not ((targets >= lim.lower).all() and (targets <= lim.upper).all()):
+            return False
+        v = np.diff(q, axis=0) / dt  # [T, N]: each step's velocity
+        v_before = np.vstack([self.v[None], v[:-1]])
+        a = lim.max_acceleration
+        lo = np.maximum(np.maximum(-lim.max_velocity, -braking_speed(q[:-1] - lim.lower, a, dt)), v_before - a * dt)
+        hi = np.minimum(np.minimum(lim.max_velocity, braking_speed(lim.upper - q[:-1], a, dt)), v_before + a * dt)
+        slack = PASS_TOLERANCE * lim.max_velocity  # float round-off of a plan exactly at a bound
+        return bool((v >= lo - slack).all() and (v <= hi + slack).all())
 
 
 def smooth_trajectory(targets: np.ndarray, limits: MotionLimits, fps: float,
