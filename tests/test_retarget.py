@@ -387,9 +387,9 @@ def test_offline_plan_is_feasible_and_costs_less_than_tracking(twoarm, tiny_ckpt
 
 
 def test_a_plan_step_before_the_last_takes_the_fraction_of_least_cost(twoarm, tiny_ckpt, monkeypatch):
-    """The plan's first of two steps ends at the fraction of the bounded Gauss–Newton step whose clip cost is
-    least (never above the full step's), and the last step is the bounded solution itself: the plan is
-    within every bound."""
+    """On the plan's searched path the first of two steps ends at the fraction of the bounded Gauss–Newton
+    step whose clip cost is least (never above the full step's); the plan, the cheaper of that path and the
+    full steps', is within every bound and costs no more than the full steps alone."""
     import dextele.retarget.latent as latent
     from dextele.retarget.limiter import MotionLimits, rate_violations
 
@@ -416,6 +416,9 @@ def test_a_plan_step_before_the_last_takes_the_fraction_of_least_cost(twoarm, ti
     assert total(chosen) == pytest.approx(min(costs), rel=1e-12) and total(chosen) <= total(planned) + 1e-9
     v = rate_violations(plan, MotionLimits.from_robot(twoarm), clip.fps)
     assert v["velocity"] == 0 and v["acceleration"] == 0, v
+    # the plan is the cheaper of the two paths: never above full steps alone
+    monkeypatch.setattr(latent, "PLAN_STEPS", (1.0,))
+    assert total(plan) <= total(SAGGCNRetargeter(twoarm, checkpoint=path).retarget(clip)) + 1e-9
 
 
 def test_latent_adam_streaming_matches_offline(twoarm, tiny_ckpt, clip):

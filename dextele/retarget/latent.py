@@ -344,31 +344,49 @@ class LatentRetargeter(Retargeter):
         least-squares problem of :func:`~dextele.retarget.limiter.smooth_trajectory` with each arm's deviation
         weighed by the cost's Gauss–Newton Hessian and gradient at the current trajectory, so the arm gives
         up what the loss values least (on a redundant arm, its null space) and anticipates a fast move. The
-        hands' joints are independent; their deviation is weighed joint by joint. The result is within every
-        bound, so the motion limiter passes it unchanged, except around frames where a part is missing: it
+        hands' joints are independent; their deviation is weighed joint by joint. Two paths of steps are taken
+        from the tracked frames, sharing the first: full steps, and steps that each end before the last at
+        the fraction of least cost (:meth:`_plan_step`); the plan is the one whose clip costs less
+        (:meth:`_plan_cost`). Each path's last step is a bounded solution, so the result is within every
+        bound and the motion limiter passes it unchanged, except around frames where a part is missing: it
         holds those at the part's last command and solves again around them. Streaming keeps the box; with a
-        ``lookahead`` it plans each window of frames the same way (:meth:`_emit`)."""
+        ``lookahead`` it plans each window of frames the same way (:meth:`_emit`, full steps)."""
         hold = hold_mask(motion, self.motion_limits)
         steps = int(self.cfg["plan_iters"])
-        for i in range(steps):
-            planned = smooth_trajectory(q, self.motion_limits, motion.fps, hold,
-                                        self._arm_metric(*self._plan_weights(q, q_dec, params)))
-            q = planned if i == steps - 1 else self._plan_step(q, planned, q_dec, params)
-        return q
+        solved = {}  # id -> (start, its bounded step): the two paths share their first step
+
+        def step(x):
+            if id(x) not in solved:
+                solved[id(x)] = (x, smooth_trajectory(x, self.motion_limits, motion.fps, hold,
+                                                      self._arm_metric(*self._plan_weights(x, q_dec, params))))
+            return solved[id(x)][1]
+
+        full = step(q)  # full steps
+        for _ in range(steps - 1):
+            full = step(full)
+        point, searched = q, step(q)  # each step before the last ending at its best fraction
+        for _ in range(steps - 1):
+            point = self._plan_step(point, searched, q_dec, params)
+            searched = step(point)
+        return min((full, searched), key=lambda x: self._plan_cost(x, q_dec, params))
+
+    def _plan_cost(self, q: np.ndarray, q_dec: np.ndarray, params: np.ndarray) -> float:
+        """The plan's cost of a clip ``q`` [T, N]: each frame's loss terms and prior, as :meth:`_plan_weights`."""
+        return float(self.refiner.state(q, q_dec, params, self._prior_weights(q, q_dec))["cost"].sum())
 
     def _plan_step(self, q: np.ndarray, planned: np.ndarray, q_dec: np.ndarray, params: np.ndarray) -> np.ndarray:
-        """A plan step before the last: of ``q + a (planned − q)``, ``a`` in :data:`PLAN_STEPS`, the one of least
-        cost (each frame's loss terms and prior, as :meth:`_plan_weights`). The bounded solution of the
-        Gauss–Newton model is exact, and on a clip far from the network's poses the model overshoots: on
-        unitree-h1's walk the tracked clip cost 7540, the full first step 7188, its best fraction 7006 (and
-        that walk's Quat after the plan 0.0138 against 0.0159 with two full steps). The next step starts from
-        the point taken (between the tracked frames and a feasible plan: not itself feasible); the last one
-        is the bounded solution itself, so the plan is within every bound."""
+        """A plan step before the last on the searched path (:meth:`_plan`): of ``q + a (planned − q)``, ``a``
+        in :data:`PLAN_STEPS`, the one of least cost (:meth:`_plan_cost`; ``planned`` itself for ``a = 1``).
+        The bounded solution of the Gauss–Newton model is exact, and on a clip far from the network's poses
+        the model overshoots: on unitree-h1's walk the tracked clip cost 7540, the full first step 7188, its
+        best fraction 7006, and after the last step 6856 against 7022 with full steps (Quat 0.0138 against
+        0.0159). On the bundled demo clip the full steps end lower (5512 against 5710). The next step starts
+        from the point taken (between the tracked frames and a feasible plan: not itself feasible)."""
         lo, hi = self.refiner.lo, self.refiner.hi
         best, best_cost = planned, np.inf
         for a in PLAN_STEPS:
-            trial = np.clip(q + a * (planned - q), lo, hi)
-            cost = self.refiner.state(trial, q_dec, params, self._prior_weights(trial, q_dec))["cost"].sum()
+            trial = planned if a == 1.0 else np.clip(q + a * (planned - q), lo, hi)
+            cost = self._plan_cost(trial, q_dec, params)
             if cost < best_cost:
                 best, best_cost = trial, cost
         return best
