@@ -326,6 +326,31 @@ def test_offline_is_the_least_squares_trajectory_within_the_bounds():
     assert safety_report(offline, targets, lim, FPS)["lag_frames"] == 0
 
 
+def test_a_high_rate_clip_far_beyond_the_limits_gets_the_optimum():
+    """10 s at 240 frames/s of targets far beyond the limits (a 2.5 rad square wave, a fast sine with noise, a
+    joint held at its lower limit, noise above it): in the solver's units positions reach 1e4 against
+    accelerations of 1. The offline solution costs, joint by joint, no more than the causal limiter's
+    (feasible, so never below the optimum), and the held joint stays at its target. Started from the targets
+    themselves the interior point took steps of 1e-7 and stopped at its cap: the held joint 6.35 rad² off
+    over the clip."""
+    N, fps, T = 4, 240.0, 2400
+    lim = MotionLimits(joint_names=tuple("abcd"), lower=np.array([-3.0, -3.0, 0.0, 0.0]),
+                       upper=np.array([3.0, 3.0, 1.7, 1.7]), max_velocity=np.full(N, 3.0),
+                       max_acceleration=np.full(N, 20.0), wraps=np.zeros(N, bool), neutral=np.zeros(N),
+                       parts={"left_arm": slice(0, N)})
+    t = np.arange(T) / fps
+    rng = np.random.default_rng(0)
+    targets = np.stack([2.5 * np.sign(np.sin(2.1 * t)), 2.0 * np.sin(7 * t) + rng.normal(size=T) * 0.3,
+                        np.zeros(T), np.clip(rng.normal(size=T), 0, None)], 1)
+    for metric in (None, {"left_arm": (np.broadcast_to(np.eye(N), (T, N, N)), None)}):
+        offline = smooth_trajectory(targets, lim, fps, metric=metric)
+        assert_within(offline, lim, fps)
+        causal = MotionLimiter(lim, fps).run(targets)
+        # (an interior point ends a little inside a limit where the optimum lies on it: the held joint 2e-5 rad)
+        assert (((offline - targets) ** 2).sum(0) <= ((causal - targets) ** 2).sum(0) + 1e-5).all()
+        np.testing.assert_allclose(offline[:, 2], 0.0, atol=1e-4)
+
+
 def test_a_constant_diagonal_metric_gives_the_joint_by_joint_solution():
     """Joints are independent under a diagonal metric, so weighing each alike over time changes nothing."""
     lim = toy_limits()

@@ -480,7 +480,10 @@ def _banded_ipm(M, base, x_ref, v_bound, lo, hi, n_pin: int, max_iters: int) -> 
     diagonal barrier weights: banded, so one banded Cholesky factor per iteration serves the predictor and
     the corrector. With a metric the unknowns are ordered frame by frame (bandwidth 2N, the metric couples
     a frame's joints); without one, joint by joint (the joints are independent: bandwidth 2). It starts
-    from the targets clipped to the position bounds, its slacks and multipliers at least 1."""
+    at rest inside the position limits (strictly feasible; with pinned frames, from the targets clipped to
+    the position limits), its multipliers at the size of the objective's gradient there: started from the
+    targets with multipliers of 1, a 240 frames/s clip far beyond the limits took steps of 1e-7 and did not
+    converge in 100 iterations (now 47)."""
     from scipy.linalg.lapack import dpbtrf, dpbtrs
 
     T, N = x_ref.shape
@@ -523,7 +526,7 @@ def _banded_ipm(M, base, x_ref, v_bound, lo, hi, n_pin: int, max_iters: int) -> 
         m_at = ((u + iu - ju)[None, :], (np.arange(F) * N)[:, None] + ju[None, :])
         m_diag, m_off = np.einsum("tii->ti", Mf), Mf[:, iu, ju]
 
-    def factor(w):  # a solver of (P + Cᵀ W C) dx = rhs [F, N], W = diag(w) per stacked row
+    def factor(w):  # a solver of (P + Cᵀ W C) dx = rhs [F, N], W = diag(w) per stacked row (None: none)
         w = w[:R] + w[R:]
         w1, w2 = w[:n1].reshape(T - 1, N), w[n1:n1 + n2].reshape(T - 2, N)
         d0 = w[n1 + n2:].reshape(T, N).copy()  # the diagonal of Cᵀ W C: positions, D1ᵀ W D1, D2ᵀ W D2
@@ -541,22 +544,30 @@ def _banded_ipm(M, base, x_ref, v_bound, lo, hi, n_pin: int, max_iters: int) -> 
             ab[2] = (d0 + 1.0).T
             ab[1, :, 1:] = d1.T
             ab[0, :, 2:] = d2.T
-            c, info = dpbtrf(ab.reshape(3, N * F))
-            return lambda r: dpbtrs(c, r.T.reshape(-1, 1))[0].reshape(N, F).T
-        ab = np.zeros((u + 1, F * N))  # frame-major, upper banded form
-        ab[u] = (d0 + m_diag).ravel()
-        ab[m_at] = m_off
-        ab[u - N, N:] = d1.ravel()
-        ab[0, 2 * N:] = d2.ravel()
+            ab = ab.reshape(3, N * F)
+        else:
+            ab = np.zeros((u + 1, F * N))  # frame-major, upper banded form
+            ab[u] = (d0 + m_diag).ravel()
+            ab[m_at] = m_off
+            ab[u - N, N:] = d1.ravel()
+            ab[0, 2 * N:] = d2.ravel()
         c, info = dpbtrf(ab)
-        if info:
-            raise RetargetError(f"least_deviation: the metric is not positive semi-definite (Cholesky pivot {info})")
+        if info:  # round-off of barrier weights 1e15 apart near the end: regularised once, else None
+            ab[-1] += 1e-12 * ab[-1].max()
+            c, info = dpbtrf(ab)
+            if info:
+                return None
+        if M is None:
+            return lambda r: dpbtrs(c, r.T.reshape(-1, 1))[0].reshape(N, F).T
         return lambda r: dpbtrs(c, r.reshape(-1, 1))[0].reshape(F, N)
 
     P_times = (lambda x: x) if M is None else (lambda x: np.einsum("tij,tj->ti", Mf, x))
-    x = np.clip(x_ref[n_pin:], lo, hi)
-    s = np.where(on > 0, np.maximum(rows(x, pinned) - d, 1.0), 1.0)  # slacks (1 where a row is left out)
-    z = on.copy()  # multipliers (0 there)
+    if n_pin == 0:  # a strictly feasible start: at rest, inside the position limits
+        x = np.broadcast_to(np.clip(x_ref.mean(0), lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo)), (F, N)).copy()
+    else:
+        x = np.clip(x_ref[n_pin:], lo, hi)
+    s = np.where(on > 0, np.maximum(rows(x, pinned) - d, 1e-3), 1.0)  # slacks (1 where a row is left out)
+    z = on * max(1.0, np.abs(P_times(x) - b).max())  # multipliers at the objective's gradient (0 there)
     off = 1.0 - on
     scale_b, scale_d = 1.0 + np.abs(b).max(), 1.0 + np.abs(d).max()
     for _ in range(max_iters):
@@ -569,6 +580,8 @@ def _banded_ipm(M, base, x_ref, v_bound, lo, hi, n_pin: int, max_iters: int) -> 
             break
         gap /= m
         solve = factor(on * z / s)
+        if solve is None:  # no positive definite system left in floating point: the last iterate
+            break
 
         def direction(rc):  # the Newton step for complementarity residual rc (s z -> rc's target)
             dx = solve(-rd - rows_t(on * (rc + z * rp) / s))
