@@ -87,3 +87,18 @@ def test_retarget_unknown_method_exits_2(twoarm_dir, motion_file, tmp_path, caps
     code, _, err = run(["retarget", str(motion_file), "--robot", str(twoarm_dir), "--method", "nope",
                         "-o", str(tmp_path / "o.npz")], capsys)
     assert code == 2 and "available:" in err
+
+
+def test_eval_shows_a_finger_the_robot_lacks_as_unscored(capsys):
+    """The three-finger example robot has no ring or pinky finger: eval's table shows "—" there with a note
+    saying why, not NaN; the fingers it has are scored."""
+    from pathlib import Path
+
+    robots = Path(__file__).resolve().parents[1] / "examples" / "robots"
+    code, out, err = run(["eval", "--robot-path", str(robots), "--robot", "threefinger", "--method", "ik",
+                          "--clips", "1", "--seconds", "1"], capsys)
+    assert code == 0, err
+    head, row = [line for line in out.splitlines() if line.startswith(("method", "ik "))][:2]
+    cells = dict(zip(head.split()[1:], row.split()[1:]))
+    assert cells["ring"] == cells["pinky"] == "—" and float(cells["thumb"]) > 0, out
+    assert "nan" not in out.lower() and "—: nothing to score" in out, out

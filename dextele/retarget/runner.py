@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -254,12 +255,19 @@ def table_lines(table: dict) -> list[str]:
     heads = ["MPJPE[m]", "Quat[rad]", "VE[m/s]", "AE[m/s2]", "thumb", "index", "middle", "ring", "pinky",
              "fing.mean", "frames/s"]
     lines.append(f"{'method':<9}" + "".join(f"{h:>10}" for h in heads))
+    unscored = False
     for method, row in table.items():
         cells = []
         for c in cols:
-            v = row.get(c, float("nan"))
-            cells.append(f"{v:>10.1f}" if c == "frames_per_s" else f"{v:>10.4f}")
+            v = float(row.get(c, float("nan")))
+            if not math.isfinite(v):  # nothing to score: a finger the robot lacks, a part the data lacks
+                cells.append(f"{'—':>10}")
+                unscored = True
+            else:
+                cells.append(f"{v:>10.1f}" if c == "frames_per_s" else f"{v:>10.4f}")
         lines.append(f"{method:<9}" + "".join(cells))
+    if unscored:
+        lines.append("—: nothing to score (a finger the robot's hands do not have, or a part no clip has)")
     if any("ve_clean" in row for row in table.values()):
         lines.append("The metrics above compare with the held-out clips as given, 2 mm point noise included (VE/AE "
                      "mostly measure it); against the same clips without noise:")
