@@ -406,9 +406,9 @@ def test_the_metric_solution_is_the_constrained_optimum():
 @pytest.mark.parametrize("T", [3, 4, 5])
 def test_short_clips_get_the_constrained_optimum(T, dense, monkeypatch):
     """The banded system of a clip of 3-5 frames (where the difference operators' end rows overlap) is the
-    right one, and so is the dense one of a small problem: the ADMM result matches SLSQP on the same bounded
-    least-squares problem. With 3 frames the second difference's normal matrix is [1, -2, 1] ⊗ itself, middle
-    4, not the 5 of longer clips."""
+    right one, and so is the dense one of a small problem: the interior point's result (banded) and the
+    ADMM's (dense) match SLSQP on the same bounded least-squares problem. With 3 frames the second
+    difference's normal matrix is [1, -2, 1] ⊗ itself, middle 4, not the 5 of longer clips."""
     from scipy.optimize import minimize
 
     import dextele.retarget.limiter as limiter
@@ -466,9 +466,9 @@ def test_the_dense_solver_of_small_problems_reaches_the_interior_point_optimum(T
 
 
 def test_pinned_frames_are_fixed_and_the_rest_optimal(monkeypatch):
-    """The first frames pinned (a stream's last commands): the dense solver (pinned frames as constants) and
-    the banded one (their bounds at their values) reach the optimum SLSQP finds with the pins as equality
-    constraints; a warm start from a shifted window reaches the same optimum."""
+    """The first frames pinned (a stream's last commands): the dense ADMM and the banded interior point (both
+    with the pinned frames as constants) reach the optimum SLSQP finds with the pins as equality
+    constraints; a warm start of the ADMM from a shifted window reaches the same optimum."""
     from scipy.optimize import minimize
 
     import dextele.retarget.limiter as limiter

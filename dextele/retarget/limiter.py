@@ -414,7 +414,7 @@ def least_deviation(targets: np.ndarray, limits: MotionLimits, fps: float, max_i
         joints: The joints of ``limits`` the N columns are (a slice or a boolean mask).
         settle: The ADMM's, with ``metric``: the largest change of a joint in the last iteration, in
             acceleration steps, that counts as converged.
-        pinned: [m, N] the values of the first m frames, fixed (their bounds are those values), or None.
+        pinned: [m, N] the values of the first m frames, fixed (constants of the solve), or None.
         warm: For a small problem (a stream's window, solved with dense matrices): a dict the solver leaves
             its iterates in, and starts from when they fit (the same frame and pinned counts), moved by
             ``warm["shift"]`` frames (a window that advanced; 0: the same window, e.g. the next
