@@ -102,3 +102,18 @@ def test_eval_shows_a_finger_the_robot_lacks_as_unscored(capsys):
     cells = dict(zip(head.split()[1:], row.split()[1:]))
     assert cells["ring"] == cells["pinky"] == "—" and float(cells["thumb"]) > 0, out
     assert "nan" not in out.lower() and "—: nothing to score" in out, out
+
+
+def test_retarget_shows_the_fingers_of_a_clip_without_hands_as_unscored(twoarm_dir, tmp_path, capsys):
+    """A clip whose hands are in no frame: retarget's summary line shows "—" for the finger errors, with a
+    note, not NaN; the arm metrics are scored."""
+    clip = synthesize(1.0, 30.0, seed=3)
+    gone = {k: np.full_like(getattr(clip, k), np.nan) for k in ("left_hand_pos", "right_hand_pos")}
+    path = tmp_path / "no_hands.npz"
+    save_motion(clip.replace(**gone), path)
+    code, out, err = run(["retarget", str(path), "--robot", str(twoarm_dir), "--method", "ik",
+                          "-o", str(tmp_path / "q.npz")], capsys)
+    assert code == 0, err
+    line = next(line for line in out.splitlines() if "MPJPE" in line)
+    assert "fingers [rad]:" in line and "thumb —" in line and "nothing to score" in line, out
+    assert "nan" not in line.lower() and float(line.split("MPJPE ")[1].split()[0]) > 0, out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -99,10 +100,16 @@ def format_safety(s: dict) -> str:
 
 
 def format_metrics(m: dict) -> str:
-    """One line: MPJPE, Quat, VE, AE and the finger errors."""
-    fingers = " ".join(f"{f} {v:.3f}" for f, v in m.get("finger", {}).items())
-    return (f"MPJPE {m['mpjpe']:.4f} m  Quat {m['quat']:.4f} rad  VE {m['ve']:.4f} m/s  AE {m['ae']:.3f} m/s^2"
-            + (f"  fingers [rad]: {fingers}" if fingers else ""))
+    """One line: MPJPE, Quat, VE, AE and the finger errors; "—" for a metric with nothing to score (no hand
+    points in the clip, say), and a note saying so."""
+    def cell(v, digits: int) -> str:
+        return f"{v:.{digits}f}" if math.isfinite(v) else "—"
+
+    fingers = " ".join(f"{f} {cell(v, 3)}" for f, v in m.get("finger", {}).items())
+    values = [m["mpjpe"], m["quat"], m["ve"], m["ae"], *m.get("finger", {}).values()]
+    return (f"MPJPE {cell(m['mpjpe'], 4)} m  Quat {cell(m['quat'], 4)} rad  VE {cell(m['ve'], 4)} m/s  "
+            f"AE {cell(m['ae'], 3)} m/s^2" + (f"  fingers [rad]: {fingers}" if fingers else "")
+            + ("  (—: nothing to score, the part is in no frame)" if not all(map(math.isfinite, values)) else ""))
 
 
 @click.command("retarget")
