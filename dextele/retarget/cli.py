@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
@@ -12,8 +11,8 @@ from dextele.cli import axes_option, echo_json, no_limit_option, robot_path_opti
 from dextele.errors import InputError, MotionError
 from dextele.progress import progress_bar, quiet_option
 from dextele.retarget.api import looks_ahead, make_retargeter, trainable_methods
-from dextele.retarget.runner import (evaluate_methods, load_clips, resolve_robot, run_method, table_lines,
-                                     trajectory_metrics)
+from dextele.retarget.runner import (evaluate_methods, load_clips, metric_text, resolve_robot, run_method,
+                                     table_lines, trajectory_metrics)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -101,15 +100,12 @@ def format_safety(s: dict) -> str:
 
 def format_metrics(m: dict) -> str:
     """One line: MPJPE, Quat, VE, AE and the finger errors; "—" for a metric with nothing to score (no hand
-    points in the clip, say), and a note saying so."""
-    def cell(v, digits: int) -> str:
-        return f"{v:.{digits}f}" if math.isfinite(v) else "—"
-
-    fingers = " ".join(f"{f} {cell(v, 3)}" for f, v in m.get("finger", {}).items())
-    values = [m["mpjpe"], m["quat"], m["ve"], m["ae"], *m.get("finger", {}).values()]
-    return (f"MPJPE {cell(m['mpjpe'], 4)} m  Quat {cell(m['quat'], 4)} rad  VE {cell(m['ve'], 4)} m/s  "
-            f"AE {cell(m['ae'], 3)} m/s^2" + (f"  fingers [rad]: {fingers}" if fingers else "")
-            + ("  (—: nothing to score, the part is in no frame)" if not all(map(math.isfinite, values)) else ""))
+    points in the clip, say; :func:`~dextele.retarget.runner.metric_text`), and a note saying so."""
+    fingers = " ".join(f"{f} {metric_text(v, 3)}" for f, v in m.get("finger", {}).items())
+    line = (f"MPJPE {metric_text(m['mpjpe'], 4)} m  Quat {metric_text(m['quat'], 4)} rad  "
+            f"VE {metric_text(m['ve'], 4)} m/s  AE {metric_text(m['ae'], 3)} m/s^2"
+            + (f"  fingers [rad]: {fingers}" if fingers else ""))
+    return line + ("  (—: nothing to score, the part is in no frame)" if "—" in line else "")
 
 
 @click.command("retarget")

@@ -247,6 +247,13 @@ def evaluate_methods(robot, clips, methods, checkpoint=None, trajectories: dict 
     return table
 
 
+def metric_text(value, digits: int) -> str:
+    """A metric with ``digits`` decimals, or "—" where it is not finite: nothing to score (a finger the
+    robot's hands do not have, a part no frame has)."""
+    value = float(value)
+    return f"{value:.{digits}f}" if math.isfinite(value) else "—"
+
+
 def table_lines(table: dict) -> list[str]:
     """The lines of the paper's table (one row per method, from :func:`evaluate_methods`), then of the
     motion-safety table."""
@@ -257,15 +264,9 @@ def table_lines(table: dict) -> list[str]:
     lines.append(f"{'method':<9}" + "".join(f"{h:>10}" for h in heads))
     unscored = False
     for method, row in table.items():
-        cells = []
-        for c in cols:
-            v = float(row.get(c, float("nan")))
-            if not math.isfinite(v):  # nothing to score: a finger the robot lacks, a part the data lacks
-                cells.append(f"{'—':>10}")
-                unscored = True
-            else:
-                cells.append(f"{v:>10.1f}" if c == "frames_per_s" else f"{v:>10.4f}")
-        lines.append(f"{method:<9}" + "".join(cells))
+        cells = [metric_text(row.get(c, float("nan")), 1 if c == "frames_per_s" else 4) for c in cols]
+        unscored |= "—" in cells
+        lines.append(f"{method:<9}" + "".join(f"{c:>10}" for c in cells))
     if unscored:
         lines.append("—: nothing to score (a finger the robot's hands do not have, or a part no clip has)")
     if any("ve_clean" in row for row in table.values()):
