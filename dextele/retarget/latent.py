@@ -368,6 +368,8 @@ class LatentRetargeter(Retargeter):
         for _ in range(steps - 1):
             point = self._plan_step(point, searched, q_dec, params)
             searched = step(point)
+        if searched is full:  # every step's best fraction was the whole step: one path
+            return full
         return min((full, searched), key=lambda x: self._plan_cost(x, q_dec, params))
 
     def _plan_cost(self, q: np.ndarray, q_dec: np.ndarray, params: np.ndarray) -> float:
