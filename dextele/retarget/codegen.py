@@ -40,10 +40,15 @@ def enabled() -> bool:
     return os.environ.get(ENV, "1").strip().lower() not in ("0", "false", "off", "no")
 
 
+def cache_root() -> Path:
+    """DexTele's cache folder: ``$DEXTELE_CACHE``, else ``$XDG_CACHE_HOME/dextele`` (``~/.cache/dextele``)."""
+    root = os.environ.get("DEXTELE_CACHE") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "dextele"
+    return Path(root)
+
+
 def cache_dir() -> Path:
     """Where compiled libraries are kept."""
-    root = os.environ.get("DEXTELE_CACHE") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "dextele"
-    return Path(root) / "casadi"
+    return cache_root() / "casadi"
 
 
 def find_compiler() -> str | None:
