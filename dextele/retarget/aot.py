@@ -108,7 +108,8 @@ class CompiledNetwork:
             self._log = Path(spec).with_suffix(".log")
             with open(self._log, "wb") as err:
                 self._proc = subprocess.Popen([sys.executable, "-m", "dextele.retarget.aot", spec, str(self.package)],
-                                              stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+                                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
+                                              start_new_session=True)
         except (OSError, RuntimeError, TypeError, AttributeError, pickle.PicklingError) as exc:  # (a module that does not pickle)
             self._fail(f"could not start the compiler process: {exc}")
 

@@ -689,7 +689,9 @@ class LatentRetargeter(Retargeter):
     def warm_up(self) -> None:
         """Trace the encoder–decoder (:meth:`_decode_frame`) and run the Gauss–Newton refinement once, on a
         synthetic frame, so that the first live frame does not wait for them (about 0.5 s on yumi: the trace
-        0.35 s). The streaming state is untouched: the result of that frame is dropped."""
+        0.35 s); that frame also starts the encoder–decoder's compile in the background, or loads it from the
+        cache (:mod:`dextele.retarget.aot`). The streaming state is untouched: the result of that frame is
+        dropped."""
         from dextele.motion.synth import synthesize
 
         if self.refiner is None:  # the latent-adam streaming path runs the modules eagerly: nothing to set up
