@@ -39,7 +39,8 @@ def _graphs():
 def test_compiled_network_decodes_as_the_trace_and_is_cached(twoarm, compiling):
     rt = _retargeter(twoarm)
     assert rt.ready(timeout=600), (rt.refiner.compiler.error, rt._traced[2].error)
-    assert list(compiling.glob("net-*.pt2"))
+    assert [p.name for p in compiling.iterdir() if p.suffix != ".pt2"] == []  # its spec, log and staging gone
+    assert len(list(compiling.glob("net-*.pt2"))) == 1
     g = _graphs()
     compiled = rt._decode_frame(g)
     _, traced, network = rt._traced

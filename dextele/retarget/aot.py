@@ -100,6 +100,7 @@ class CompiledNetwork:
 
     def _start(self, module: torch.nn.Module, inputs: tuple) -> None:
         """Write the module and its inputs to a private file and start the compiler process on it."""
+        spec = None
         try:
             self.package.parent.mkdir(parents=True, exist_ok=True)
             fd, spec = tempfile.mkstemp(prefix=self.package.stem + "-", suffix=".spec", dir=self.package.parent)
@@ -107,10 +108,13 @@ class CompiledNetwork:
                 torch.save({"module": module, "inputs": tuple(x.detach().clone() for x in inputs)}, f)
             self._log = Path(spec).with_suffix(".log")
             with open(self._log, "wb") as err:
-                self._proc = subprocess.Popen([sys.executable, "-m", "dextele.retarget.aot", spec, str(self.package)],
+                self._proc = subprocess.Popen([sys.executable, "-m", "dextele.retarget.aot", spec, str(self.package),
+                                               str(self._log)],
                                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
                                               start_new_session=True)
-        except (OSError, RuntimeError, TypeError, AttributeError, pickle.PicklingError) as exc:  # (a module that does not pickle)
+        except (OSError, RuntimeError, TypeError, AttributeError, pickle.PicklingError) as exc:  # (or does not pickle)
+            if spec is not None:
+                Path(spec).unlink(missing_ok=True)
             self._fail(f"could not start the compiler process: {exc}")
 
     def _fail(self, reason: str) -> None:
@@ -173,8 +177,9 @@ class CompiledNetwork:
         return self._fn is not None
 
 
-def _compile(spec: str, package: str) -> None:
-    """The compiler process: export the module in ``spec`` and compile it into ``package`` (atomically)."""
+def _compile(spec: str, package: str, log: str) -> None:
+    """The compiler process: export the module in ``spec`` and compile it into ``package`` (atomically);
+    its ``log`` (its own stderr) removed once the package is in place, kept for the parent otherwise."""
     import torch._inductor
 
     torch.set_num_threads(1)
@@ -193,10 +198,11 @@ def _compile(spec: str, package: str) -> None:
             torch._inductor.aoti_compile_and_package(program, package_path=str(staged),
                                                      inductor_configs={"cpp.threads": 1})
         os.replace(staged, target)
+        Path(log).unlink(missing_ok=True)
     finally:
         Path(spec).unlink(missing_ok=True)
         staged.unlink(missing_ok=True)
 
 
 if __name__ == "__main__":
-    _compile(sys.argv[1], sys.argv[2])
+    _compile(sys.argv[1], sys.argv[2], sys.argv[3])
