@@ -96,3 +96,16 @@ def test_nothing_compiled_when_codegen_is_off(twoarm, monkeypatch, tmp_path):
     rt = _retargeter(twoarm)
     assert rt.ready(timeout=1) is False
     assert rt._traced[2] is None and not (tmp_path / "cache" / "aoti").exists()
+
+
+def test_prune_keeps_the_most_recently_used_packages(tmp_path):
+    import os
+
+    for k in range(5):
+        package = tmp_path / f"net-{k}.pt2"
+        package.write_bytes(b"x")
+        os.utime(package, (1000 + k, 1000 + k))
+    (tmp_path / "net-9-123.tmp.pt2").write_bytes(b"x")  # being written by a compiler process
+    os.utime(tmp_path / "net-9-123.tmp.pt2", (0, 0))
+    aot._prune(tmp_path, keep=2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["net-3.pt2", "net-4.pt2", "net-9-123.tmp.pt2"]

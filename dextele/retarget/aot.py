@@ -10,7 +10,8 @@ checking it against the trace on the frame at hand. The library is cached by the
 module's structure and source, the input shapes, torch's version and the host's processor
 (:func:`~dextele.retarget.codegen.cache_root`, subfolder ``aoti``): a robot's bundled checkpoint compiles
 once per machine, and the compiler process moves its package into the cache itself, so a command that
-ends first still leaves it for the next.
+ends first still leaves it for the next. The cache keeps the :data:`MAX_PACKAGES` most recently used
+packages.
 
 Off with ``DEXTELE_CODEGEN=0``, as the CasADi code generation (:mod:`dextele.retarget.codegen`). A torch
 without AOTInductor, no compiler, a failed compile or a library that disagrees with the trace: the trace
@@ -36,6 +37,8 @@ from dextele.retarget import codegen
 
 #: how often (in calls) :meth:`CompiledNetwork.runner` looks whether the compiler process has finished
 POLL_EVERY = 16
+#: packages kept in the cache (about 3 MB each); a new one removes the least recently used beyond this
+MAX_PACKAGES = 32
 
 
 def enabled() -> bool:
@@ -136,6 +139,10 @@ class CompiledNetwork:
             self._fail(f"{self.package.name} differs from the trace by {err:.2g}")
             return
         self._fn = lambda *xs: fn.run(list(xs))[0]
+        try:
+            os.utime(self.package)  # used now: the last a full cache removes
+        except OSError:
+            pass
 
     @property
     def compiling(self) -> bool:
@@ -177,6 +184,20 @@ class CompiledNetwork:
         return self._fn is not None
 
 
+def _prune(folder: Path, keep: int = MAX_PACKAGES) -> None:
+    """Remove the least recently used packages of ``folder`` beyond the ``keep`` newest."""
+    packages = []
+    for p in folder.glob("net-*.pt2"):
+        if p.name.endswith(".tmp.pt2"):  # another compiler process's package being written
+            continue
+        try:
+            packages.append((p.stat().st_mtime, p))
+        except OSError:  # (removed meanwhile by another process)
+            pass
+    for _, p in sorted(packages, reverse=True)[keep:]:
+        p.unlink(missing_ok=True)
+
+
 def _compile(spec: str, package: str, log: str) -> None:
     """The compiler process: export the module in ``spec`` and compile it into ``package`` (atomically);
     its ``log`` (its own stderr) removed once the package is in place, kept for the parent otherwise."""
@@ -199,6 +220,7 @@ def _compile(spec: str, package: str, log: str) -> None:
                                                      inductor_configs={"cpp.threads": 1})
         os.replace(staged, target)
         Path(log).unlink(missing_ok=True)
+        _prune(target.parent)
     finally:
         Path(spec).unlink(missing_ok=True)
         staged.unlink(missing_ok=True)
