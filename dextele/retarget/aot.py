@@ -144,11 +144,6 @@ class CompiledNetwork:
         except OSError:
             pass
 
-    @property
-    def compiling(self) -> bool:
-        """Whether the compiler process is still running."""
-        return self._proc is not None and self._proc.poll() is None
-
     def wait(self, timeout: float | None = None) -> bool:
         """Block until a running compile ended (at most ``timeout`` s); True when the package is ready. The
         package is loaded at the next :meth:`runner` call with the frame's inputs."""

@@ -671,13 +671,17 @@ class LatentRetargeter(Retargeter):
         if self.refiner is None:
             return None  # nothing to compile (the latent-adam inference)
         end = None if timeout is None else time.monotonic() + timeout
+
+        def left():
+            return None if end is None else max(0.0, end - time.monotonic())
+
         if getattr(self, "_traced", None) is None:
             self.warm_up()
-        done = self.refiner.compiler.wait(timeout)
+        done = self.refiner.compiler.wait(left())
         compiled = self._traced[2]
         if compiled is None:
             return False
-        net = compiled.wait(None if end is None else max(0.0, end - time.monotonic()))
+        net = compiled.wait(left())
         if net:  # swap the package in now, checked on the warm-up frame, so the first timed frame runs it
             from dextele.motion.synth import synthesize
 
