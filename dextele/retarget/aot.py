@@ -16,7 +16,7 @@ packages.
 Off with ``DEXTELE_CODEGEN=0``, as the CasADi code generation (:mod:`dextele.retarget.codegen`). A torch
 without AOTInductor, no compiler, a failed compile or a library that disagrees with the trace: the trace
 stays, with one warning naming the reason. The two differ by float32 rounding (fused loops sum in
-another order): about 1e-7 rad in the decoded pose, which the refinement after it then minimises from.
+another order): up to about 1e-6 rad in the decoded pose, which the refinement after it then minimises from.
 """
 
 from __future__ import annotations
