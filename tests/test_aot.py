@@ -109,3 +109,19 @@ def test_prune_keeps_the_most_recently_used_packages(tmp_path):
     os.utime(tmp_path / "net-9-123.tmp.pt2", (0, 0))
     aot._prune(tmp_path, keep=2)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["net-3.pt2", "net-4.pt2", "net-9-123.tmp.pt2"]
+
+
+def test_a_failed_compile_warns_and_keeps_the_trace(twoarm, compiling, monkeypatch):
+    rt = _retargeter(twoarm)
+    g = _graphs()
+    from dextele.retarget.latent import _EncodeDecode, _trace
+
+    monkeypatch.setattr(aot.sys, "executable", "/bin/false")  # a compiler process that fails at once
+    module = _EncodeDecode(rt.encoder, rt.decoder).eval()
+    traced = _trace(rt.encoder, rt.decoder, g.arm, g.hand)
+    network = aot.CompiledNetwork(module, (g.arm, g.hand), traced)
+    assert not network.wait(60)
+    with pytest.warns(RuntimeWarning, match="compiler process exited with 1"):
+        assert not network.check((g.arm, g.hand))
+    assert network.runner((g.arm, g.hand)) is None
+    assert list(aot.cache_dir().iterdir()) == []  # its spec and log removed, no package

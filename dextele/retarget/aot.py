@@ -109,7 +109,7 @@ class CompiledNetwork:
             fd, spec = tempfile.mkstemp(prefix=self.package.stem + "-", suffix=".spec", dir=self.package.parent)
             with os.fdopen(fd, "wb") as f:
                 torch.save({"module": module, "inputs": tuple(x.detach().clone() for x in inputs)}, f)
-            self._log = Path(spec).with_suffix(".log")
+            self._spec, self._log = Path(spec), Path(spec).with_suffix(".log")
             with open(self._log, "wb") as err:
                 self._proc = subprocess.Popen([sys.executable, "-m", "dextele.retarget.aot", spec, str(self.package),
                                                str(self._log)],
@@ -171,6 +171,7 @@ class CompiledNetwork:
             proc, self._proc = self._proc, None
             message = self._log.read_text(errors="replace") if self._log.exists() else ""
             self._log.unlink(missing_ok=True)
+            self._spec.unlink(missing_ok=True)  # (the process removes it, unless it died before it could)
             if self.package.is_file():
                 self._swap_in(inputs)
             else:
