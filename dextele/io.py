@@ -380,7 +380,8 @@ def _open_zip(path: Path, error: type[Exception], expected: str) -> zipfile.ZipF
         return zipfile.ZipFile(path)
     except FileNotFoundError:
         raise error(f"{path}: no such file; expected {expected}") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, NotImplementedError) as exc:
+        # (NotImplementedError: a directory entry naming a zip version this reader lacks, e.g. a flipped byte)
         raise error(f"{path}: not a readable .npz ({_not_a_zip(path, exc)}); expected {expected}") from None
 
 

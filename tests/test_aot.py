@@ -44,8 +44,9 @@ def test_compiled_network_decodes_as_the_trace_and_is_cached(twoarm, compiling):
     g = _graphs()
     compiled = rt._decode_frame(g)
     _, traced, network = rt._traced
-    assert network.runner((g.arm, g.hand)) is not None  # the stream runs the compiled module now
+    fn = network.runner((g.arm, g.hand))
     with torch.inference_mode():
+        np.testing.assert_array_equal(compiled, fn(g.arm, g.hand)[0].double().numpy())  # the stream runs it
         want = traced(g.arm, g.hand)[0].double().numpy()
     np.testing.assert_allclose(compiled, want, atol=1e-5, rtol=1e-4)
     # a second retargeter with the same weights loads the package at its first frame, without compiling

@@ -330,3 +330,18 @@ def test_multi_clip_file_becomes_a_folder_and_resumes(twoarm_dir, tmp_path, caps
     assert (out / "twoarm/ik/signs/.batch.json").is_file()
     code, stdout, _ = run(batch_args([tmp_path / "in"], out, twoarm_dir, "--jobs", "1"), capsys)
     assert "0 done, 1 up to date" in stdout and comparable(rows_of(out / "manifest.jsonl")) == comparable(rows)
+
+
+def test_motion_frames_of_unreadable_archives_is_none(tmp_path):
+    """The planner's frame count reads only an archive's header; an archive zipfile cannot read (an unknown
+    zip version, an encrypted member, a bad deflate stream) gives None, left for the worker to report."""
+    from dextele.batch.run import motion_frames
+
+    path = tmp_path / "clip.npz"
+    save_motion(synthesize(0.5, 30.0, seed=1), path)
+    assert motion_frames(path) == 15
+    raw = bytearray(path.read_bytes())
+    entry = raw.find(b"PK\x01\x02")  # the first central-directory entry; its "version needed" at +6
+    raw[entry + 6] = 100
+    path.write_bytes(bytes(raw))
+    assert motion_frames(path) is None

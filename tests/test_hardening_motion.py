@@ -368,6 +368,20 @@ def test_truncated_and_flipped(tmp_path, cut, flips):
         assert_refused(code, out, path)
 
 
+def test_zip_version_this_reader_lacks_is_refused(tmp_path):
+    """A directory entry naming a zip version above what Python's zipfile reads (one flipped byte, found by
+    the fuzz test above) raises NotImplementedError inside zipfile: refused in one line like any bad zip."""
+    raw = bytearray(valid_npz_bytes(tmp_path))
+    entry = raw.find(b"PK\x01\x02")  # the first central-directory entry; its "version needed" at +6
+    assert entry > 0
+    raw[entry + 6] = 100  # version 10.0
+    path = tmp_path / "version.npz"
+    path.write_bytes(bytes(raw))
+    code, out = run("motion", "info", path)
+    assert_refused(code, out, path)
+    assert "not a readable .npz" in out
+
+
 KEYS = ["fps", "meta", "left_arm_pos", "right_arm_pos", "left_arm_quat", "right_arm_quat", "left_hand_pos",
         "right_hand_pos"]
 DTYPES = ["<f8", ">f4", "<i8", "|b1", "<c16", "<U3", "|S4", "<m8[s]", "<M8[D]", "|V8", "<f2"]

@@ -21,6 +21,7 @@ import hashlib
 import json
 import time
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -146,7 +147,8 @@ def motion_frames(path: Path) -> int | None:
             read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
             shape = read(stream)[0]
         return int(shape[0]) if shape else None
-    except (KeyError, OSError, ValueError, zipfile.BadZipFile, EOFError):
+    # (NotImplementedError: an unknown zip version; RuntimeError: an encrypted member; zlib.error: bad deflate)
+    except (KeyError, OSError, ValueError, zipfile.BadZipFile, EOFError, NotImplementedError, RuntimeError, zlib.error):
         return None  # the worker's reader reports what is wrong with it
 
 
@@ -195,8 +197,8 @@ def finished_rows(item: Item) -> list[dict] | None:
         else:
             with zipfile.ZipFile(item.output) as archive, archive.open(f"{ROW_MEMBER}.npy") as stream:
                 rows = [json.loads(str(np.lib.format.read_array(stream, allow_pickle=False)))]
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError):
-        return None
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError, NotImplementedError, RuntimeError, zlib.error):
+        return None  # (an unreadable output is redone)
     if not rows or any(not isinstance(r, dict) or r.get("key") != item.key for r in rows):
         return None
     return rows
