@@ -243,10 +243,7 @@ class MotionLimiter:
         if not ((targets >= lim.lower).all() and (targets <= lim.upper).all()):
             return False
         v = np.diff(q, axis=0) / dt  # [T, N]: each step's velocity
-        v_before = np.vstack([self.v[None], v[:-1]])
-        a = lim.max_acceleration
-        lo = np.maximum(np.maximum(-lim.max_velocity, -braking_speed(q[:-1] - lim.lower, a, dt)), v_before - a * dt)
-        hi = np.minimum(np.minimum(lim.max_velocity, braking_speed(lim.upper - q[:-1], a, dt)), v_before + a * dt)
+        lo, hi = velocity_bounds(q[:-1], np.vstack([self.v[None], v[:-1]]), lim, dt)  # each step's, from the one before
         slack = PASS_TOLERANCE * lim.max_velocity  # float round-off of a plan exactly at a bound
         return bool((v >= lo - slack).all() and (v <= hi + slack).all())
 
