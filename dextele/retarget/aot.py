@@ -90,7 +90,7 @@ class CompiledNetwork:
     """
 
     def __init__(self, module: torch.nn.Module, inputs: tuple, reference, start: bool = True):
-        self._reference = reference
+        self._reference, self._inputs = reference, inputs
         self._fn = None
         self._proc: subprocess.Popen | None = None
         self._calls = 0
@@ -146,7 +146,7 @@ class CompiledNetwork:
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until a running compile ended (at most ``timeout`` s); True when the package is ready. The
-        package is loaded at the next :meth:`runner` call with the frame's inputs."""
+        package is loaded at the next :meth:`check` (every :data:`POLL_EVERY` calls of :meth:`runner`)."""
         if self._proc is not None:
             try:
                 self._proc.wait(timeout)
@@ -164,9 +164,10 @@ class CompiledNetwork:
                 self.check(inputs)
         return self._fn
 
-    def check(self, inputs: tuple) -> bool:
-        """Look now whether the compile has finished; if so, load the package and check it on ``inputs``.
-        True when the compiled module is in use."""
+    def check(self, inputs: tuple | None = None) -> bool:
+        """Look now whether the compile has finished; if so, load the package and check it on ``inputs``
+        (default the example inputs it was made for). True when the compiled module is in use."""
+        inputs = self._inputs if inputs is None else inputs
         if self._fn is None and self._proc is not None and self._proc.poll() is not None:
             proc, self._proc = self._proc, None
             message = self._log.read_text(errors="replace") if self._log.exists() else ""

@@ -648,7 +648,8 @@ class LatentRetargeter(Retargeter):
             traced = _trace(self.encoder, self.decoder, g.arm, g.hand)
             compiled = None
             if traced is not None and aot.enabled():
-                compiled = aot.CompiledNetwork(_EncodeDecode(self.encoder, self.decoder).eval(), (g.arm, g.hand), traced)
+                module = _EncodeDecode(self.encoder, self.decoder).eval()
+                compiled = aot.CompiledNetwork(module, (g.arm, g.hand), traced)
             self._traced = (key, traced, compiled)
         _, net, compiled = self._traced
         fast = compiled.runner((g.arm, g.hand)) if compiled is not None else None
@@ -681,12 +682,8 @@ class LatentRetargeter(Retargeter):
         compiled = self._traced[2]
         if compiled is None:
             return False
-        net = compiled.wait(left())
-        if net:  # swap the package in now, checked on the warm-up frame, so the first timed frame runs it
-            from dextele.motion.synth import synthesize
-
-            g = human_graphs(synthesize(0.1, 30.0, seed=0, noise=0.0).frame(0))
-            net = compiled.check((g.arm, g.hand))
+        # swap the package in now (checked on the frame it was made for), so the first timed frame runs it
+        net = compiled.wait(left()) and compiled.check()
         return done and net
 
     # ---- streaming ---------------------------------------------------------------------------------
