@@ -146,8 +146,9 @@ _JSON_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"?', re.DOTALL)
 _BRACKET_STEP = np.zeros(256, dtype=np.int8)  # +1 for [ and {, -1 for ] and }
 _BRACKET_STEP[[ord("["), ord("{")]] = 1
 _BRACKET_STEP[[ord("]"), ord("}")]] = -1
-#: what inflating a damaged or unsupported zip member raises
-_INFLATE_ERRORS = (zipfile.BadZipFile, zlib.error, lzma.LZMAError, EOFError, OSError, RuntimeError,
+#: what inflating a damaged or unsupported zip member raises (and opening a damaged archive:
+#: :class:`zipfile.BadZipFile`, :class:`NotImplementedError` for a zip version this reader lacks)
+INFLATE_ERRORS = (zipfile.BadZipFile, zlib.error, lzma.LZMAError, EOFError, OSError, RuntimeError,
                    NotImplementedError, ValueError)
 
 
@@ -249,7 +250,7 @@ def read_npz(path: os.PathLike | str, error: type[Exception], expected: str) -> 
             try:
                 with archive.open(info) as stream:
                     arrays[key] = read_npy_stream(stream, info.file_size, f"{path}: {key}", error, cap)
-            except _INFLATE_ERRORS as exc:
+            except INFLATE_ERRORS as exc:
                 raise error(f"{path}: {key}: cannot inflate ({first_line(exc)}); expected {expected}") from None
     return arrays
 

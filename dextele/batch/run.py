@@ -21,7 +21,6 @@ import hashlib
 import json
 import time
 import zipfile
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +29,7 @@ import numpy as np
 from dextele import __version__
 from dextele.batch.context import MethodSetup, loaded
 from dextele.errors import DexTeleError, InputError, first_line
+from dextele.io import INFLATE_ERRORS
 
 def motion_suffixes() -> tuple[str, ...]:
     """File extensions a folder is searched for: motion v1 ``.npz`` and every registered reader's."""
@@ -147,8 +147,7 @@ def motion_frames(path: Path) -> int | None:
             read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
             shape = read(stream)[0]
         return int(shape[0]) if shape else None
-    # (NotImplementedError: an unknown zip version; RuntimeError: an encrypted member; zlib.error: bad deflate)
-    except (KeyError, OSError, ValueError, zipfile.BadZipFile, EOFError, NotImplementedError, RuntimeError, zlib.error):
+    except (KeyError, *INFLATE_ERRORS):  # (a missing member; a damaged, encrypted or unsupported archive)
         return None  # the worker's reader reports what is wrong with it
 
 
@@ -197,7 +196,7 @@ def finished_rows(item: Item) -> list[dict] | None:
         else:
             with zipfile.ZipFile(item.output) as archive, archive.open(f"{ROW_MEMBER}.npy") as stream:
                 rows = [json.loads(str(np.lib.format.read_array(stream, allow_pickle=False)))]
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError, NotImplementedError, RuntimeError, zlib.error):
+    except (KeyError, *INFLATE_ERRORS):
         return None  # (an unreadable output is redone)
     if not rows or any(not isinstance(r, dict) or r.get("key") != item.key for r in rows):
         return None
