@@ -14,6 +14,19 @@ os.environ["DEXTELE_CODEGEN"] = "0"
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 
 
+@pytest.fixture
+def native_cache(monkeypatch, tmp_path):
+    """Native compilation on (``DEXTELE_CODEGEN=1``) into a fresh cache folder, returned; skips without a C
+    compiler. tests/test_codegen.py and tests/test_aot.py look in its subfolders."""
+    from dextele.retarget import codegen
+
+    monkeypatch.setenv("DEXTELE_CODEGEN", "1")
+    monkeypatch.setenv("DEXTELE_CACHE", str(tmp_path / "cache"))
+    if codegen.find_compiler() is None:
+        pytest.skip("no C compiler on this machine")
+    return tmp_path / "cache"
+
+
 @pytest.fixture(scope="session")
 def clip_cost():
     """``clip_cost(rt, clip)`` -> ``total(q)``: the summed cost of a trajectory ``q`` [T, N] of ``clip`` in a

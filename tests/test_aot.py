@@ -9,18 +9,14 @@ import numpy as np
 import pytest
 import torch
 
-from dextele.retarget import aot, codegen
+from dextele.retarget import aot
 
 
 @pytest.fixture
-def compiling(monkeypatch, tmp_path):
-    monkeypatch.setenv("DEXTELE_CODEGEN", "1")
-    monkeypatch.setenv("DEXTELE_CACHE", str(tmp_path / "cache"))
-    if codegen.find_compiler() is None:
-        pytest.skip("no C compiler on this machine")
+def compiling(native_cache):
     if not hasattr(getattr(torch._C, "_aoti", None), "AOTIModelPackageLoader"):
         pytest.skip("this torch has no AOTInductor package loader")
-    return tmp_path / "cache" / "aoti"
+    return native_cache / "aoti"
 
 
 def _retargeter(twoarm):

@@ -14,12 +14,8 @@ from dextele.robot.kinematics import kinematics_of
 
 
 @pytest.fixture
-def compiling(monkeypatch, tmp_path):
-    monkeypatch.setenv("DEXTELE_CODEGEN", "1")
-    monkeypatch.setenv("DEXTELE_CACHE", str(tmp_path / "cache"))
-    if codegen.find_compiler() is None:
-        pytest.skip("no C compiler on this machine")
-    return tmp_path / "cache" / "casadi"
+def compiling(native_cache):
+    return native_cache / "casadi"
 
 
 def _refiner(twoarm):
